@@ -1,0 +1,229 @@
+"""The validated triangle mesh type and the facts a user needs about a mesh.
+
+Host side, numpy only: a :class:`Mesh` is what every later stage (cross-sections, SAI
+fitting, scanning) receives, so it is checked once here. ``(V, F)`` naming as in libigl.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import warnings
+
+import numpy as np
+import scipy.sparse
+import scipy.sparse.csgraph
+
+from .errors import (
+    FaceIndexError,
+    MeshRepairWarning,
+    NonFiniteVertexError,
+    NonTriangularFacesError,
+    NoTrianglesError,
+)
+
+__all__ = ["Mesh", "MeshInfo", "mesh_from_arrays", "mesh_info", "face_areas", "edges_unique"]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Mesh:
+    """A triangle mesh: ``vertices`` float64 (V, 3) and ``triangles`` int64 (F, 3).
+
+    Build one with :func:`mesh_from_arrays` (or :func:`fowljax.io.load_mesh`), which
+    validates; the constructor itself only fixes dtypes and makes the arrays read-only.
+    """
+
+    vertices: np.ndarray
+    triangles: np.ndarray
+
+    def __post_init__(self):
+        v = np.array(self.vertices, dtype=np.float64, copy=True)
+        f = np.array(self.triangles, dtype=np.int64, copy=True)
+        v.setflags(write=False)
+        f.setflags(write=False)
+        object.__setattr__(self, "vertices", v)
+        object.__setattr__(self, "triangles", f)
+
+    @property
+    def n_vertices(self) -> int:
+        return int(self.vertices.shape[0])
+
+    @property
+    def n_triangles(self) -> int:
+        return int(self.triangles.shape[0])
+
+    def transformed(self, rotation: np.ndarray, translation: np.ndarray) -> "Mesh":
+        """The mesh with every vertex x mapped to ``rotation @ x + translation``."""
+        r = np.asarray(rotation, dtype=np.float64)
+        t = np.asarray(translation, dtype=np.float64)
+        return Mesh(self.vertices @ r.T + t, self.triangles)
+
+
+def face_areas(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Area of every triangle, (F,)."""
+    a, b, c = (vertices[triangles[:, i]] for i in range(3))
+    return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+
+
+def edges_unique(triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Undirected edges (E, 2) with ``i < j`` and how many triangles use each, (E,)."""
+    e = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
+    e = np.sort(e, axis=1)
+    unique, counts = np.unique(e, axis=0, return_counts=True)
+    return unique, counts
+
+
+def mesh_from_arrays(vertices, triangles, *, path: str | os.PathLike | None = None,
+                     area_tolerance: float = 1e-12) -> Mesh:
+    """Validate and repair raw arrays into a :class:`Mesh`.
+
+    Errors (each names ``path``): faces that are not (F, 3), no faces, NaN or infinite
+    coordinates, face indices out of range. Repairs (one :class:`MeshRepairWarning` each,
+    with the count): degenerate faces (a repeated corner, or area below
+    ``area_tolerance`` x bounding-box diagonal squared) and duplicate faces (the same three
+    vertices in any order) are removed. Vertices no face uses are dropped silently and the
+    faces re-indexed, so counts and the Euler characteristic describe the surface.
+    """
+    v = np.asarray(vertices)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise NonFiniteVertexError(path, f"vertices must be (V, 3), got shape {v.shape}")
+    v = v.astype(np.float64)
+    bad = ~np.isfinite(v).all(axis=1)
+    if bad.any():
+        first = np.flatnonzero(bad)[:5].tolist()
+        raise NonFiniteVertexError(
+            path, f"{int(bad.sum())} of {len(v)} vertices have NaN or infinite coordinates "
+                  f"(first at indices {first})")
+    f = _as_triangle_array(triangles, path)
+    if f.shape[0] == 0:
+        raise NoTrianglesError(path, "the mesh has no triangles")
+    if f.min() < 0 or f.max() >= len(v):
+        n_bad = int(((f < 0) | (f >= len(v))).any(axis=1).sum())
+        raise FaceIndexError(
+            path, f"{n_bad} faces index vertices outside 0..{len(v) - 1} "
+                  f"(indices range {int(f.min())}..{int(f.max())})")
+
+    diag = float(np.linalg.norm(np.ptp(v[np.unique(f)], axis=0)))
+    repeated = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 2] == f[:, 0])
+    degenerate = repeated | (face_areas(v, f) <= area_tolerance * diag**2)
+    if degenerate.any():
+        warnings.warn(f"{path or '<array>'}: removed {int(degenerate.sum())} degenerate "
+                      f"(zero-area) faces", MeshRepairWarning, stacklevel=2)
+        f = f[~degenerate]
+    _, first, counts = np.unique(np.sort(f, axis=1), axis=0, return_index=True,
+                                 return_counts=True)
+    if len(first) < len(f):
+        warnings.warn(f"{path or '<array>'}: removed {len(f) - len(first)} duplicate faces",
+                      MeshRepairWarning, stacklevel=2)
+        f = f[np.sort(first)]
+    if f.shape[0] == 0:
+        raise NoTrianglesError(path, "every face was degenerate; no triangles remain")
+
+    used = np.unique(f)
+    if len(used) < len(v):
+        remap = np.full(len(v), -1, dtype=np.int64)
+        remap[used] = np.arange(len(used))
+        v, f = v[used], remap[f]
+    return Mesh(v, f)
+
+
+def _as_triangle_array(triangles, path) -> np.ndarray:
+    if isinstance(triangles, (list, tuple)) and triangles and len({len(t) for t in triangles}) > 1:
+        sizes = sorted({len(t) for t in triangles})
+        raise NonTriangularFacesError(path, f"faces have {sizes} corners; only triangles are "
+                                            f"supported (triangulate the mesh first)")
+    f = np.asarray(triangles)
+    if f.size == 0:
+        return np.zeros((0, 3), dtype=np.int64)
+    if f.ndim != 2 or f.shape[1] != 3:
+        corners = f.shape[1] if f.ndim == 2 else "ragged"
+        raise NonTriangularFacesError(path, f"faces have {corners} corners; only triangles "
+                                            f"are supported (triangulate the mesh first)")
+    if not np.issubdtype(f.dtype, np.integer):
+        if not np.all(np.isfinite(f)) or np.any(f != np.round(f)):
+            raise FaceIndexError(path, "face indices are not integers")
+    return f.astype(np.int64)
+
+
+@dataclasses.dataclass(frozen=True)
+class MeshInfo:
+    """Facts about a mesh. ``genus`` is None unless the mesh is closed and manifold."""
+
+    n_vertices: int
+    n_triangles: int
+    n_edges: int
+    bounds: tuple[tuple[float, float, float], tuple[float, float, float]]
+    diagonal: float
+    area: float
+    volume: float | None
+    watertight: bool
+    manifold: bool
+    winding_consistent: bool
+    euler_characteristic: int
+    n_components: int
+    n_boundary_edges: int
+    genus: int | None
+
+    def lines(self) -> list[str]:
+        """Human-readable report, one fact a line."""
+        lo, hi = self.bounds
+        fmt = lambda p: "(" + ", ".join(f"{x:.4g}" for x in p) + ")"  # noqa: E731
+        genus = "n/a (not closed)" if self.genus is None else str(self.genus)
+        return [
+            f"vertices            {self.n_vertices}",
+            f"triangles           {self.n_triangles}",
+            f"edges               {self.n_edges}",
+            f"bounding box        {fmt(lo)} .. {fmt(hi)}",
+            f"diagonal            {self.diagonal:.6g}",
+            f"area                {self.area:.6g}",
+            f"volume              {'n/a' if self.volume is None else f'{self.volume:.6g}'}",
+            f"watertight          {'yes' if self.watertight else 'no'}",
+            f"manifold edges      {'yes' if self.manifold else 'no'}",
+            f"winding consistent  {'yes' if self.winding_consistent else 'no'}",
+            f"boundary edges      {self.n_boundary_edges}",
+            f"components          {self.n_components}",
+            f"Euler characteristic {self.euler_characteristic}",
+            f"genus               {genus}",
+        ]
+
+
+def mesh_info(mesh: Mesh) -> MeshInfo:
+    """Counts, bounding box, watertightness and topology of ``mesh``.
+
+    Euler characteristic chi = V - E + F. For a closed, orientable, edge-manifold surface of
+    C components, chi = 2C - 2g, so the total genus is g = C - chi / 2.
+    """
+    v, f = mesh.vertices, mesh.triangles
+    edges, counts = edges_unique(f)
+    n_components = _n_components(len(v), edges)
+    manifold = bool(np.all(counts <= 2))
+    watertight = bool(np.all(counts == 2))
+    winding = _winding_consistent(f)
+    chi = len(v) - len(edges) + len(f)
+    closed = watertight and winding
+    genus = n_components - chi // 2 if closed else None
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    volume = None
+    if closed:
+        a, b, c = (v[f[:, i]] for i in range(3))
+        volume = float(abs(np.einsum("ij,ij->", a, np.cross(b, c))) / 6.0)
+    return MeshInfo(
+        n_vertices=len(v), n_triangles=len(f), n_edges=len(edges),
+        bounds=(tuple(float(x) for x in lo), tuple(float(x) for x in hi)),
+        diagonal=float(np.linalg.norm(hi - lo)), area=float(face_areas(v, f).sum()),
+        volume=volume, watertight=watertight, manifold=manifold, winding_consistent=winding,
+        euler_characteristic=int(chi), n_components=n_components,
+        n_boundary_edges=int(np.sum(counts == 1)), genus=genus)
+
+
+def _n_components(n_vertices: int, edges: np.ndarray) -> int:
+    graph = scipy.sparse.coo_matrix(
+        (np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n_vertices, n_vertices))
+    return int(scipy.sparse.csgraph.connected_components(graph, directed=False)[0])
+
+
+def _winding_consistent(triangles: np.ndarray) -> bool:
+    """Every interior edge is traversed once in each direction by its two faces."""
+    directed = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
+    _, counts = np.unique(directed, axis=0, return_counts=True)
+    return bool(np.all(counts == 1))
