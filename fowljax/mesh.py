@@ -22,7 +22,8 @@ from .errors import (
     NoTrianglesError,
 )
 
-__all__ = ["Mesh", "MeshInfo", "mesh_from_arrays", "mesh_info", "face_areas", "edges_unique"]
+__all__ = ["Mesh", "MeshInfo", "mesh_from_arrays", "mesh_info", "face_areas", "edges_unique",
+           "face_components"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -147,7 +148,8 @@ def _as_triangle_array(triangles, path) -> np.ndarray:
 
 @dataclasses.dataclass(frozen=True)
 class MeshInfo:
-    """Facts about a mesh. ``genus`` is None unless the mesh is closed and manifold."""
+    """Facts about a mesh. ``genus`` is None unless the mesh is closed (every edge in two
+    faces, consistent winding); ``n_components`` counts edge-connected pieces."""
 
     n_vertices: int
     n_triangles: int
@@ -162,6 +164,7 @@ class MeshInfo:
     euler_characteristic: int
     n_components: int
     n_boundary_edges: int
+    n_pinch_vertices: int
     genus: int | None
 
     def lines(self) -> list[str]:
@@ -170,38 +173,45 @@ class MeshInfo:
         fmt = lambda p: "(" + ", ".join(f"{x:.4g}" for x in p) + ")"  # noqa: E731
         genus = "n/a (not closed)" if self.genus is None else str(self.genus)
         return [
-            f"vertices            {self.n_vertices}",
-            f"triangles           {self.n_triangles}",
-            f"edges               {self.n_edges}",
-            f"bounding box        {fmt(lo)} .. {fmt(hi)}",
-            f"diagonal            {self.diagonal:.6g}",
-            f"area                {self.area:.6g}",
-            f"volume              {'n/a' if self.volume is None else f'{self.volume:.6g}'}",
-            f"watertight          {'yes' if self.watertight else 'no'}",
-            f"manifold edges      {'yes' if self.manifold else 'no'}",
-            f"winding consistent  {'yes' if self.winding_consistent else 'no'}",
-            f"boundary edges      {self.n_boundary_edges}",
-            f"components          {self.n_components}",
+            f"vertices             {self.n_vertices}",
+            f"triangles            {self.n_triangles}",
+            f"edges                {self.n_edges}",
+            f"bounding box         {fmt(lo)} .. {fmt(hi)}",
+            f"diagonal             {self.diagonal:.6g}",
+            f"area                 {self.area:.6g}",
+            f"volume               {'n/a' if self.volume is None else f'{self.volume:.6g}'}",
+            f"watertight           {'yes' if self.watertight else 'no'}",
+            f"manifold edges       {'yes' if self.manifold else 'no'}",
+            f"pinch vertices       {self.n_pinch_vertices}",
+            f"winding consistent   {'yes' if self.winding_consistent else 'no'}",
+            f"boundary edges       {self.n_boundary_edges}",
+            f"components           {self.n_components}",
             f"Euler characteristic {self.euler_characteristic}",
-            f"genus               {genus}",
+            f"genus                {genus}",
         ]
 
 
 def mesh_info(mesh: Mesh) -> MeshInfo:
     """Counts, bounding box, watertightness and topology of ``mesh``.
 
-    Euler characteristic chi = V - E + F. For a closed, orientable, edge-manifold surface of
-    C components, chi = 2C - 2g, so the total genus is g = C - chi / 2.
+    Euler characteristic chi = V - E + F. For a closed, orientable surface of C
+    edge-connected pieces, chi = 2C - 2g, so the total genus is g = C - chi / 2. A pinch
+    vertex (where two fans of faces touch at one point) is counted once per fan for the
+    genus, as if the pieces were pulled apart there.
     """
     v, f = mesh.vertices, mesh.triangles
     edges, counts = edges_unique(f)
-    n_components = _n_components(len(v), edges)
+    pairs = _edge_face_pairs(f)
+    n_components, _ = _components(len(f), pairs[:, 0, :] // 3)
+    # Fans: corners at one vertex linked across shared edges; more fans than vertices
+    # means pinch vertices.
+    n_fans, _ = _components(3 * len(f), pairs.reshape(-1, 2))
     manifold = bool(np.all(counts <= 2))
     watertight = bool(np.all(counts == 2))
     winding = _winding_consistent(f)
     chi = len(v) - len(edges) + len(f)
     closed = watertight and winding
-    genus = n_components - chi // 2 if closed else None
+    genus = n_components - (n_fans - len(edges) + len(f)) // 2 if closed else None
     lo, hi = v.min(axis=0), v.max(axis=0)
     volume = None
     if closed:
@@ -213,13 +223,43 @@ def mesh_info(mesh: Mesh) -> MeshInfo:
         diagonal=float(np.linalg.norm(hi - lo)), area=float(face_areas(v, f).sum()),
         volume=volume, watertight=watertight, manifold=manifold, winding_consistent=winding,
         euler_characteristic=int(chi), n_components=n_components,
-        n_boundary_edges=int(np.sum(counts == 1)), genus=genus)
+        n_boundary_edges=int(np.sum(counts == 1)), n_pinch_vertices=int(n_fans - len(v)),
+        genus=genus)
 
 
-def _n_components(n_vertices: int, edges: np.ndarray) -> int:
+def _edge_face_pairs(triangles: np.ndarray) -> np.ndarray:
+    """Half-edges of manifold edges paired with their twins: (P, 2, 2) arrays of corner
+    indices ``3 f + i``; row p holds (corner at a, corner at b) of each of the two faces
+    that share edge (a, b), with the corners matched by vertex."""
+    n = len(triangles)
+    start = np.concatenate([triangles[:, i] for i in range(3)])
+    end = np.concatenate([triangles[:, (i + 1) % 3] for i in range(3)])
+    c_start = np.concatenate([3 * np.arange(n) + i for i in range(3)])
+    c_end = np.concatenate([3 * np.arange(n) + (i + 1) % 3 for i in range(3)])
+    key = np.minimum(start, end) * (int(triangles.max()) + 1) + np.maximum(start, end)
+    order = np.argsort(key, kind="stable")
+    key = key[order]
+    _, first, counts = np.unique(key, return_index=True, return_counts=True)
+    h1 = order[first[counts == 2]]
+    h2 = order[first[counts == 2] + 1]
+    same = start[h1] == start[h2]  # inconsistent winding: the twin runs the same way
+    at_a = np.stack([c_start[h1], np.where(same, c_start[h2], c_end[h2])], axis=1)
+    at_b = np.stack([c_end[h1], np.where(same, c_end[h2], c_start[h2])], axis=1)
+    return np.stack([at_a, at_b], axis=1)
+
+
+def _components(n_nodes: int, links: np.ndarray) -> tuple[int, np.ndarray]:
     graph = scipy.sparse.coo_matrix(
-        (np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n_vertices, n_vertices))
-    return int(scipy.sparse.csgraph.connected_components(graph, directed=False)[0])
+        (np.ones(len(links)), (links[:, 0], links[:, 1])), shape=(n_nodes, n_nodes))
+    n, labels = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    return int(n), labels
+
+
+def face_components(triangles: np.ndarray) -> tuple[int, np.ndarray]:
+    """Edge-connected pieces: their number and each face's piece label, (F,). Faces meeting
+    only at a vertex, or across an edge of more than two faces, are in different pieces."""
+    pairs = _edge_face_pairs(triangles)
+    return _components(len(triangles), pairs[:, 0, :] // 3)
 
 
 def _winding_consistent(triangles: np.ndarray) -> bool:

@@ -1,0 +1,7 @@
+"""``python -m fowljax``: the same as the ``fowljax`` command."""
+
+import sys
+
+from .cli import main
+
+sys.exit(main())

@@ -1,0 +1,127 @@
+"""The ``fowljax`` command line: argument parsing only; the work is in the pipelines.
+
+Exit codes: 0 ok, 1 a data or configuration error (one line on stderr; the traceback only
+with ``--debug``), 2 a usage error (argparse), 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import warnings
+from pathlib import Path
+
+from .errors import FowljaxError
+
+__all__ = ["main", "build_parser"]
+
+
+def _cmd_cohort(args) -> int:
+    from .cohort import write_cohort
+    from .phantom import builtin_cohort, load_cohort_spec
+
+    spec = load_cohort_spec(args.spec)
+    cohort = builtin_cohort(args.seed, spec)
+    table = write_cohort(cohort, args.output)
+    counts = ", ".join(f"{g} {n}" for g, n in cohort.group_counts().items())
+    print(f"wrote {len(cohort)} specimens ({counts}) and {table}")
+    return 0
+
+
+def _cmd_info(args) -> int:
+    from .io import load_mesh
+    from .mesh import mesh_info
+
+    failed = 0
+    for path in args.meshes:
+        try:
+            mesh = load_mesh(path)
+        except FowljaxError as exc:
+            print(f"fowljax: error: {exc}", file=sys.stderr)
+            failed += 1
+            continue
+        print(path)
+        for line in mesh_info(mesh).lines():
+            print(f"  {line}")
+    return 1 if failed else 0
+
+
+def _cmd_run(args) -> int:
+    from .config import load_settings
+    from .pipeline import run
+
+    settings = load_settings(args.config)
+    summary = run(settings, args.output, specimens=args.specimens, groups_csv=args.groups,
+                  group_by=args.group_by, seed=args.seed)
+    return 1 if summary.failures else 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="fowljax",
+        description="3D skull shape to phylogenetic evidence (Uehara 2004, in JAX).")
+    parser.add_argument("--debug", action="store_true",
+                        help="show the full traceback of an error")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("cohort", help="write the built-in cohort of phantom fowl skulls",
+                       description="Write the built-in cohort (5 breeds, 24 phantom skulls) as "
+                                   "PLY files plus DIR/specimens.csv with each specimen's "
+                                   "group and generator parameters.")
+    p.add_argument("-o", "--output", required=True, type=Path, metavar="DIR")
+    p.add_argument("--seed", type=int, default=None,
+                   help="random seed (default: the seed in the cohort spec)")
+    p.add_argument("--spec", type=Path, default=None, metavar="TOML",
+                   help="cohort spec (default: the shipped configs/cohort.toml)")
+    p.set_defaults(func=_cmd_cohort)
+
+    p = sub.add_parser("info", help="print the facts of mesh files",
+                       description="Load each mesh (PLY, STL, OBJ, OFF), validate it and print "
+                                   "counts, bounding box, watertightness, components, Euler "
+                                   "characteristic and genus.")
+    p.add_argument("meshes", nargs="+", type=Path, metavar="MESH")
+    p.set_defaults(func=_cmd_info)
+
+    p = sub.add_parser("run", help="the main job (default: on the built-in cohort)",
+                       description="Run the pipeline on the built-in cohort, or on a folder of "
+                                   "meshes with groups from a CSV or a file-name pattern.")
+    p.add_argument("--config", type=Path, default=None, metavar="TOML",
+                   help="settings merged over the shipped configs/thesis.toml")
+    p.add_argument("-o", "--output", type=Path, default=Path("results"), metavar="DIR",
+                   help="output folder (default: results)")
+    p.add_argument("--specimens", type=Path, default=None, metavar="DIR",
+                   help="folder of mesh files (default: the built-in cohort)")
+    groups = p.add_mutually_exclusive_group()
+    groups.add_argument("--groups", type=Path, default=None, metavar="CSV",
+                        help="table with name,group columns")
+    groups.add_argument("--group-by", default=None, metavar="PATTERN",
+                        help="'species' (name minus a trailing specimen letter), 'breed' "
+                             "(name minus trailing digits) or a regex with (?P<group>...)")
+    p.add_argument("--seed", type=int, default=None, help="seed of the built-in cohort")
+    p.set_defaults(func=_cmd_run)
+    return parser
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    print(f"fowljax: warning: {message}", file=sys.stderr if file is None else file)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command == "run" and args.specimens is not None and not (args.groups or args.group_by):
+        parser.error("run --specimens needs --groups CSV or --group-by PATTERN")
+    if args.command == "run" and args.specimens is None and (args.groups or args.group_by):
+        parser.error("--groups and --group-by apply only with --specimens")
+    if not args.debug:
+        warnings.showwarning = _show_warning
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:
+        print("fowljax: interrupted", file=sys.stderr)
+        return 130
+    except (FowljaxError, OSError) as exc:
+        if args.debug:
+            raise
+        print(f"fowljax: error: {exc}", file=sys.stderr)
+        return 1

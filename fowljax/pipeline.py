@@ -1,0 +1,98 @@
+"""The main job: get a cohort (built-in phantoms or a folder of meshes) and report on it.
+
+Later stages (cross-sections, SAI, scanning) add themselves to :func:`run`; each reads its
+parameters from :class:`~fowljax.config.Settings`.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .cohort import Cohort, load_cohort, write_cohort
+from .config import Settings
+from .mesh import mesh_info
+from .phantom import builtin_cohort
+
+__all__ = ["RunSummary", "run", "cohort_table"]
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSummary:
+    """What a run did: the cohort it used, where it wrote, timings (s) and failures."""
+
+    cohort: Cohort
+    out_dir: Path
+    timings: dict[str, float]
+
+    @property
+    def failures(self):
+        return self.cohort.failures
+
+
+def cohort_table(cohort: Cohort) -> list[dict]:
+    """One row per specimen: name, group and the mesh facts of :func:`mesh_info`."""
+    rows = []
+    for s in cohort:
+        info = mesh_info(s.mesh)
+        rows.append({
+            "name": s.name, "group": s.group, "vertices": info.n_vertices,
+            "triangles": info.n_triangles, "watertight": info.watertight,
+            "components": info.n_components, "genus": "" if info.genus is None else info.genus,
+            "diagonal": round(info.diagonal, 4), "area": round(info.area, 4),
+            "volume": "" if info.volume is None else round(info.volume, 4),
+        })
+    return rows
+
+
+def run(settings: Settings, out_dir: str | os.PathLike = "results", *,
+        specimens: str | os.PathLike | None = None, groups_csv: str | os.PathLike | None = None,
+        group_by: str | None = None, seed: int | None = None, log=print) -> RunSummary:
+    """Run the pipeline on the built-in cohort (default) or on the folder ``specimens``.
+
+    Writes ``out_dir/cohort/`` (the built-in cohort's meshes and ``specimens.csv``) and
+    ``out_dir/meshes.csv`` (the mesh facts of every specimen).
+    """
+    del settings  # read by the stages that later issues add
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    timings = {}
+    t0 = time.perf_counter()
+    if specimens is None:
+        cohort = builtin_cohort(seed)
+        write_cohort(cohort, out / "cohort")
+        source = f"built-in phantom cohort (seed {cohort[0].metadata['seed']})"
+    else:
+        cohort = load_cohort(specimens, groups_csv=groups_csv, group_by=group_by)
+        source = str(specimens)
+    timings["cohort"] = time.perf_counter() - t0
+
+    rows = cohort_table(cohort)
+    _write_csv(out / "meshes.csv", rows)
+    log(f"cohort: {len(cohort)} specimens in {len(cohort.group_names())} groups from {source} "
+        f"({timings['cohort']:.1f} s)")
+    for group in cohort.group_names():
+        g = [r for r in rows if r["group"] == group]
+        diag = np.array([r["diagonal"] for r in g])
+        tris = np.array([r["triangles"] for r in g])
+        genus = sorted({r["genus"] for r in g}, key=str)
+        log(f"  {group:<16} n={len(g):<3} diagonal {diag.min():8.2f} .. {diag.max():8.2f}   "
+            f"triangles {tris.min()} .. {tris.max()}   genus {', '.join(map(str, genus))}")
+    for failure in cohort.failures:
+        log(f"  FAILED {failure.path}: {failure.reason}")
+    log(f"wrote {out / 'meshes.csv'}")
+    return RunSummary(cohort, out, timings)
+
+
+def _write_csv(path: Path, rows: list[dict]) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with tmp.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(rows[0]), lineterminator="\n")
+        writer.writeheader()
+        writer.writerows(rows)
+    os.replace(tmp, path)

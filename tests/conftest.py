@@ -1,0 +1,21 @@
+"""Test setup: JAX on the CPU in float64, and the real data folder."""
+
+import os
+
+os.environ["JAX_PLATFORMS"] = "cpu"
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+from fowljax.config import data_dir as _data_dir  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+
+@pytest.fixture(scope="session")
+def data_dir():
+    """The real data (``$FOWLJAX_DATA``, default ``../shared/data`` beside the checkout)."""
+    path = _data_dir()
+    if not (path / "finch-skulls").is_dir():
+        pytest.skip(f"real data not found at {path}; set FOWLJAX_DATA to the shared data folder")
+    return path

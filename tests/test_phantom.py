@@ -1,0 +1,98 @@
+"""The built-in cohort of phantom skulls: closed, symmetric, deterministic, sizes overlap."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import scipy.spatial
+import trimesh
+
+from fowljax.cohort import write_cohort
+from fowljax.mesh import mesh_info
+from fowljax.phantom import builtin_cohort, load_cohort_spec, phantom_skull, sample_skulls
+
+# The thesis's cohort (ch. 3.2): breed -> number of specimens.
+THESIS_BREEDS = {"gifu": 5, "syamo": 5, "satsuma": 5, "kosyamo": 4, "wl": 5}
+
+
+@pytest.fixture(scope="module")
+def cohort():
+    return builtin_cohort()
+
+
+@pytest.fixture(scope="module")
+def infos(cohort):
+    return [mesh_info(s.mesh) for s in cohort]
+
+
+def test_breeds_and_counts_are_the_thesiss(cohort):
+    assert cohort.group_counts() == THESIS_BREEDS
+    assert len(cohort) == 24
+    assert {s.metadata["label"] for s in cohort} == {
+        "Gifu-Jidori", "Syamo", "Satsuma-Dori", "Ko-Syamo", "White Leghorn"}
+
+
+def test_every_skull_is_one_closed_manifold_surface_of_genus_2(cohort, infos):
+    for s, info in zip(cohort, infos):
+        t = trimesh.Trimesh(s.mesh.vertices, s.mesh.triangles, process=False)
+        assert t.is_watertight and t.is_winding_consistent, s.name
+        assert info.manifold and info.n_components == 1, s.name
+        # Naris and interorbital fenestra: two through-holes (trimesh's Euler number).
+        assert t.euler_number == -2 and info.genus == 2, s.name
+        assert t.volume > 0, f"{s.name}: faces must point outward"
+        assert 20_000 <= info.n_triangles <= 100_000, s.name
+        assert 35.0 < info.diagonal < 110.0, f"{s.name}: not a fowl skull in millimetres"
+
+
+def test_breed_sizes_overlap(infos, cohort):
+    size = np.array([info.volume ** (1 / 3) for info in infos])
+    groups = np.array(cohort.groups)
+    ranges = {g: (size[groups == g].min(), size[groups == g].max()) for g in THESIS_BREEDS}
+    for g, (lo, hi) in ranges.items():
+        others = [(a, b) for h, (a, b) in ranges.items() if h != g]
+        assert any(a <= hi and lo <= b for a, b in others), f"{g} does not overlap in size"
+    # Size alone is a poor classifier: leave-one-out nearest neighbour on size.
+    d = np.abs(size[:, None] - size[None, :]) + np.diag(np.full(len(size), np.inf))
+    accuracy = np.mean(groups[d.argmin(axis=1)] == groups)
+    assert accuracy < 0.5
+
+
+def test_poses_are_random_and_recorded(cohort):
+    spec = load_cohort_spec()
+    name, _, params, rotation, translation = sample_skulls(spec)[0]
+    s = cohort[name]
+    canonical = phantom_skull(params, spec.voxel_size_mm)
+    np.testing.assert_allclose(s.mesh.vertices, canonical.vertices @ rotation.T + translation)
+    np.testing.assert_allclose(rotation @ rotation.T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(rotation) == pytest.approx(1.0)
+    # No two specimens share an orientation.
+    rotations = np.array([s.metadata["rotation"] for s in cohort])
+    angles = [np.arccos(np.clip((np.trace(a.T @ b) - 1) / 2, -1, 1))
+              for i, a in enumerate(rotations) for b in rotations[i + 1:]]
+    assert min(angles) > 1e-3
+
+
+def test_canonical_skull_is_mirror_symmetric():
+    spec = load_cohort_spec()
+    params = sample_skulls(spec)[5][2]
+    v = phantom_skull(params, spec.voxel_size_mm).vertices
+    dist, _ = scipy.spatial.cKDTree(v).query(v * [1.0, -1.0, 1.0])
+    assert dist.max() < spec.voxel_size_mm
+    assert dist.mean() < 0.25 * spec.voxel_size_mm
+
+
+def test_same_seed_gives_byte_identical_files_and_another_seed_differs(cohort, tmp_path):
+    full = load_cohort_spec()
+    one_each = dataclasses.replace(
+        full, breeds=tuple((n, dataclasses.replace(p, count=1)) for n, p in full.breeds))
+    write_cohort(cohort, tmp_path / "a")
+    write_cohort(builtin_cohort(spec=one_each), tmp_path / "b")
+    write_cohort(builtin_cohort(seed=full.seed + 1, spec=one_each), tmp_path / "c")
+    for breed in THESIS_BREEDS:
+        name = f"{breed}01.ply"
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
+        assert (tmp_path / "a" / name).read_bytes() != (tmp_path / "c" / name).read_bytes()
+    table = (tmp_path / "a" / "specimens.csv").read_text().splitlines()
+    assert table[0].startswith("name,group,file,label,size,cranium_length")
+    assert len(table) == 25
+
