@@ -37,6 +37,8 @@ def _cmd_info(args) -> int:
         try:
             mesh = load_mesh(path)
         except FowljaxError as exc:
+            if args.debug:
+                raise
             print(f"fowljax: error: {exc}", file=sys.stderr)
             failed += 1
             continue

@@ -19,7 +19,7 @@ from typing import Iterator, Mapping
 import numpy as np
 
 from .errors import CohortError, FowljaxError, SkippedSpecimenWarning
-from .io import MESH_SUFFIXES, load_mesh, save_mesh
+from .io import MESH_SUFFIXES, load_mesh, save_mesh, write_csv
 from .mesh import Mesh
 
 __all__ = ["Specimen", "Cohort", "LoadFailure", "load_cohort", "group_from_name",
@@ -154,9 +154,12 @@ def load_cohort(folder: str | os.PathLike, *, groups_csv: str | os.PathLike | No
                           "(a file-name pattern)")
     table = read_groups_csv(groups_csv) if groups_csv is not None else None
     files = sorted(p for p in root.iterdir() if p.suffix.lower() in MESH_SUFFIXES)
-    specimens, failures = [], []
+    specimens, failures, seen = [], [], {}
     for path in files:
         try:
+            if path.stem in seen:
+                raise CohortError(f"{path}: specimen name {path.stem!r} is already used by "
+                                  f"{seen[path.stem].name}")
             if table is not None:
                 if path.stem not in table:
                     raise CohortError(f"{path}: not listed in {groups_csv}")
@@ -168,6 +171,7 @@ def load_cohort(folder: str | os.PathLike, *, groups_csv: str | os.PathLike | No
             failures.append(LoadFailure(str(path), str(exc)))
             warnings.warn(f"skipped {path.name}: {exc}", SkippedSpecimenWarning, stacklevel=2)
             continue
+        seen[path.stem] = path
         specimens.append(Specimen(path.stem, group, mesh, {"source": str(path)}))
     if not specimens:
         why = f"; {len(failures)} failed" if failures else ""
@@ -193,13 +197,7 @@ def write_cohort(cohort: Cohort, folder: str | os.PathLike, *, suffix: str = ".p
         rows.append({"name": s.name, "group": s.group, "file": f"{s.name}{suffix}",
                      **{k: _csv_value(s.metadata.get(k, "")) for k in columns}})
     table = out / "specimens.csv"
-    tmp = table.with_suffix(".csv.tmp")
-    with tmp.open("w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=["name", "group", "file", *columns],
-                                lineterminator="\n")
-        writer.writeheader()
-        writer.writerows(rows)
-    os.replace(tmp, table)
+    write_csv(table, rows, ["name", "group", "file", *columns])
     return table
 
 

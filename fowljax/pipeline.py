@@ -6,7 +6,6 @@ parameters from :class:`~fowljax.config.Settings`.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import os
 import time
@@ -16,6 +15,7 @@ import numpy as np
 
 from .cohort import Cohort, load_cohort, write_cohort
 from .config import Settings
+from .io import write_csv
 from .mesh import mesh_info
 from .phantom import builtin_cohort
 
@@ -73,7 +73,7 @@ def run(settings: Settings, out_dir: str | os.PathLike = "results", *,
     timings["cohort"] = time.perf_counter() - t0
 
     rows = cohort_table(cohort)
-    _write_csv(out / "meshes.csv", rows)
+    write_csv(out / "meshes.csv", rows, list(rows[0]))
     log(f"cohort: {len(cohort)} specimens in {len(cohort.group_names())} groups from {source} "
         f"({timings['cohort']:.1f} s)")
     for group in cohort.group_names():
@@ -87,12 +87,3 @@ def run(settings: Settings, out_dir: str | os.PathLike = "results", *,
         log(f"  FAILED {failure.path}: {failure.reason}")
     log(f"wrote {out / 'meshes.csv'}")
     return RunSummary(cohort, out, timings)
-
-
-def _write_csv(path: Path, rows: list[dict]) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    with tmp.open("w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(rows[0]), lineterminator="\n")
-        writer.writeheader()
-        writer.writerows(rows)
-    os.replace(tmp, path)

@@ -15,7 +15,6 @@ import io
 import os
 import pathlib
 import re
-import secrets
 
 import numpy as np
 import trimesh
@@ -30,6 +29,7 @@ from ..errors import (
     UnsupportedMeshFormatError,
 )
 from ..mesh import Mesh, mesh_from_arrays
+from .files import write_bytes_atomic
 
 __all__ = ["MESH_SUFFIXES", "load_mesh", "save_mesh"]
 
@@ -89,7 +89,7 @@ def save_mesh(mesh: Mesh, path: str | os.PathLike) -> None:
         raise UnsupportedMeshFormatError(
             path, f"cannot write format {p.suffix or '(no suffix)'!r}; "
                   f"save_mesh writes {', '.join(_WRITERS)}")
-    _write_atomic(p, writer(mesh))
+    write_bytes_atomic(p, writer(mesh))
 
 
 # --- readers: bytes -> (vertices, faces) before validation ------------------------------
@@ -336,18 +336,3 @@ def _stl_bytes(mesh: Mesh) -> bytes:
 
 
 _WRITERS = {".ply": _ply_bytes, ".stl": _stl_bytes}
-
-
-def _write_atomic(path: pathlib.Path, payload: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{secrets.token_hex(6)}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0),
-                 0o666)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(payload)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise

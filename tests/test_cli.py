@@ -1,0 +1,113 @@
+"""The fowljax command: exit codes, one-line errors, and the outputs of each command."""
+
+import csv
+import shutil
+import subprocess
+import sys
+
+import pytest
+import trimesh
+
+from fowljax.cli import main
+from fowljax.config import config_path
+
+
+def _fowljax(*args):
+    return subprocess.run([sys.executable, "-m", "fowljax", *args], capture_output=True,
+                          text=True, timeout=300)
+
+
+def test_help_of_every_command():
+    for args in ([], ["cohort"], ["info"], ["run"]):
+        result = _fowljax(*args, "--help")
+        assert result.returncode == 0 and "usage: fowljax" in result.stdout
+
+
+def test_info_reports_real_mesh_facts(data_dir, capsys):
+    path = data_dir / "meshes" / "os_skull_low_resolution.obj"
+    assert main(["info", str(path)]) == 0
+    out = capsys.readouterr().out
+    ref = trimesh.load(path, process=False, maintain_order=True)
+    assert f"triangles            {len(ref.faces)}" in out
+    assert f"Euler characteristic {ref.euler_number}" in out
+    assert "genus                2" in out and "watertight           yes" in out
+
+
+def test_bad_file_is_one_line_exit_1_and_the_good_ones_still_print(data_dir, tmp_path):
+    good = data_dir / "finch-skulls" / "G.FortisA.stl"
+    bad = tmp_path / "cut.stl"
+    bad.write_bytes(good.read_bytes()[:1000])
+    result = _fowljax("info", str(bad), str(good))
+    assert result.returncode == 1
+    assert "Traceback" not in result.stderr
+    errors = [line for line in result.stderr.splitlines() if line]
+    assert len(errors) == 1 and "cut.stl" in errors[0] and errors[0].startswith("fowljax: error:")
+    assert "G.FortisA.stl" in result.stdout and "genus" in result.stdout
+
+
+def test_debug_shows_the_traceback(tmp_path):
+    result = _fowljax("--debug", "info", str(tmp_path / "missing.ply"))
+    assert result.returncode == 1 and "Traceback" in result.stderr
+
+
+def test_usage_errors_exit_2(tmp_path):
+    assert _fowljax("cohort").returncode == 2  # -o is required
+    assert _fowljax("frobnicate").returncode == 2
+    assert _fowljax("run", "--specimens", str(tmp_path)).returncode == 2  # needs groups
+    assert _fowljax("run", "--group-by", "species").returncode == 2  # needs --specimens
+
+
+def test_bad_config_is_a_data_error(tmp_path, capsys):
+    config = tmp_path / "my.toml"
+    config.write_text("[sai]\nalpha = 2.0\n")
+    assert main(["run", "--config", str(config), "-o", str(tmp_path / "out")]) == 1
+    err = capsys.readouterr().err
+    assert "my.toml" in err and "alpha" in err and "out of range" in err
+
+
+def _small_spec(tmp_path):
+    """The shipped cohort spec with one specimen per breed (fast)."""
+    text = config_path("cohort.toml").read_text()
+    text = "\n".join("count = 1" if line.startswith("count =") else line
+                     for line in text.splitlines())
+    path = tmp_path / "small.toml"
+    path.write_text(text)
+    return path
+
+
+def test_cohort_command_writes_meshes_and_table(tmp_path, capsys):
+    out = tmp_path / "cohort"
+    assert main(["cohort", "-o", str(out), "--spec", str(_small_spec(tmp_path))]) == 0
+    rows = list(csv.DictReader((out / "specimens.csv").open()))
+    assert [r["name"] for r in rows] == ["gifu01", "syamo01", "satsuma01", "kosyamo01", "wl01"]
+    for r in rows:
+        mesh = trimesh.load(out / r["file"])
+        assert mesh.is_watertight and mesh.euler_number == -2
+        assert float(r["size"]) > 0 and len(r["rotation"].split()) == 9
+    assert "wrote 5 specimens" in capsys.readouterr().out
+
+
+def test_run_on_a_folder_with_a_corrupt_mesh_names_it_and_exits_1(data_dir, tmp_path, capsys):
+    folder = tmp_path / "finch"
+    folder.mkdir()
+    for name in ("G.FortisA", "G.FortisB", "T.BicolorA"):
+        shutil.copy(data_dir / "finch-skulls" / f"{name}.stl", folder)
+    (folder / "T.BicolorB.stl").write_bytes(b"solid broken\nfacet normal 0 0 1\n")
+    code = main(["run", "--specimens", str(folder), "--group-by", "species",
+                 "-o", str(tmp_path / "out")])
+    captured = capsys.readouterr()
+    assert code == 1
+    assert "T.BicolorB.stl" in captured.out and "FAILED" in captured.out
+    assert "3 specimens in 2 groups" in captured.out
+    rows = list(csv.DictReader((tmp_path / "out" / "meshes.csv").open()))
+    assert [r["name"] for r in rows] == ["G.FortisA", "G.FortisB", "T.BicolorA"]
+
+
+@pytest.mark.slow
+def test_main_job_on_the_built_in_cohort(tmp_path, capsys):
+    out = tmp_path / "results"
+    assert main(["run", "-o", str(out)]) == 0
+    assert len(list((out / "cohort").glob("*.ply"))) == 24
+    rows = list(csv.DictReader((out / "meshes.csv").open()))
+    assert len(rows) == 24 and {r["genus"] for r in rows} == {"2"}
+    assert "24 specimens in 5 groups" in capsys.readouterr().out
