@@ -23,7 +23,7 @@ from .errors import (
 )
 
 __all__ = ["Mesh", "MeshInfo", "mesh_from_arrays", "mesh_info", "face_areas", "edges_unique",
-           "face_components"]
+           "face_components", "unique_rows"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -66,12 +66,30 @@ def face_areas(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
 
 
+def unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Distinct rows of a 2-D array, by a stable lexicographic sort (much faster than
+    ``np.unique(axis=0)``). Returns ``first`` (U,), the index of each distinct row's first
+    occurrence (in sorted-row order), ``inverse`` (N,) with ``a == a[first][inverse]``,
+    and ``counts`` (U,)."""
+    if len(a) == 0:
+        empty = np.zeros(0, dtype=np.int64)
+        return empty, empty, empty
+    order = np.lexsort(a.T[::-1])
+    rows = a[order]
+    new = np.ones(len(a), dtype=bool)
+    new[1:] = np.any(rows[1:] != rows[:-1], axis=1)
+    inverse = np.empty(len(a), dtype=np.int64)
+    inverse[order] = np.cumsum(new) - 1
+    counts = np.diff(np.append(np.flatnonzero(new), len(a)))
+    return order[new], inverse, counts
+
+
 def edges_unique(triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Undirected edges (E, 2) with ``i < j`` and how many triangles use each, (E,)."""
     e = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
     e = np.sort(e, axis=1)
-    unique, counts = np.unique(e, axis=0, return_counts=True)
-    return unique, counts
+    first, _, counts = unique_rows(e)
+    return e[first], counts
 
 
 def mesh_from_arrays(vertices, triangles, *, path: str | os.PathLike | None = None,
@@ -111,8 +129,7 @@ def mesh_from_arrays(vertices, triangles, *, path: str | os.PathLike | None = No
         warnings.warn(f"{path or '<array>'}: removed {int(degenerate.sum())} degenerate "
                       f"(zero-area) faces", MeshRepairWarning, stacklevel=2)
         f = f[~degenerate]
-    _, first, counts = np.unique(np.sort(f, axis=1), axis=0, return_index=True,
-                                 return_counts=True)
+    first, _, _ = unique_rows(np.sort(f, axis=1))
     if len(first) < len(f):
         warnings.warn(f"{path or '<array>'}: removed {len(f) - len(first)} duplicate faces",
                       MeshRepairWarning, stacklevel=2)
@@ -265,5 +282,5 @@ def face_components(triangles: np.ndarray) -> tuple[int, np.ndarray]:
 def _winding_consistent(triangles: np.ndarray) -> bool:
     """Every interior edge is traversed once in each direction by its two faces."""
     directed = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
-    _, counts = np.unique(directed, axis=0, return_counts=True)
+    _, _, counts = unique_rows(directed)
     return bool(np.all(counts == 1))

@@ -36,7 +36,9 @@ class RunSummary:
 
 
 def cohort_table(cohort: Cohort) -> list[dict]:
-    """One row per specimen: name, group and the mesh facts of :func:`mesh_info`."""
+    """One row per specimen: name, group and the mesh facts of :func:`mesh_info`, with a
+    pose-free ``size``: the cube root of the volume (closed meshes) or the square root of the
+    area (open ones)."""
     rows = []
     for s in cohort:
         info = mesh_info(s.mesh)
@@ -44,6 +46,7 @@ def cohort_table(cohort: Cohort) -> list[dict]:
             "name": s.name, "group": s.group, "vertices": info.n_vertices,
             "triangles": info.n_triangles, "watertight": info.watertight,
             "components": info.n_components, "genus": "" if info.genus is None else info.genus,
+            "size": round(info.volume ** (1 / 3) if info.volume else info.area ** 0.5, 4),
             "diagonal": round(info.diagonal, 4), "area": round(info.area, 4),
             "volume": "" if info.volume is None else round(info.volume, 4),
         })
@@ -78,10 +81,10 @@ def run(settings: Settings, out_dir: str | os.PathLike = "results", *,
         f"({timings['cohort']:.1f} s)")
     for group in cohort.group_names():
         g = [r for r in rows if r["group"] == group]
-        diag = np.array([r["diagonal"] for r in g])
+        size = np.array([r["size"] for r in g])
         tris = np.array([r["triangles"] for r in g])
         genus = sorted({r["genus"] for r in g}, key=str)
-        log(f"  {group:<16} n={len(g):<3} diagonal {diag.min():8.2f} .. {diag.max():8.2f}   "
+        log(f"  {group:<16} n={len(g):<3} size {size.min():8.2f} .. {size.max():8.2f}   "
             f"triangles {tris.min()} .. {tris.max()}   genus {', '.join(map(str, genus))}")
     for failure in cohort.failures:
         log(f"  FAILED {failure.path}: {failure.reason}")

@@ -28,7 +28,7 @@ from ..errors import (
     NoTrianglesError,
     UnsupportedMeshFormatError,
 )
-from ..mesh import Mesh, mesh_from_arrays
+from ..mesh import Mesh, mesh_from_arrays, unique_rows
 from .files import write_bytes_atomic
 
 __all__ = ["MESH_SUFFIXES", "load_mesh", "save_mesh"]
@@ -297,12 +297,11 @@ def _merge_identical(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarra
     """Merge vertices with identical coordinates, keeping first-occurrence order."""
     if len(vertices) == 0:
         return vertices, faces
-    unique, first, inverse = np.unique(vertices, axis=0, return_index=True,
-                                       return_inverse=True)
+    first, inverse, _ = unique_rows(vertices)
     order = np.argsort(first)
     rank = np.empty_like(order)
     rank[order] = np.arange(len(order))
-    return unique[order], rank[inverse.reshape(-1)][faces]
+    return vertices[first[order]], rank[inverse][faces]
 
 
 # --- writers: Mesh -> bytes -------------------------------------------------------------
