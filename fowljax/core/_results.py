@@ -1,0 +1,24 @@
+"""Result codes of the core's solvers: failure is a value, raised (with the specimen's name)
+by the host-side pipeline, never inside ``jit``."""
+
+from __future__ import annotations
+
+import enum
+
+__all__ = ["RESULTS"]
+
+
+class RESULTS(enum.IntEnum):
+    """Outcome of a solve; ``RESULTS(code).message`` says it in words."""
+
+    successful = 0
+    max_steps_reached = 1
+    nonfinite = 2
+
+    @property
+    def message(self) -> str:
+        return {
+            RESULTS.successful: "converged: the stop rule was met",
+            RESULTS.max_steps_reached: "did not converge within the step limit",
+            RESULTS.nonfinite: "stopped: a NaN or infinite value appeared",
+        }[self]
