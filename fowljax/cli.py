@@ -48,6 +48,40 @@ def _cmd_info(args) -> int:
     return 1 if failed else 0
 
 
+def _cmd_sai(args) -> int:
+    import dataclasses
+
+    from .config import load_settings
+    from .io import load_mesh
+    from .sai import fit_sais, write_sai_outputs
+
+    settings = load_settings(args.config).sai
+    if args.level is not None:
+        settings = dataclasses.replace(settings, dome_level=args.level)
+    specimens, failed = [], 0
+    for path in args.meshes:
+        try:
+            specimens.append((path.stem, load_mesh(path)))
+        except FowljaxError as exc:
+            if args.debug:
+                raise
+            print(f"fowljax: error: {exc}", file=sys.stderr)
+            failed += 1
+    if not specimens:
+        return 1
+    for fit in fit_sais(specimens, settings, method=args.method):
+        if fit.ok:
+            write_sai_outputs(fit, args.output)
+            print(f"{fit.name}: {fit.steps} steps, {fit.result.message}; mean distance "
+                  f"{100 * fit.error_mean[-1]:.3f} % of the diagonal, edge CV "
+                  f"{fit.edge_cv[-1]:.3f}")
+        else:
+            print(f"fowljax: error: {fit.name}: SAI fit failed: {fit.result.message}",
+                  file=sys.stderr)
+            failed += 1
+    return 1 if failed else 0
+
+
 def _cmd_run(args) -> int:
     from .config import load_settings
     from .pipeline import run
@@ -83,6 +117,22 @@ def build_parser() -> argparse.ArgumentParser:
                                    "characteristic and genus.")
     p.add_argument("meshes", nargs="+", type=Path, metavar="MESH")
     p.set_defaults(func=_cmd_info)
+
+    p = sub.add_parser("sai", help="fit the 2-simplex mesh and write each mesh's SAI",
+                       description="Fit the deformable 2-simplex mesh onto every mesh (one "
+                                   "batched call) and write NAME.sai.npz, NAME.fit.ply, "
+                                   "NAME.sai.ply (sphere coloured by simplex angle: red "
+                                   "convex, blue concave) and NAME.sai.png.")
+    p.add_argument("meshes", nargs="+", type=Path, metavar="MESH")
+    p.add_argument("-o", "--output", required=True, type=Path, metavar="DIR")
+    p.add_argument("--level", type=int, default=None, choices=range(7),
+                   help="dome subdivision level (default: the config's, 4 = 5120 nodes)")
+    p.add_argument("--method", default="both", choices=("thesis", "spring", "fast", "both"),
+                   help="thesis: exact search, no spring force; spring: + spring force; "
+                        "fast: + fast search; both (default): spring force and fast search")
+    p.add_argument("--config", type=Path, default=None, metavar="TOML",
+                   help="settings merged over the shipped configs/thesis.toml")
+    p.set_defaults(func=_cmd_sai)
 
     p = sub.add_parser("run", help="the main job (default: on the built-in cohort)",
                        description="Run the pipeline on the built-in cohort, or on a folder of "

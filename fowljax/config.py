@@ -118,6 +118,7 @@ class SaiSettings:
     gamma: float = setting(lo=0.0, hi=1.0)
     damping: float = setting(lo=0.0, hi=1.0)
     spring_constant: float = setting(lo=0.0)
+    spring_tangential: bool = setting()
     distance_threshold: float = setting(lo=0.0, lo_open=True)
     max_steps: int = setting(lo=1, hi=1_000_000)
     stop_error: float = setting(lo=0.0)

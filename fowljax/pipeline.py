@@ -1,4 +1,5 @@
-"""The main job: get a cohort (built-in phantoms or a folder of meshes) and report on it.
+"""The main job: get a cohort (built-in phantoms or a folder of meshes), report on it, and
+fit every specimen's SAI.
 
 Later stages (cross-sections, SAI, scanning) add themselves to :func:`run`; each reads its
 parameters from :class:`~fowljax.config.Settings`.
@@ -13,11 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .cohort import Cohort, load_cohort, write_cohort
+from .cohort import Cohort, LoadFailure, load_cohort, write_cohort
 from .config import Settings
 from .io import write_csv
 from .mesh import mesh_info
 from .phantom import builtin_cohort
+from .sai import fit_sais, write_sai_outputs
 
 __all__ = ["RunSummary", "run", "cohort_table"]
 
@@ -29,10 +31,7 @@ class RunSummary:
     cohort: Cohort
     out_dir: Path
     timings: dict[str, float]
-
-    @property
-    def failures(self):
-        return self.cohort.failures
+    failures: tuple[LoadFailure, ...]
 
 
 def cohort_table(cohort: Cohort) -> list[dict]:
@@ -58,10 +57,11 @@ def run(settings: Settings, out_dir: str | os.PathLike = "results", *,
         group_by: str | None = None, seed: int | None = None, log=print) -> RunSummary:
     """Run the pipeline on the built-in cohort (default) or on the folder ``specimens``.
 
-    Writes ``out_dir/cohort/`` (the built-in cohort's meshes and ``specimens.csv``) and
-    ``out_dir/meshes.csv`` (the mesh facts of every specimen).
+    Writes ``out_dir/cohort/`` (the built-in cohort's meshes and ``specimens.csv``),
+    ``out_dir/meshes.csv`` (the mesh facts of every specimen), and the SAI stage's
+    ``out_dir/sai/`` (per specimen ``NAME.sai.npz``, ``.fit.ply``, ``.sai.ply``, ``.sai.png``)
+    with ``out_dir/sai.csv`` (steps, result and final errors of every fit).
     """
-    del settings  # read by the stages that later issues add
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     timings = {}
@@ -89,4 +89,24 @@ def run(settings: Settings, out_dir: str | os.PathLike = "results", *,
     for failure in cohort.failures:
         log(f"  FAILED {failure.path}: {failure.reason}")
     log(f"wrote {out / 'meshes.csv'}")
-    return RunSummary(cohort, out, timings)
+
+    t0 = time.perf_counter()
+    fits = fit_sais([(s.name, s.mesh) for s in cohort], settings.sai)
+    rows = []
+    for fit in fits:
+        if fit.ok:
+            write_sai_outputs(fit, out / "sai")
+        rows.append({"name": fit.name, "result": fit.result.name, "steps": fit.steps,
+                     "error_mean": float(fit.error_mean[-1]) if fit.steps else "",
+                     "edge_cv": float(fit.edge_cv[-1]) if fit.steps else "",
+                     "seconds": round(fit.seconds, 3)})
+    write_csv(out / "sai.csv", rows, list(rows[0]))
+    timings["sai"] = time.perf_counter() - t0
+    failed = [f for f in fits if not f.ok]
+    log(f"sai: {len(fits) - len(failed)} of {len(fits)} fitted "
+        f"(dome level {settings.sai.dome_level}, {timings['sai']:.1f} s); wrote {out / 'sai'}")
+    for fit in failed:
+        log(f"  FAILED {fit.name}: SAI fit: {fit.result.message}")
+    failures = cohort.failures + tuple(LoadFailure(f.name, f"SAI fit: {f.result.message}")
+                                       for f in failed)
+    return RunSummary(cohort, out, timings, failures)

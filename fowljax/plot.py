@@ -15,9 +15,11 @@ VIEWS = {"lateral": (0.0, -90.0), "dorsal": (90.0, -90.0), "frontal": (0.0, 0.0)
 
 
 def draw_mesh(ax, mesh: Mesh, view: str = "lateral", *, color=(0.85, 0.80, 0.70),
-              light=(0.3, -0.6, 0.75), title: str | None = None, zoom: float = 1.5) -> None:
+              face_colors: np.ndarray | None = None, light=(0.3, -0.6, 0.75),
+              title: str | None = None, zoom: float = 1.5) -> None:
     """Draw ``mesh`` on a matplotlib 3D axis with orthographic projection, flat shading
-    (Lambert, light direction ``light`` in the mesh frame) and equal axis scales."""
+    (Lambert, light direction ``light`` in the mesh frame) and equal axis scales. Faces take
+    ``color`` or, if given, ``face_colors`` (F, 3) RGB in [0, 1]."""
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
     v, f = mesh.vertices, mesh.triangles
@@ -25,8 +27,9 @@ def draw_mesh(ax, mesh: Mesh, view: str = "lateral", *, color=(0.85, 0.80, 0.70)
     normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
     direction = np.asarray(light, dtype=float) / np.linalg.norm(light)
-    shade = 0.3 + 0.7 * np.clip(normal @ direction, 0.0, 1.0)
-    colors = np.clip(shade[:, None] * np.asarray(color)[None, :], 0.0, 1.0)
+    shade = np.clip(normal @ direction, 0.0, 1.0)
+    base = np.asarray(color)[None, :] if face_colors is None else np.asarray(face_colors)
+    colors = np.clip((0.35 + 0.65 * shade[:, None]) * base, 0.0, 1.0)
     ax.add_collection3d(Poly3DCollection(tri, facecolors=colors, edgecolor="none"))
     lo, hi = v.min(axis=0), v.max(axis=0)
     centre, half = (lo + hi) / 2.0, (hi - lo).max() / 2.0

@@ -14,6 +14,7 @@ class RESULTS(enum.IntEnum):
     successful = 0
     max_steps_reached = 1
     nonfinite = 2
+    degenerate_input = 3
 
     @property
     def message(self) -> str:
@@ -21,4 +22,5 @@ class RESULTS(enum.IntEnum):
             RESULTS.successful: "converged: the stop rule was met",
             RESULTS.max_steps_reached: "did not converge within the step limit",
             RESULTS.nonfinite: "stopped: a NaN or infinite value appeared",
+            RESULTS.degenerate_input: "not run: the model has no extent or non-finite points",
         }[self]

@@ -75,13 +75,15 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
     return mesh_from_arrays(vertices, faces, path=path)
 
 
-def save_mesh(mesh: Mesh, path: str | os.PathLike) -> None:
+def save_mesh(mesh: Mesh, path: str | os.PathLike, *,
+              vertex_colors: np.ndarray | None = None) -> None:
     """Write ``mesh`` as binary little-endian PLY (float64 vertices) or binary STL.
 
     The format follows the suffix; the output holds no timestamps, so the same mesh always
     gives the same bytes. The file is written to a temporary file in the same folder and
     moved into place with :func:`os.replace`, so readers never see a partial file. STL
     stores float32 coordinates and one vertex triple per face; PLY is lossless.
+    ``vertex_colors`` (V, 3) uint8 RGB is written as PLY ``red green blue`` properties.
     """
     p = pathlib.Path(path)
     writer = _WRITERS.get(p.suffix.lower())
@@ -89,7 +91,14 @@ def save_mesh(mesh: Mesh, path: str | os.PathLike) -> None:
         raise UnsupportedMeshFormatError(
             path, f"cannot write format {p.suffix or '(no suffix)'!r}; "
                   f"save_mesh writes {', '.join(_WRITERS)}")
-    write_bytes_atomic(p, writer(mesh))
+    if vertex_colors is None:
+        write_bytes_atomic(p, writer(mesh))
+        return
+    colors = np.asarray(vertex_colors)
+    if p.suffix.lower() != ".ply" or colors.shape != (mesh.n_vertices, 3):
+        raise ValueError(f"{p}: vertex colours need a .ply file and shape "
+                         f"({mesh.n_vertices}, 3), got {p.suffix!r} and {colors.shape}")
+    write_bytes_atomic(p, _ply_bytes(mesh, colors.astype(np.uint8)))
 
 
 # --- readers: bytes -> (vertices, faces) before validation ------------------------------
@@ -307,17 +316,24 @@ def _merge_identical(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarra
 # --- writers: Mesh -> bytes -------------------------------------------------------------
 
 
-def _ply_bytes(mesh: Mesh) -> bytes:
+def _ply_bytes(mesh: Mesh, colors: np.ndarray | None = None) -> bytes:
+    rgb = "" if colors is None else (
+        "property uchar red\nproperty uchar green\nproperty uchar blue\n")
     header = (
         "ply\nformat binary_little_endian 1.0\ncomment written by fowljax\n"
         f"element vertex {mesh.n_vertices}\n"
-        "property double x\nproperty double y\nproperty double z\n"
+        f"property double x\nproperty double y\nproperty double z\n{rgb}"
         f"element face {mesh.n_triangles}\n"
         "property list uchar int vertex_indices\nend_header\n")
+    fields = [("xyz", "<f8", (3,))] + ([] if colors is None else [("rgb", "u1", (3,))])
+    vertices = np.zeros(mesh.n_vertices, dtype=fields)
+    vertices["xyz"] = mesh.vertices
+    if colors is not None:
+        vertices["rgb"] = colors
     faces = np.zeros(mesh.n_triangles, dtype=[("n", "u1"), ("index", "<i4", (3,))])
     faces["n"] = 3
     faces["index"] = mesh.triangles
-    return header.encode("ascii") + mesh.vertices.astype("<f8").tobytes() + faces.tobytes()
+    return header.encode("ascii") + vertices.tobytes() + faces.tobytes()
 
 
 def _stl_bytes(mesh: Mesh) -> bytes:

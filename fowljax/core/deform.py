@@ -1,0 +1,251 @@
+"""The deformable 2-simplex mesh fitted onto a model (thesis 4.3.3-4.3.4, 4.7; SPEC 3.3-3.4).
+
+Every node moves by the damped Euler scheme of eq. 4.7,
+
+    P(t) = P(t-1) + (1 - k) (P(t-1) - P(t-2)) + alpha F_ext + beta F_int + gamma F_spring,
+
+from a sphere that shares the model's barycentre and encloses it, until the mean distance of
+the nodes to their closest model points (eq. 4.8, divided by the node count) falls below
+``stop_error`` or ``max_steps`` is reached. Closest points come from an exact search or from
+the thesis's fast neighbourhood search (4.7.2) with an exact search every
+``full_search_every`` steps; beyond the thesis they can be the closest points on the
+model's triangles rather than its vertices.
+
+Everything runs in units of the model's bounding-box diagonal, centred on its barycentre, so
+one set of coefficients fits a 20 mm finch skull and a 200 mm bunny; positions are returned
+in the model's units, errors as fractions of the diagonal. :func:`deform` fits one model and
+is ``vmap``-able over a padded batch (:func:`stack_models`).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int
+
+from ._results import RESULTS
+from .closest import (closest_point_on_faces, near_sets, nearest_vertex, nearest_vertex_local,
+                      vertex_faces)
+from .forces import external_force, spring_force
+from .simplex import simplex_node
+
+__all__ = ["DeformParams", "SurfaceModel", "DeformSolution", "surface_model", "stack_models",
+           "mesh_edges", "deform"]
+
+
+class DeformParams(NamedTuple):
+    """Coefficients of eq. 4.7 / 4.13 (lengths in units of the model's diagonal).
+    ``spring_normal``: 1 applies eq. 4.12 as it stands; 0 keeps only the spring force's
+    component tangent to the surface (beyond the thesis)."""
+
+    alpha: float
+    beta: float
+    gamma: float
+    damping: float
+    spring_constant: float
+    distance_threshold: float
+    stop_error: float
+    spring_normal: float
+
+    @classmethod
+    def from_settings(cls, sai, *, spring: bool = True) -> "DeformParams":
+        """From :class:`fowljax.config.SaiSettings`; ``spring=False`` sets gamma to 0 (the
+        conventional method)."""
+        return cls(alpha=sai.alpha, beta=sai.beta, gamma=sai.gamma if spring else 0.0,
+                   damping=sai.damping, spring_constant=sai.spring_constant,
+                   distance_threshold=sai.distance_threshold, stop_error=sai.stop_error,
+                   spring_normal=0.0 if sai.spring_tangential else 1.0)
+
+
+class SurfaceModel(NamedTuple):
+    """A model surface prepared for fitting, in normalised units, padded to fixed sizes.
+
+    ``points`` (m, 3) vertices, ``(x - centre) / scale``; ``mask`` (m,) real vertices;
+    ``near`` (m, K) each vertex's one- and two-ring (the thesis's near set), padded with m;
+    ``triangles`` (f, 3), padding rows repeat a real face; ``faces`` (m, Kf) faces incident
+    to each vertex, padded with f; ``centre`` (3,) and ``scale`` () map back to model units.
+    """
+
+    points: Float[Array, "m 3"]
+    mask: Bool[Array, " m"]
+    near: Int[Array, "m K"]
+    triangles: Int[Array, "f 3"]
+    faces: Int[Array, "m Kf"]
+    centre: Float[Array, "3"]
+    scale: Float[Array, ""]
+
+
+class DeformSolution(NamedTuple):
+    """Result of :func:`deform`. ``positions`` (n, 3) and ``closest`` (n, 3) in model units;
+    ``steps`` taken; ``result`` a :class:`RESULTS` code; per step (first ``steps`` entries
+    valid, in diagonal units): ``error_mean`` and ``error_sum`` of the node-to-closest-point
+    distances (eq. 4.8), ``edge_variance`` and ``edge_cv`` (coefficient of variation) of the
+    mesh's edge lengths."""
+
+    positions: Array
+    closest: Array
+    steps: Array
+    result: Array
+    error_mean: Array
+    error_sum: Array
+    edge_variance: Array
+    edge_cv: Array
+
+
+def surface_model(vertices: np.ndarray, triangles: np.ndarray, *, n_points: int | None = None,
+                  n_triangles: int | None = None, near_capacity: int | None = None,
+                  face_capacity: int | None = None) -> tuple[SurfaceModel, bool]:
+    """Prepare a model on the host: normalise, build the near sets and vertex-face lists,
+    pad to ``n_points`` / ``n_triangles`` / the capacities. Returns the model and an
+    overflow flag (True if a given capacity was too small; the caller reallocates)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(triangles, dtype=np.int64)
+    m, nf = len(v), len(f)
+    n_points = m if n_points is None else n_points
+    n_triangles = nf if n_triangles is None else n_triangles
+    if n_points < m or n_triangles < nf:
+        raise ValueError(f"padding sizes ({n_points}, {n_triangles}) below the model's "
+                         f"({m}, {nf})")
+    centre = v.mean(axis=0)
+    scale = float(np.linalg.norm(np.ptp(v, axis=0)))
+    near = near_sets(f, m, rings=2, capacity=near_capacity)
+    faces = vertex_faces(f, m, capacity=face_capacity)
+    near_idx = np.where(near.idx >= m, n_points, near.idx)
+    face_idx = np.where(faces.idx >= nf, n_triangles, faces.idx)
+    points = np.zeros((n_points, 3))
+    points[:m] = (v - centre) / scale
+    mask = np.arange(n_points) < m
+    near_pad = np.full((n_points, near_idx.shape[1]), n_points, dtype=np.int32)
+    near_pad[:m] = near_idx
+    face_pad = np.full((n_points, face_idx.shape[1]), n_triangles, dtype=np.int32)
+    face_pad[:m] = face_idx
+    tri = np.zeros((n_triangles, 3), dtype=np.int32)
+    tri[:nf] = f
+    tri[nf:] = f[0]
+    model = SurfaceModel(points, mask, near_pad, tri, face_pad, centre, np.float64(scale))
+    return model, bool(near.overflow or faces.overflow)
+
+
+def stack_models(meshes: list[tuple[np.ndarray, np.ndarray]]) -> tuple[SurfaceModel, np.ndarray]:
+    """A batch of models (vertices, triangles) padded to common sizes and capacities, stacked
+    along a leading axis. Returns the batch and the per-model overflow flags."""
+    n_points = max(len(v) for v, _ in meshes)
+    n_triangles = max(len(f) for _, f in meshes)
+    first = [surface_model(v, f) for v, f in meshes]
+    near_cap = max(m.near.shape[1] for m, _ in first)
+    face_cap = max(m.faces.shape[1] for m, _ in first)
+    built = [surface_model(v, f, n_points=n_points, n_triangles=n_triangles,
+                           near_capacity=near_cap, face_capacity=face_cap) for v, f in meshes]
+    batch = SurfaceModel(*(np.stack(x) for x in zip(*(m for m, _ in built))))
+    return batch, np.array([o for _, o in built])
+
+
+def mesh_edges(neighbours: np.ndarray) -> np.ndarray:
+    """The undirected edges (e, 2), i < j, of a 2-simplex mesh with neighbours (n, 3)."""
+    i = np.repeat(np.arange(len(neighbours)), 3)
+    j = np.asarray(neighbours).reshape(-1)
+    keep = i < j
+    return np.stack([i[keep], j[keep]], axis=1).astype(np.int32)
+
+
+class _State(NamedTuple):
+    p: Array
+    p_prev: Array
+    nearest: Array
+    step: Array
+    done: Array
+    result: Array
+    error_mean: Array
+    error_sum: Array
+    edge_variance: Array
+    edge_cv: Array
+
+
+def _closest_points(model: SurfaceModel, p, nearest, closest_point: str):
+    if closest_point == "triangle":
+        return closest_point_on_faces(p, model.points, model.triangles, model.faces[nearest])[0]
+    return model.points[nearest]
+
+
+def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Array, "n 3"],
+           edges: Int[Array, "e 2"], params: DeformParams, *, max_steps: int = 1000,
+           search: str = "fast", full_search_every: int = 100,
+           closest_point: str = "vertex") -> DeformSolution:
+    """Fit the 2-simplex mesh (unit ``sphere`` positions, ``neighbours``, ``edges``) onto one
+    ``model`` by eq. 4.7 (see the module docstring). ``search`` is ``"exact"`` (a full
+    nearest-vertex search every step, the thesis's conventional method) or ``"fast"``
+    (4.7.2); ``closest_point`` is ``"vertex"`` (the thesis) or ``"triangle"``."""
+    if search not in ("exact", "fast") or closest_point not in ("vertex", "triangle"):
+        raise ValueError(f"unknown search {search!r} or closest_point {closest_point!r}")
+    points, mask = model.points, model.mask
+    radius = 1.02 * jnp.sqrt(jnp.max(jnp.where(mask, jnp.sum(points**2, axis=1), 0.0)))
+    p0 = sphere * radius
+    n_nodes = sphere.shape[0]
+    zeros = jnp.zeros(max_steps)
+    init = _State(p0, p0, jnp.zeros(n_nodes, jnp.int32), jnp.asarray(0), jnp.asarray(False),
+                  jnp.asarray(int(RESULTS.max_steps_reached)), zeros, zeros, zeros, zeros)
+    a, b, c, k = params.alpha, params.beta, params.gamma, params.damping
+
+    def step(s: _State, nearest) -> _State:
+        m = _closest_points(model, s.p, nearest, closest_point)
+        dist = jnp.linalg.norm(s.p - m, axis=1)
+        err_sum, err_mean = jnp.sum(dist), jnp.mean(dist)
+        ev = s.p[edges[:, 0]] - s.p[edges[:, 1]]
+        lengths = jnp.linalg.norm(ev, axis=1)
+        rest = jnp.mean(lengths)
+        nb = s.p[neighbours]
+        node = jax.vmap(simplex_node)(s.p, nb[:, 0], nb[:, 1], nb[:, 2])
+        f_ext = jax.vmap(external_force, (0, 0, 0, None))(s.p, m, node.normal,
+                                                           params.distance_threshold)
+        f_int = node.barycentre - node.foot
+        f_spring = jax.vmap(spring_force, (0, 0, None, None))(s.p, nb, rest,
+                                                              params.spring_constant)
+        # Beyond the thesis: keep only the tangential part (spring_normal = 0), so the spring
+        # force evens the edges out along the surface without pulling against F_ext.
+        f_spring = f_spring - (1.0 - params.spring_normal) * jnp.sum(
+            f_spring * node.normal, axis=1, keepdims=True) * node.normal
+        p_new = s.p + (1.0 - k) * (s.p - s.p_prev) + a * f_ext + b * f_int + c * f_spring
+        converged = err_mean < params.stop_error
+        finite = jnp.all(jnp.isfinite(p_new))
+        i = jnp.minimum(s.step, max_steps - 1)
+        moved = ~converged & finite
+        new = _State(
+            p=jnp.where(moved, p_new, s.p), p_prev=jnp.where(moved, s.p, s.p_prev),
+            nearest=nearest, step=s.step + moved.astype(s.step.dtype),
+            done=converged | ~finite,
+            result=jnp.where(converged, int(RESULTS.successful),
+                             jnp.where(finite, s.result, int(RESULTS.nonfinite))),
+            error_mean=s.error_mean.at[i].set(err_mean), error_sum=s.error_sum.at[i].set(err_sum),
+            edge_variance=s.edge_variance.at[i].set(jnp.var(lengths)),
+            edge_cv=s.edge_cv.at[i].set(jnp.std(lengths) / rest))
+        active = ~s.done & (s.step < max_steps)
+        return jax.tree.map(lambda x, y: jnp.where(active, x, y), new, s)
+
+    def full_search(p):
+        return nearest_vertex(p, points, mask)[0]
+
+    def epoch(s: _State) -> _State:
+        nearest = full_search(s.p)
+
+        def inner(_, carry):
+            s, nearest = carry
+            if search == "exact":
+                nearest = full_search(s.p)
+            s = step(s, nearest)
+            if search == "fast":
+                nearest = nearest_vertex_local(s.p, points, model.near, s.nearest)[0]
+            return s, nearest.astype(jnp.int32)
+
+        s, _ = jax.lax.fori_loop(0, full_search_every, inner, (s, nearest))
+        return s
+
+    final = jax.lax.while_loop(lambda s: ~s.done & (s.step < max_steps), epoch, init)
+    scale, centre = model.scale, model.centre
+    m = _closest_points(model, final.p, full_search(final.p), closest_point)
+    return DeformSolution(
+        positions=final.p * scale + centre, closest=m * scale + centre, steps=final.step,
+        result=final.result, error_mean=final.error_mean, error_sum=final.error_sum,
+        edge_variance=final.edge_variance, edge_cv=final.edge_cv)

@@ -1,0 +1,208 @@
+"""The SAI stage: fit the 2-simplex mesh onto every specimen in one batched call, compute the
+simplex angles, and write each specimen's SAI file, meshes and picture (thesis 4.3, 4.7-4.8.1).
+
+Methods (thesis 4.8.1, Fig. 4.17-4.20): ``thesis`` the conventional method (exact closest
+points every step, no spring force), ``spring`` (+ spring force), ``fast`` (+ the fast
+neighbourhood search), ``both`` (spring force and fast search; the thesis's proposal).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .config import SaiSettings
+from .core._results import RESULTS
+from .core.deform import DeformParams, deform, mesh_edges, stack_models
+from .core.dome import cell_triangles, simplex_mesh
+from .core.simplex import simplex_angles
+from .io import save_mesh
+from .io.saifile import save_sai
+from .mesh import Mesh
+
+__all__ = ["METHODS", "SaiFit", "fit_sais", "write_sai_outputs", "angle_colors"]
+
+# method -> (search, spring force on)
+METHODS = {"thesis": ("exact", False), "spring": ("exact", True), "fast": ("fast", False),
+           "both": ("fast", True)}
+
+
+@dataclasses.dataclass(frozen=True)
+class SaiFit:
+    """One specimen's fit: SAI (``phi``, ``metric``) on the dome of ``level``, fitted node
+    ``positions`` (model units) and the diagnostics of :class:`~fowljax.core.deform.DeformSolution`
+    (per-step histories trimmed to ``steps``; errors as fractions of the diagonal ``scale``)."""
+
+    name: str
+    level: int
+    phi: np.ndarray
+    metric: np.ndarray
+    positions: np.ndarray
+    steps: int
+    result: RESULTS
+    scale: float
+    error_mean: np.ndarray
+    error_sum: np.ndarray
+    edge_variance: np.ndarray
+    edge_cv: np.ndarray
+    seconds: float
+    params: dict
+
+    @property
+    def ok(self) -> bool:
+        return self.result in (RESULTS.successful, RESULTS.max_steps_reached)
+
+
+@jax.jit
+def _angles(positions, neighbours):
+    node = simplex_angles(positions, neighbours)
+    return node.phi, node.metric
+
+
+def _batched_deform(max_steps, search, full_search_every, closest_point):
+    fn = jax.vmap(lambda model, sphere, nb, edges, params: deform(
+        model, sphere, nb, edges, params, max_steps=max_steps, search=search,
+        full_search_every=full_search_every, closest_point=closest_point),
+        in_axes=(0, None, None, None, None))
+    return jax.jit(fn)
+
+
+def _shard(batch, n_devices: int):
+    """Place the specimen axis of ``batch`` across the devices."""
+    mesh = jax.sharding.Mesh(np.array(jax.devices()[:n_devices]), ("specimens",))
+    spec = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("specimens"))
+    return jax.tree.map(lambda x: jax.device_put(x, spec), batch)
+
+
+def fit_sais(specimens: list[tuple[str, Mesh]], settings: SaiSettings, *,
+             method: str = "both") -> list[SaiFit]:
+    """Fit every ``(name, mesh)`` in one jitted, vmapped call (models padded to one size),
+    the specimen axis sharded across devices when there are several. A model with no extent
+    or non-finite points is not run (``RESULTS.degenerate_input``); a fit that fails (NaN)
+    gets ``RESULTS.nonfinite``; the others are unaffected."""
+    if method not in METHODS:
+        raise ValueError(f"unknown SAI method {method!r}; one of {', '.join(METHODS)}")
+    search, spring = METHODS[method]
+    dome = simplex_mesh(settings.dome_level)
+    record = {**dataclasses.asdict(settings), "method": method}
+    usable = [i for i, (_, m) in enumerate(specimens) if _usable(m)]
+    fits = {i: _not_run(specimens[i][0], settings.dome_level, record)
+            for i in range(len(specimens)) if i not in usable}
+    if usable:
+        fits.update(zip(usable, _fit_batch([specimens[i] for i in usable], settings, dome,
+                                           search, spring, record)))
+    return [fits[i] for i in range(len(specimens))]
+
+
+def _usable(mesh: Mesh) -> bool:
+    v = mesh.vertices
+    return bool(np.isfinite(v).all() and np.ptp(v, axis=0).max() > 0 and mesh.n_triangles)
+
+
+def _not_run(name: str, level: int, record: dict) -> SaiFit:
+    empty = np.zeros(0)
+    return SaiFit(name=name, level=level, phi=empty, metric=empty.reshape(0, 3),
+                  positions=empty.reshape(0, 3), steps=0, result=RESULTS.degenerate_input,
+                  scale=0.0, error_mean=empty, error_sum=empty, edge_variance=empty,
+                  edge_cv=empty, seconds=0.0, params=record)
+
+
+def _fit_batch(specimens, settings: SaiSettings, dome, search: str, spring: bool,
+               record: dict) -> list[SaiFit]:
+    edges = mesh_edges(dome.neighbours)
+    params = DeformParams.from_settings(settings, spring=spring)
+    batch, overflow = stack_models([(m.vertices, m.triangles) for _, m in specimens])
+    assert not overflow.any(), "capacities are taken from the models themselves"
+    n = len(specimens)
+    n_devices = len(jax.devices())
+    if n_devices > 1:
+        pad = (-n) % n_devices
+        batch = jax.tree.map(lambda x: np.concatenate([x, np.repeat(x[-1:], pad, axis=0)]),
+                             batch)
+        batch = _shard(batch, n_devices)
+    run = _batched_deform(settings.max_steps, search, settings.full_search_every,
+                          settings.closest_point)
+    args = (batch, jnp.asarray(dome.sphere), jnp.asarray(dome.neighbours), jnp.asarray(edges),
+            params)
+    t0 = time.perf_counter()
+    compiled = run.lower(*args).compile()
+    t1 = time.perf_counter()
+    sol = jax.block_until_ready(compiled(*args))
+    seconds = (time.perf_counter() - t1) / n
+    record = {**record, "compile_seconds": t1 - t0, "batch_size": n, "devices": n_devices}
+    neighbours = jnp.asarray(dome.neighbours)
+    fits = []
+    for i, (name, _) in enumerate(specimens):
+        steps = int(sol.steps[i])
+        positions = np.asarray(sol.positions[i])
+        scale = float(batch.scale[i])
+        phi, metric = _angles(jnp.asarray((positions - positions.mean(0)) / scale), neighbours)
+        fits.append(SaiFit(
+            name=name, level=settings.dome_level, phi=np.asarray(phi),
+            metric=np.asarray(metric), positions=positions, steps=steps,
+            result=RESULTS(int(sol.result[i])), scale=scale,
+            error_mean=np.asarray(sol.error_mean[i][:steps]),
+            error_sum=np.asarray(sol.error_sum[i][:steps]),
+            edge_variance=np.asarray(sol.edge_variance[i][:steps]),
+            edge_cv=np.asarray(sol.edge_cv[i][:steps]), seconds=seconds, params=record))
+    return fits
+
+
+def angle_colors(phi: np.ndarray, limit: float | None = None) -> np.ndarray:
+    """RGB (n, 3) uint8 for simplex angles: red convex, blue concave, white flat (as in the
+    thesis's SAI pictures). ``limit`` (default: the 98th percentile of |phi|) saturates."""
+    phi = np.asarray(phi, dtype=np.float64)
+    limit = float(np.percentile(np.abs(phi), 98)) if limit is None else limit
+    s = np.clip(phi / max(limit, 1e-12), -1.0, 1.0)
+    white = np.ones((len(s), 3))
+    red, blue = np.array([0.85, 0.1, 0.1]), np.array([0.1, 0.2, 0.85])
+    c = np.where(s[:, None] >= 0, white + s[:, None] * (red - white),
+                 white - s[:, None] * (blue - white))
+    return np.round(255 * c).astype(np.uint8)
+
+
+def write_sai_outputs(fit: SaiFit, out_dir: str | Path, *, picture: bool = True) -> list[Path]:
+    """Write ``NAME.sai.npz``, ``NAME.fit.ply`` (fitted mesh), ``NAME.sai.ply`` (the sphere
+    coloured by simplex angle) and, with ``picture``, ``NAME.sai.png``. Returns the paths."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    dome = simplex_mesh(fit.level)
+    faces = cell_triangles(dome.cells)
+    colors = angle_colors(fit.phi)
+    paths = [out / f"{fit.name}.sai.npz", out / f"{fit.name}.fit.ply", out / f"{fit.name}.sai.ply"]
+    save_sai(paths[0], {
+        "level": fit.level, "sphere": dome.sphere, "neighbours": dome.neighbours,
+        "cells": dome.cells, "phi": fit.phi, "metric": fit.metric, "positions": fit.positions,
+        "error_mean": fit.error_mean, "error_sum": fit.error_sum,
+        "edge_variance": fit.edge_variance, "edge_cv": fit.edge_cv, "steps": fit.steps,
+        "result": int(fit.result), "scale": fit.scale}, fit.params)
+    save_mesh(Mesh(fit.positions, faces), paths[1], vertex_colors=colors)
+    save_mesh(Mesh(dome.sphere, faces), paths[2], vertex_colors=colors)
+    if picture:
+        paths.append(_picture(fit, dome, faces, colors, out / f"{fit.name}.sai.png"))
+    return paths
+
+
+def _picture(fit: SaiFit, dome, faces, colors, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .plot import draw_mesh
+
+    face_colors = colors[faces].mean(axis=1) / 255.0
+    fig = plt.figure(figsize=(8, 4))
+    for k, (mesh, title) in enumerate(((Mesh(fit.positions, faces), "fitted mesh"),
+                                       (Mesh(dome.sphere, faces), "SAI"))):
+        ax = fig.add_subplot(1, 2, k + 1, projection="3d")
+        draw_mesh(ax, mesh, "oblique", face_colors=face_colors, title=f"{fit.name}: {title}")
+    fig.subplots_adjust(left=0, right=1, bottom=0, top=0.92, wspace=0)
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path

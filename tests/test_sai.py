@@ -1,0 +1,132 @@
+"""The SAI stage: batched fits with per-specimen results, SAI files, and the sai command."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import trimesh
+from helpers import surface_distances
+
+from fowljax.cli import main
+from fowljax.config import load_settings
+from fowljax.core._results import RESULTS
+from fowljax.core.deform import DeformParams, deform, mesh_edges, stack_models
+from fowljax.core.dome import simplex_mesh
+from fowljax.io import load_mesh
+from fowljax.io.saifile import SaiFileError, load_sai
+from fowljax.mesh import Mesh
+from fowljax.sai import angle_colors, fit_sais, write_sai_outputs
+
+FAST = dataclasses.replace(load_settings().sai, dome_level=3, max_steps=300)
+
+
+@pytest.fixture(scope="module")
+def finches(data_dir):
+    names = ["G.FortisA", "T.BicolorA", "C.flaveolaA"]
+    return [(n, load_mesh(data_dir / "finch-skulls" / f"{n}.stl")) for n in names]
+
+
+def test_batch_of_different_sizes_fits_every_specimen(finches):
+    fits = fit_sais(finches, FAST)
+    assert [f.name for f in fits] == [n for n, _ in finches]
+    for (name, mesh), fit in zip(finches, fits):
+        assert fit.ok and fit.positions.shape == (1280, 3) and np.isfinite(fit.positions).all()
+        d = surface_distances(mesh.vertices, mesh.triangles, fit.positions)
+        assert d.mean() / fit.scale < 0.005, name
+        assert fit.scale == pytest.approx(np.linalg.norm(np.ptp(mesh.vertices, axis=0)))
+
+
+def test_batch_equals_one_at_a_time(finches):
+    batch = fit_sais(finches, FAST)
+    alone = fit_sais(finches[1:2], FAST)[0]
+    # Padding to the batch's sizes changes XLA's evaluation order, and a node equidistant
+    # from two vertices may pick the other one: equal up to round-off, not bit for bit.
+    np.testing.assert_allclose(batch[1].positions, alone.positions, rtol=0,
+                               atol=1e-4 * alone.scale)
+    assert batch[1].steps == alone.steps
+
+
+def test_a_degenerate_specimen_is_named_and_the_others_are_kept(finches):
+    _, mesh = finches[0]
+    point = Mesh(np.zeros_like(mesh.vertices), mesh.triangles)  # every vertex at one point
+    fits = fit_sais([finches[1], ("point", point), finches[2]], FAST)
+    assert fits[1].name == "point" and fits[1].result == RESULTS.degenerate_input
+    assert not fits[1].ok and fits[0].ok and fits[2].ok
+
+
+def test_a_nan_in_one_specimen_of_a_batch_stays_in_that_specimen(finches):
+    batch, _ = stack_models([(m.vertices, m.triangles) for _, m in finches])
+    points = batch.points.copy()
+    points[1] = np.nan  # poison the second model after the host checks
+    batch = batch._replace(points=points)
+    dome = simplex_mesh(2)
+    params = DeformParams.from_settings(FAST)
+    run = jax.jit(jax.vmap(lambda m: deform(
+        m, jnp.asarray(dome.sphere), jnp.asarray(dome.neighbours),
+        jnp.asarray(mesh_edges(dome.neighbours)), params, max_steps=50)))
+    sol = run(batch)
+    assert [RESULTS(int(r)) for r in sol.result] == [
+        RESULTS.max_steps_reached, RESULTS.nonfinite, RESULTS.max_steps_reached]
+    assert np.isfinite(np.asarray(sol.positions[0])).all()
+    assert np.isfinite(np.asarray(sol.positions[2])).all()
+
+
+def test_sai_files_round_trip(finches, tmp_path):
+    fit = fit_sais(finches[:1], FAST)[0]
+    paths = write_sai_outputs(fit, tmp_path)
+    assert [p.name for p in paths] == ["G.FortisA.sai.npz", "G.FortisA.fit.ply",
+                                       "G.FortisA.sai.ply", "G.FortisA.sai.png"]
+    sai = load_sai(paths[0])
+    np.testing.assert_array_equal(sai["phi"], fit.phi)
+    assert int(sai["level"]) == 3 and sai["neighbours"].shape == (1280, 3)
+    assert sai["params"]["dome_level"] == 3 and sai["params"]["method"] == "both"
+    fitted = trimesh.load(paths[1], process=False)
+    np.testing.assert_allclose(fitted.vertices, fit.positions)
+    assert fitted.is_watertight  # the dual cells close up
+    sphere = trimesh.load(paths[2], process=False)
+    np.testing.assert_allclose(np.linalg.norm(sphere.vertices, axis=1), 1.0, atol=1e-12)
+    assert paths[3].read_bytes()[:4] == b"\x89PNG"
+
+
+def test_bad_sai_files(tmp_path):
+    with pytest.raises(SaiFileError, match="not found"):
+        load_sai(tmp_path / "x.sai.npz")
+    (tmp_path / "bad.sai.npz").write_bytes(b"garbage")
+    with pytest.raises(SaiFileError, match="bad.sai.npz"):
+        load_sai(tmp_path / "bad.sai.npz")
+    np.savez(tmp_path / "short.sai.npz", phi=np.zeros(3))
+    with pytest.raises(SaiFileError, match="lacks"):
+        load_sai(tmp_path / "short.sai.npz")
+
+
+def test_angle_colours_red_convex_blue_concave():
+    c = angle_colors(np.array([-1.0, 0.0, 1.0]), limit=1.0)
+    assert c[0, 2] > c[0, 0] and tuple(c[1]) == (255, 255, 255) and c[2, 0] > c[2, 2]
+
+
+def test_sai_command(data_dir, tmp_path, capsys):
+    mesh = data_dir / "finch-skulls" / "G.FortisA.stl"
+    bad = tmp_path / "bad.stl"
+    bad.write_bytes(b"")
+    code = main(["sai", str(mesh), str(bad), "-o", str(tmp_path / "out"), "--level", "2",
+                 "--method", "fast"])
+    captured = capsys.readouterr()
+    assert code == 1 and "bad.stl" in captured.err
+    assert "G.FortisA" in captured.out
+    assert (tmp_path / "out" / "G.FortisA.sai.npz").is_file()
+    assert load_sai(tmp_path / "out" / "G.FortisA.sai.npz")["params"]["method"] == "fast"
+
+
+@pytest.mark.slow
+def test_the_25_finch_skulls_of_the_five_species_cohort(data_dir):
+    species = ("C.flaveola", "E.campestris", "G.Fortis", "L.violacea", "T.Bicolor")
+    paths = [p for s in species for p in sorted((data_dir / "finch-skulls").glob(f"{s}?.stl"))]
+    assert len(paths) == 25
+    meshes = [(p.stem, load_mesh(p)) for p in paths]
+    fits = fit_sais(meshes, load_settings().sai)  # the thesis's settings: 5120 nodes, 1000 steps
+    for (name, mesh), fit in zip(meshes, fits):
+        assert fit.ok and np.isfinite(fit.positions).all() and fit.steps > 0, name
+        d = surface_distances(mesh.vertices, mesh.triangles, fit.positions)
+        assert d.mean() / fit.scale <= 0.003, (name, d.mean() / fit.scale)
