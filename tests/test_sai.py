@@ -1,6 +1,9 @@
 """The SAI stage: batched fits with per-specimen results, SAI files, and the sai command."""
 
 import dataclasses
+import os
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -130,3 +133,33 @@ def test_the_25_finch_skulls_of_the_five_species_cohort(data_dir):
         assert fit.ok and np.isfinite(fit.positions).all() and fit.steps > 0, name
         d = surface_distances(mesh.vertices, mesh.triangles, fit.positions)
         assert d.mean() / fit.scale <= 0.003, (name, d.mean() / fit.scale)
+
+
+def test_specimen_axis_shards_across_two_devices(data_dir, tmp_path):
+    """With two (host) devices the batch is sharded; results equal the one-device run."""
+    script = tmp_path / "sharded.py"
+    script.write_text(f"""
+import dataclasses, jax, numpy as np
+jax.config.update("jax_enable_x64", True)
+from fowljax.config import load_settings
+from fowljax.io import load_mesh
+from fowljax.sai import fit_sais
+assert len(jax.devices()) == 2, jax.devices()
+names = ["G.FortisA", "T.BicolorA", "C.flaveolaA"]
+meshes = [(n, load_mesh({str(data_dir)!r} + "/finch-skulls/" + n + ".stl")) for n in names]
+sai = dataclasses.replace(load_settings().sai, dome_level=2, max_steps=100)
+fits = fit_sais(meshes, sai)
+assert fits[0].params["devices"] == 2
+np.save({str(tmp_path / "sharded.npy")!r}, np.stack([f.positions for f in fits]))
+""")
+    env = {**os.environ, "JAX_PLATFORMS": "cpu",
+           "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    result = subprocess.run([sys.executable, str(script)], env=env, capture_output=True,
+                            text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    names = ["G.FortisA", "T.BicolorA", "C.flaveolaA"]
+    meshes = [(n, load_mesh(data_dir / "finch-skulls" / f"{n}.stl")) for n in names]
+    sai = dataclasses.replace(load_settings().sai, dome_level=2, max_steps=100)
+    single = np.stack([f.positions for f in fit_sais(meshes, sai)])
+    sharded = np.load(tmp_path / "sharded.npy")
+    np.testing.assert_allclose(sharded, single, atol=1e-6 * np.abs(single).max())

@@ -103,43 +103,52 @@ def surface_model(vertices: np.ndarray, triangles: np.ndarray, *, n_points: int 
     overflow flag (True if a given capacity was too small; the caller reallocates)."""
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(triangles, dtype=np.int64)
-    m, nf = len(v), len(f)
+    centre = v.mean(axis=0)
+    scale = float(np.linalg.norm(np.ptp(v, axis=0)))
+    near = near_sets(f, len(v), rings=2, capacity=near_capacity)
+    faces = vertex_faces(f, len(v), capacity=face_capacity)
+    model = SurfaceModel((v - centre) / scale, np.ones(len(v), bool), near.idx,
+                         f.astype(np.int32), faces.idx, centre, np.float64(scale))
+    return _padded(model, n_points, n_triangles), bool(near.overflow or faces.overflow)
+
+
+def _padded(model: SurfaceModel, n_points: int | None, n_triangles: int | None,
+            near_capacity: int | None = None, face_capacity: int | None = None) -> SurfaceModel:
+    """Pad an unpadded model (pad values m and f) to the given sizes and capacities."""
+    m, nf = len(model.points), len(model.triangles)
     n_points = m if n_points is None else n_points
     n_triangles = nf if n_triangles is None else n_triangles
     if n_points < m or n_triangles < nf:
         raise ValueError(f"padding sizes ({n_points}, {n_triangles}) below the model's "
                          f"({m}, {nf})")
-    centre = v.mean(axis=0)
-    scale = float(np.linalg.norm(np.ptp(v, axis=0)))
-    near = near_sets(f, m, rings=2, capacity=near_capacity)
-    faces = vertex_faces(f, m, capacity=face_capacity)
-    near_idx = np.where(near.idx >= m, n_points, near.idx)
-    face_idx = np.where(faces.idx >= nf, n_triangles, faces.idx)
+    near_capacity = model.near.shape[1] if near_capacity is None else near_capacity
+    face_capacity = model.faces.shape[1] if face_capacity is None else face_capacity
+
+    def table(idx, pad_old, pad_new, width):
+        out = np.full((n_points, width), pad_new, dtype=np.int32)
+        out[:m, : idx.shape[1]] = np.where(idx >= pad_old, pad_new, idx)
+        return out
+
     points = np.zeros((n_points, 3))
-    points[:m] = (v - centre) / scale
-    mask = np.arange(n_points) < m
-    near_pad = np.full((n_points, near_idx.shape[1]), n_points, dtype=np.int32)
-    near_pad[:m] = near_idx
-    face_pad = np.full((n_points, face_idx.shape[1]), n_triangles, dtype=np.int32)
-    face_pad[:m] = face_idx
-    tri = np.zeros((n_triangles, 3), dtype=np.int32)
-    tri[:nf] = f
-    tri[nf:] = f[0]
-    model = SurfaceModel(points, mask, near_pad, tri, face_pad, centre, np.float64(scale))
-    return model, bool(near.overflow or faces.overflow)
+    points[:m] = model.points
+    tri = np.repeat(model.triangles[:1], n_triangles, axis=0)
+    tri[:nf] = model.triangles
+    return SurfaceModel(points, np.arange(n_points) < m,
+                        table(model.near, m, n_points, near_capacity), tri,
+                        table(model.faces, nf, n_triangles, face_capacity),
+                        model.centre, model.scale)
 
 
 def stack_models(meshes: list[tuple[np.ndarray, np.ndarray]]) -> tuple[SurfaceModel, np.ndarray]:
     """A batch of models (vertices, triangles) padded to common sizes and capacities, stacked
     along a leading axis. Returns the batch and the per-model overflow flags."""
-    n_points = max(len(v) for v, _ in meshes)
-    n_triangles = max(len(f) for _, f in meshes)
-    first = [surface_model(v, f) for v, f in meshes]
-    near_cap = max(m.near.shape[1] for m, _ in first)
-    face_cap = max(m.faces.shape[1] for m, _ in first)
-    built = [surface_model(v, f, n_points=n_points, n_triangles=n_triangles,
-                           near_capacity=near_cap, face_capacity=face_cap) for v, f in meshes]
-    batch = SurfaceModel(*(np.stack(x) for x in zip(*(m for m, _ in built))))
+    built = [surface_model(v, f) for v, f in meshes]
+    n_points = max(len(m.points) for m, _ in built)
+    n_triangles = max(len(m.triangles) for m, _ in built)
+    near_cap = max(m.near.shape[1] for m, _ in built)
+    face_cap = max(m.faces.shape[1] for m, _ in built)
+    padded = [_padded(m, n_points, n_triangles, near_cap, face_cap) for m, _ in built]
+    batch = SurfaceModel(*(np.stack(x) for x in zip(*padded)))
     return batch, np.array([o for _, o in built])
 
 
