@@ -54,14 +54,15 @@ def main():
         surface = trimesh.Trimesh(mesh.vertices, mesh.triangles, process=False)
         for method in METHODS:
             fit = fit_sais([(label, mesh)], sai, method=method)[0]
-            time_axis = fit.seconds * np.arange(1, fit.steps + 1)
+            per_step = fit.seconds / fit.steps  # fit.seconds: the whole fit of this skull
+            time_axis = per_step * np.arange(1, fit.steps + 1)
             axes[r, 0].plot(time_axis, 100 * fit.error_mean, label=LABELS[method])
             axes[r, 1].plot(time_axis, fit.edge_variance, label=LABELS[method])
             _, dist, _ = trimesh.proximity.closest_point(surface, fit.positions)
             rows.append({"skull": label, "method": method, "steps": fit.steps,
-                         "ms_per_step": round(1e3 * fit.seconds, 3),
+                         "ms_per_step": round(1e3 * per_step, 3),
                          "error_vertex_pct": round(100 * float(fit.error_mean[-1]), 4),
-                         "error_surface_pct": round(100 * dist.mean() / fit.scale, 4),
+                         "error_surface_pct": round(float(100 * dist.mean() / fit.scale), 4),
                          "edge_variance": float(fit.edge_variance[-1]),
                          "edge_cv": round(float(fit.edge_cv[-1]), 4)})
             print(rows[-1])

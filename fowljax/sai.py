@@ -36,7 +36,8 @@ METHODS = {"thesis": ("exact", False), "spring": ("exact", True), "fast": ("fast
 class SaiFit:
     """One specimen's fit: SAI (``phi``, ``metric``) on the dome of ``level``, fitted node
     ``positions`` (model units) and the diagnostics of :class:`~fowljax.core.deform.DeformSolution`
-    (per-step histories trimmed to ``steps``; errors as fractions of the diagonal ``scale``)."""
+    (per-step histories trimmed to ``steps``; errors as fractions of the diagonal ``scale``).
+    ``seconds``: the batch's run time (compilation excluded) divided by its size."""
 
     name: str
     level: int
