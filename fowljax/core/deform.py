@@ -29,6 +29,7 @@ from jaxtyping import Array, Bool, Float, Int
 from ._results import RESULTS
 from .closest import (closest_point_on_faces, near_sets, nearest_vertex, nearest_vertex_local,
                       vertex_faces)
+from ._safe import safe_div
 from .forces import external_force, spring_force
 from .simplex import simplex_node
 
@@ -229,7 +230,7 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
                              jnp.where(finite, s.result, int(RESULTS.nonfinite))),
             error_mean=s.error_mean.at[i].set(err_mean), error_sum=s.error_sum.at[i].set(err_sum),
             edge_variance=s.edge_variance.at[i].set(jnp.var(lengths)),
-            edge_cv=s.edge_cv.at[i].set(jnp.std(lengths) / rest))
+            edge_cv=s.edge_cv.at[i].set(safe_div(jnp.std(lengths), rest)))
         active = ~s.done & (s.step < max_steps)
         return jax.tree.map(lambda x, y: jnp.where(active, x, y), new, s)
 
