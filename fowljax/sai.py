@@ -61,7 +61,8 @@ class SaiFit:
 
 @jax.jit
 def _angles(positions, neighbours):
-    node = simplex_angles(positions, neighbours)
+    """Simplex angles and metric parameters of a batch of fitted meshes (b, n, 3)."""
+    node = jax.vmap(simplex_angles, (0, None))(positions, neighbours)
     return node.phi, node.metric
 
 
@@ -136,16 +137,16 @@ def _fit_batch(specimens, settings: SaiSettings, dome, search: str, spring: bool
     sol = jax.block_until_ready(compiled(*args))
     seconds = (time.perf_counter() - t1) / n
     record = {**record, "compile_seconds": t1 - t0, "batch_size": n, "devices": n_devices}
-    neighbours = jnp.asarray(dome.neighbours)
+    centred = (sol.positions - batch.centre[:, None]) / batch.scale[:, None, None]
+    phi, metric = _angles(centred, jnp.asarray(dome.neighbours))
     fits = []
     for i, (name, _) in enumerate(specimens):
         steps = int(sol.steps[i])
         positions = np.asarray(sol.positions[i])
         scale = float(batch.scale[i])
-        phi, metric = _angles(jnp.asarray((positions - positions.mean(0)) / scale), neighbours)
         fits.append(SaiFit(
-            name=name, level=settings.dome_level, phi=np.asarray(phi),
-            metric=np.asarray(metric), positions=positions, steps=steps,
+            name=name, level=settings.dome_level, phi=np.asarray(phi[i]),
+            metric=np.asarray(metric[i]), positions=positions, steps=steps,
             result=RESULTS(int(sol.result[i])), scale=scale,
             error_mean=np.asarray(sol.error_mean[i][:steps]),
             error_sum=np.asarray(sol.error_sum[i][:steps]),

@@ -119,15 +119,16 @@ def near_sets(triangles: ArrayLike, n_vertices: int, *, rings: int = 2,
         owner, member = frontier // n, frontier % n
         deg = start[member + 1] - start[member]
         first = np.repeat(start[member] - (np.cumsum(deg) - deg), deg)
-        step = np.repeat(owner, deg) * n + dst[first + np.arange(int(deg.sum()))]
-        frontier = np.setdiff1d(step, known)  # unique, sorted, not in an earlier ring
-        known = np.union1d(known, frontier)
+        step = np.unique(np.repeat(owner, deg) * n + dst[first + np.arange(int(deg.sum()))])
+        pos = np.minimum(np.searchsorted(known, step), len(known) - 1)
+        frontier = step[known[pos] != step]  # sorted, not in an earlier ring
+        known = np.sort(np.concatenate([known, frontier]), kind="stable")  # two sorted runs
         found.append(frontier)
-    ring = np.concatenate([np.full(len(k), r) for r, k in enumerate(found)])
-    keys = np.concatenate(found)
-    owner, member = keys // n, keys % n
-    order = np.lexsort((member, ring, owner))
-    idx, count, cap, overflow = _pad_sets(owner[order], member[order], n, n, capacity)
+    # Order by (owner, ring, member) with one sort of a combined key.
+    width = (rings + 1) * n
+    keys = np.sort(np.concatenate([(k // n) * width + r * n + k % n
+                                   for r, k in enumerate(found)]))
+    idx, count, cap, overflow = _pad_sets(keys // width, keys % n, n, n, capacity)
     return NearSets(idx, count, cap, overflow)
 
 

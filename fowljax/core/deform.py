@@ -106,8 +106,14 @@ def surface_model(vertices: np.ndarray, triangles: np.ndarray, *, n_points: int 
     f = np.asarray(triangles, dtype=np.int64)
     centre = v.mean(axis=0)
     scale = float(np.linalg.norm(np.ptp(v, axis=0)))
+    # The sets never change during a fit, so the default capacity is their largest size
+    # (no slack for growth, unlike a neighbour list that is rebuilt).
     near = near_sets(f, len(v), rings=2, capacity=near_capacity)
     faces = vertex_faces(f, len(v), capacity=face_capacity)
+    if near_capacity is None:
+        near = near._replace(idx=near.idx[:, : near.count.max()])
+    if face_capacity is None:
+        faces = faces._replace(idx=faces.idx[:, : faces.count.max()])
     model = SurfaceModel((v - centre) / scale, np.ones(len(v), bool), near.idx,
                          f.astype(np.int32), faces.idx, centre, np.float64(scale))
     return _padded(model, n_points, n_triangles), bool(near.overflow or faces.overflow)
