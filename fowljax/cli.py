@@ -127,9 +127,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, type=Path, metavar="DIR")
     p.add_argument("--level", type=int, default=None, choices=range(7),
                    help="dome subdivision level (default: the config's, 4 = 5120 nodes)")
-    p.add_argument("--method", default="both", choices=("thesis", "spring", "fast", "both"),
+    p.add_argument("--method", default=None, choices=("thesis", "spring", "fast", "both"),
                    help="thesis: exact search, no spring force; spring: + spring force; "
-                        "fast: + fast search; both (default): spring force and fast search")
+                        "fast: + fast search; both: spring force and fast search (default: "
+                        "what the config's search and gamma say, shipped: both)")
     p.add_argument("--config", type=Path, default=None, metavar="TOML",
                    help="settings merged over the shipped configs/thesis.toml")
     p.set_defaults(func=_cmd_sai)

@@ -9,6 +9,7 @@ neighbourhood search), ``both`` (spring force and fast search; the thesis's prop
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from pathlib import Path
 
@@ -25,7 +26,8 @@ from .io import save_mesh
 from .io.saifile import save_sai
 from .mesh import Mesh
 
-__all__ = ["METHODS", "SaiFit", "fit_sais", "write_sai_outputs", "angle_colors"]
+__all__ = ["METHODS", "SaiFit", "settings_method", "fit_sais", "write_sai_outputs",
+           "angle_colors"]
 
 # method -> (search, spring force on)
 METHODS = {"thesis": ("exact", False), "spring": ("exact", True), "fast": ("fast", False),
@@ -66,6 +68,7 @@ def _angles(positions, neighbours):
     return node.phi, node.metric
 
 
+@functools.lru_cache(maxsize=16)
 def _batched_deform(max_steps, search, full_search_every, closest_point):
     fn = jax.vmap(lambda model, sphere, nb, edges, params: deform(
         model, sphere, nb, edges, params, max_steps=max_steps, search=search,
@@ -81,12 +84,19 @@ def _shard(batch, n_devices: int):
     return jax.tree.map(lambda x: jax.device_put(x, spec), batch)
 
 
+def settings_method(settings: SaiSettings) -> str:
+    """The method the settings describe: ``search`` and whether ``gamma`` is positive."""
+    return {v: k for k, v in METHODS.items()}[(settings.search, settings.gamma > 0)]
+
+
 def fit_sais(specimens: list[tuple[str, Mesh]], settings: SaiSettings, *,
-             method: str = "both") -> list[SaiFit]:
+             method: str | None = None) -> list[SaiFit]:
     """Fit every ``(name, mesh)`` in one jitted, vmapped call (models padded to one size),
     the specimen axis sharded across devices when there are several. A model with no extent
     or non-finite points is not run (``RESULTS.degenerate_input``); a fit that fails (NaN)
-    gets ``RESULTS.nonfinite``; the others are unaffected."""
+    gets ``RESULTS.nonfinite``; the others are unaffected. ``method`` (a key of
+    :data:`METHODS`) overrides the settings' ``search`` and spring force (``gamma``)."""
+    method = settings_method(settings) if method is None else method
     if method not in METHODS:
         raise ValueError(f"unknown SAI method {method!r}; one of {', '.join(METHODS)}")
     search, spring = METHODS[method]

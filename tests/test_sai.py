@@ -163,3 +163,13 @@ np.save({str(tmp_path / "sharded.npy")!r}, np.stack([f.positions for f in fits])
     single = np.stack([f.positions for f in fit_sais(meshes, sai)])
     sharded = np.load(tmp_path / "sharded.npy")
     np.testing.assert_allclose(sharded, single, atol=1e-6 * np.abs(single).max())
+
+
+def test_the_method_follows_the_settings_unless_given():
+    from fowljax.sai import settings_method
+
+    sai = load_settings().sai
+    assert settings_method(sai) == "both"  # configs/thesis.toml: fast search, gamma 0.2
+    assert settings_method(dataclasses.replace(sai, search="exact", gamma=0.0)) == "thesis"
+    assert settings_method(dataclasses.replace(sai, search="fast", gamma=0.0)) == "fast"
+    assert settings_method(dataclasses.replace(sai, search="exact")) == "spring"
