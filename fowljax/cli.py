@@ -84,11 +84,15 @@ def _cmd_sai(args) -> int:
 
 def _cmd_run(args) -> int:
     from .config import load_settings
-    from .pipeline import run
+    from .pipeline import STAGES, run
 
     settings = load_settings(args.config)
+    stages = STAGES if args.stages is None else tuple(args.stages.split(","))
+    redo = () if args.redo is None else tuple(args.redo.split(","))
     summary = run(settings, args.output, specimens=args.specimens, groups_csv=args.groups,
-                  group_by=args.group_by, seed=args.seed)
+                  group_by=args.group_by, seed=args.seed, cohort_spec=args.cohort_spec,
+                  stages=stages, redo=redo,
+                  progress=args.progress)
     return 1 if summary.failures else 0
 
 
@@ -151,6 +155,15 @@ def build_parser() -> argparse.ArgumentParser:
                         help="'species' (name minus a trailing specimen letter), 'breed' "
                              "(name minus trailing digits) or a regex with (?P<group>...)")
     p.add_argument("--seed", type=int, default=None, help="seed of the built-in cohort")
+    p.add_argument("--cohort-spec", type=Path, default=None, metavar="TOML",
+                   help="spec of the built-in cohort (default: the shipped configs/cohort.toml)")
+    p.add_argument("--stages", default=None, metavar="LIST",
+                   help="comma-separated stages to run (default: all); the stages they need "
+                        "must have finished in an earlier run into the same folder")
+    p.add_argument("--redo", default=None, metavar="LIST",
+                   help="comma-separated stages whose finished work is recomputed anyway")
+    p.add_argument("--progress", default="auto", choices=("auto", "bar", "lines", "quiet"),
+                   help="progress bars on a terminal, one line per stage otherwise (auto)")
     p.set_defaults(func=_cmd_run)
     return parser
 

@@ -20,7 +20,7 @@ from .errors import ConfigError
 
 __all__ = [
     "ScanSettings", "AlignSettings", "MergeSettings", "SectionSettings", "SaiSettings",
-    "InverseSettings", "Settings", "load_settings", "parse_table", "read_toml",
+    "InverseSettings", "RunSettings", "Settings", "load_settings", "parse_table", "read_toml",
     "config_path", "data_dir", "setting",
 ]
 
@@ -137,8 +137,15 @@ class InverseSettings:
 
 
 @dataclasses.dataclass(frozen=True)
+class RunSettings:
+    """How the main job batches its work (``fowljax run``; not method parameters)."""
+
+    sai_batch_size: int = setting(lo=1, hi=4096)
+
+
+@dataclasses.dataclass(frozen=True)
 class Settings:
-    """Every method parameter, one section per stage."""
+    """Every method parameter, one section per stage, and the run's batching."""
 
     scan: ScanSettings
     align: AlignSettings
@@ -146,6 +153,7 @@ class Settings:
     section: SectionSettings
     sai: SaiSettings
     inverse: InverseSettings
+    run: RunSettings
 
 
 def config_path(name: str) -> Path:

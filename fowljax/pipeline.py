@@ -1,32 +1,49 @@
-"""The main job: get a cohort (built-in phantoms or a folder of meshes), report on it, and
-fit every specimen's SAI.
+"""The main job: a cohort (built-in phantoms or a folder of meshes) through every stage to a
+report, resumable and failure-tolerant.
 
-Later stages (cross-sections, SAI, scanning) add themselves to :func:`run`; each reads its
-parameters from :class:`~fowljax.config.Settings`.
+Stages, in order (``STAGES``): ``cohort`` (always), then ``sai`` (fit the 2-simplex mesh,
+write each SAI) and ``report``. Each unit of work (one specimen in one stage) is written
+atomically under a content key of its inputs and parameters (:mod:`fowljax.store`): a
+re-run reuses finished work, an interrupted run resumes, and a specimen that fails is
+recorded with its reason while the others go on. ``out/run.json`` records settings,
+versions, seeds, device, per-stage timings and per-specimen diagnostics.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
+import platform
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from .cohort import Cohort, LoadFailure, load_cohort, write_cohort
+from . import __version__
+from .cohort import Cohort, LoadFailure, Specimen, load_cohort, write_cohort
 from .config import Settings
+from .errors import FowljaxError
 from .io import write_csv
+from .io.files import write_bytes_atomic
 from .mesh import mesh_info
-from .phantom import builtin_cohort
-from .sai import fit_sais, write_sai_outputs
+from .phantom import builtin_cohort, load_cohort_spec
+from .progress import Progress
+from .store import Store, content_key
 
-__all__ = ["RunSummary", "run", "cohort_table"]
+__all__ = ["STAGES", "RunSummary", "StageError", "run", "cohort_table"]
+
+STAGES = ("sai", "report")
+
+
+class StageError(FowljaxError):
+    """A stage was asked to run before the stages it needs had finished."""
 
 
 @dataclasses.dataclass(frozen=True)
 class RunSummary:
-    """What a run did: the cohort it used, where it wrote, timings (s) and failures."""
+    """What a run did: the cohort, where it wrote, per-stage timings (s) and failures."""
 
     cohort: Cohort
     out_dir: Path
@@ -52,33 +69,138 @@ def cohort_table(cohort: Cohort) -> list[dict]:
     return rows
 
 
+@dataclasses.dataclass
+class _Context:
+    """State shared by the stages of one run."""
+
+    settings: Settings
+    out: Path
+    log: object
+    progress: str
+    redo: frozenset
+    cohort: Cohort | None = None
+    keys: dict = dataclasses.field(default_factory=dict)      # specimen -> mesh key
+    timings: dict = dataclasses.field(default_factory=dict)
+    stages: dict = dataclasses.field(default_factory=dict)    # stage -> counts
+    diagnostics: dict = dataclasses.field(default_factory=dict)  # specimen -> stage -> info
+    failures: list = dataclasses.field(default_factory=list)
+    record: dict = dataclasses.field(default_factory=dict)
+
+    def fail(self, name: str, stage: str, reason: str) -> None:
+        self.failures.append(LoadFailure(name, f"{stage}: {reason}"))
+        self.log(f"  FAILED {name}: {stage}: {reason}")
+
+    def note(self, name: str, stage: str, info: dict) -> None:
+        self.diagnostics.setdefault(name, {})[stage] = info
+
+    def store(self, stage: str) -> Store:
+        return Store(self.out / stage)
+
+    def progress_bar(self, stage: str, total: int) -> Progress:
+        return Progress(stage, total, mode=self.progress)
+
+
 def run(settings: Settings, out_dir: str | os.PathLike = "results", *,
         specimens: str | os.PathLike | None = None, groups_csv: str | os.PathLike | None = None,
-        group_by: str | None = None, seed: int | None = None, log=print) -> RunSummary:
-    """Run the pipeline on the built-in cohort (default) or on the folder ``specimens``.
+        group_by: str | None = None, seed: int | None = None,
+        cohort_spec: str | os.PathLike | None = None, stages: tuple[str, ...] = STAGES,
+        redo: tuple[str, ...] = (), progress: str = "auto", log=print) -> RunSummary:
+    """Run ``stages`` (default all) on the built-in cohort or on the folder ``specimens``.
 
-    Writes ``out_dir/cohort/`` (the built-in cohort's meshes and ``specimens.csv``),
-    ``out_dir/meshes.csv`` (the mesh facts of every specimen), and the SAI stage's
-    ``out_dir/sai/`` (per specimen ``NAME.sai.npz``, ``.fit.ply``, ``.sai.ply``, ``.sai.png``)
-    with ``out_dir/sai.csv`` (steps, result and final errors of every fit).
+    ``cohort_spec``: the built-in cohort's spec (default ``configs/cohort.toml``). Stages
+    not selected are not run; the stages a selected one needs must have finished in
+    an earlier run into the same ``out_dir`` (else :class:`StageError`). ``redo``: stages
+    whose finished work is recomputed anyway. ``progress``: see :class:`Progress`.
     """
+    unknown = sorted(set(stages) - set(STAGES)) + sorted(set(redo) - set(STAGES))
+    if unknown:
+        raise StageError(f"unknown stage {unknown[0]!r}; stages: {', '.join(STAGES)}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    timings = {}
+    ctx = _Context(settings, out, log, progress, frozenset(redo))
+    ctx.record = {"fowljax": __version__, "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                  "command": sys.argv, "settings": dataclasses.asdict(settings),
+                  "versions": _versions(), "platform": platform.platform()}
     t0 = time.perf_counter()
+    _stage_cohort(ctx, specimens, groups_csv, group_by, seed, cohort_spec)
+    ctx.timings["cohort"] = time.perf_counter() - t0
+    for stage in STAGES:
+        if stage not in stages:
+            continue
+        t0 = time.perf_counter()
+        _STAGE_FUNCTIONS[stage](ctx)
+        ctx.timings[stage] = time.perf_counter() - t0
+        _write_record(ctx)
+    if ctx.failures:
+        log(f"{len(ctx.failures)} failure(s):")
+        for f in ctx.failures:
+            log(f"  {f.path}: {f.reason}")
+    return RunSummary(ctx.cohort, out, dict(ctx.timings), tuple(ctx.failures))
+
+
+def _versions() -> dict:
+    from importlib.metadata import PackageNotFoundError, version
+
+    names = ("jax", "jaxlib", "equinox", "optimistix", "lineax", "numpy", "scipy", "trimesh",
+             "scikit-image", "pyserial", "matplotlib")
+    out = {"python": platform.python_version()}
+    for name in names:
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def _write_record(ctx: _Context) -> None:
+    import jax
+
+    record = {**ctx.record,
+              "device": [str(d) for d in jax.devices()],
+              "timings_s": {k: round(v, 3) for k, v in ctx.timings.items()},
+              "stages": ctx.stages, "specimens": ctx.diagnostics,
+              "failures": [{"specimen": f.path, "reason": f.reason} for f in ctx.failures]}
+    write_bytes_atomic(ctx.out / "run.json",
+                       json.dumps(record, indent=1, default=_json_default).encode())
+
+
+def _json_default(value):
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (np.integer, np.floating, np.bool_)):
+        return value.item()
+    return str(value)
+
+
+# --- cohort ------------------------------------------------------------------------------
+
+def _stage_cohort(ctx: _Context, specimens, groups_csv, group_by, seed, spec_path) -> None:
+    """Built-in cohort (written once to ``out/cohort`` and read back, so a resumed run sees
+    exactly the same meshes) or the user's folder."""
+    log = ctx.log
     if specimens is None:
-        cohort = builtin_cohort(seed)
-        write_cohort(cohort, out / "cohort")
-        source = f"built-in phantom cohort (seed {cohort[0].metadata['seed']})"
+        spec = load_cohort_spec(spec_path)
+        seed = spec.seed if seed is None else seed
+        store = ctx.store("cohort")
+        key = content_key("cohort", spec, seed)
+        if ctx.store("cohort").load("cohort", key) is None:
+            generated = builtin_cohort(seed, spec)
+            table = write_cohort(generated, store.root)
+            store.commit("cohort", key, [table, *(store.root / f"{s.name}.ply"
+                                                  for s in generated)])
+        cohort = load_cohort(store.root, groups_csv=store.root / "specimens.csv")
+        source = f"built-in phantom cohort (seed {seed})"
+        ctx.record["seeds"] = {"cohort": seed, "scan": ctx.settings.scan.seed}
     else:
         cohort = load_cohort(specimens, groups_csv=groups_csv, group_by=group_by)
         source = str(specimens)
-    timings["cohort"] = time.perf_counter() - t0
-
+        ctx.record["seeds"] = {"scan": ctx.settings.scan.seed}
+    ctx.cohort = cohort
+    ctx.failures.extend(cohort.failures)
+    ctx.keys = {s.name: content_key(s.mesh.vertices, s.mesh.triangles) for s in cohort}
     rows = cohort_table(cohort)
-    write_csv(out / "meshes.csv", rows, list(rows[0]))
-    log(f"cohort: {len(cohort)} specimens in {len(cohort.group_names())} groups from {source} "
-        f"({timings['cohort']:.1f} s)")
+    write_csv(ctx.out / "meshes.csv", rows, list(rows[0]))
+    log(f"cohort: {len(cohort)} specimens in {len(cohort.group_names())} groups from {source}")
     for group in cohort.group_names():
         g = [r for r in rows if r["group"] == group]
         size = np.array([r["size"] for r in g])
@@ -88,25 +210,68 @@ def run(settings: Settings, out_dir: str | os.PathLike = "results", *,
             f"triangles {tris.min()} .. {tris.max()}   genus {', '.join(map(str, genus))}")
     for failure in cohort.failures:
         log(f"  FAILED {failure.path}: {failure.reason}")
-    log(f"wrote {out / 'meshes.csv'}")
+    ctx.record["cohort"] = {"source": source, "specimens": cohort.names,
+                            "groups": dict(zip(cohort.names, cohort.groups))}
 
-    t0 = time.perf_counter()
-    fits = fit_sais([(s.name, s.mesh) for s in cohort], settings.sai)
-    rows = []
-    for fit in fits:
-        if fit.ok:
-            write_sai_outputs(fit, out / "sai")
-        rows.append({"name": fit.name, "result": fit.result.name, "steps": fit.steps,
-                     "error_mean": float(fit.error_mean[-1]) if fit.steps else "",
-                     "edge_cv": float(fit.edge_cv[-1]) if fit.steps else "",
-                     "seconds": round(fit.seconds, 3)})
-    write_csv(out / "sai.csv", rows, list(rows[0]))
-    timings["sai"] = time.perf_counter() - t0
-    failed = [f for f in fits if not f.ok]
-    log(f"sai: {len(fits) - len(failed)} of {len(fits)} fitted "
-        f"(dome level {settings.sai.dome_level}, {timings['sai']:.1f} s); wrote {out / 'sai'}")
-    for fit in failed:
-        log(f"  FAILED {fit.name}: SAI fit: {fit.result.message}")
-    failures = cohort.failures + tuple(LoadFailure(f.name, f"SAI fit: {f.result.message}")
-                                       for f in failed)
-    return RunSummary(cohort, out, timings, failures)
+
+def _analysis_meshes(ctx: _Context) -> list[Specimen]:
+    """The mesh each analysis stage works on: the specimen's own mesh."""
+    return list(ctx.cohort)
+
+
+# --- sai ---------------------------------------------------------------------------------
+
+def _stage_sai(ctx: _Context) -> None:
+    """Fit every specimen's SAI in batches of ``sai.batch_size`` (one jitted, vmapped call
+    each); each finished specimen is committed at once, so an interrupted stage resumes."""
+    from .sai import fit_sais, write_sai_outputs
+
+    settings = ctx.settings.sai
+    store = ctx.store("sai")
+    specimens = _analysis_meshes(ctx)
+    keys = {s.name: content_key("sai", ctx.keys[s.name], settings) for s in specimens}
+    todo = [s for s in specimens
+            if "sai" in ctx.redo or not store.done(s.name, keys[s.name])]
+    counts = {"done": 0, "reused": len(specimens) - len(todo), "failed": 0}
+    with ctx.progress_bar("sai", len(specimens)) as bar:
+        for s in specimens:
+            if s not in todo:
+                ctx.note(s.name, "sai", store.load(s.name, keys[s.name])["info"])
+        bar.update(n=counts["reused"], reused=True)
+        size = ctx.settings.run.sai_batch_size
+        for start in range(0, len(todo), size):
+            chunk = todo[start:start + size]
+            for fit in fit_sais([(s.name, s.mesh) for s in chunk], settings):
+                info = {"result": fit.result.name, "steps": fit.steps,
+                        "error_mean": float(fit.error_mean[-1]) if fit.steps else None,
+                        "edge_cv": float(fit.edge_cv[-1]) if fit.steps else None,
+                        "seconds": round(fit.seconds, 3)}
+                ctx.note(fit.name, "sai", info)
+                if fit.ok:
+                    files = write_sai_outputs(fit, store.root)
+                    store.commit(fit.name, keys[fit.name], files, info)
+                    counts["done"] += 1
+                else:
+                    ctx.fail(fit.name, "sai", f"SAI fit: {fit.result.message}")
+                    counts["failed"] += 1
+                bar.update(fit.name, failed=not fit.ok)
+    rows = [{"name": name, **ctx.diagnostics.get(name, {}).get("sai", {})}
+            for name in (s.name for s in specimens)]
+    write_csv(ctx.out / "sai.csv", rows,
+              ["name", "result", "steps", "error_mean", "edge_cv", "seconds"])
+    ctx.stages["sai"] = counts
+    ctx.log(f"sai: {counts['done']} fitted, {counts['reused']} reused, {counts['failed']} "
+            f"failed (dome level {settings.dome_level}); wrote {store.root}")
+
+
+# --- report ------------------------------------------------------------------------------
+
+def _stage_report(ctx: _Context) -> None:
+    from .report import write_report
+
+    _write_record(ctx)
+    path = write_report(ctx.out)
+    ctx.log(f"report: wrote {path}")
+
+
+_STAGE_FUNCTIONS = {"sai": _stage_sai, "report": _stage_report}

@@ -28,3 +28,29 @@ def surface_distances(vertices, triangles, points):
 def random_rotation(rng):
     q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
     return q * np.sign(np.linalg.det(q))
+
+
+CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
+                  "--no-first-run", "--disable-background-networking",
+                  "--disable-component-update", "--disable-sync")
+
+
+def render_in_chromium(path, tmp_path):
+    """Load ``path`` in headless Chromium and return the ``<html>`` element's ``data-*``
+    attributes after the load event (the report's own script sets ``figures`` and
+    ``errors``). Skips when Chromium is not installed (``.ci/run`` installs it)."""
+    import re
+    import shutil
+    import subprocess
+
+    import pytest
+
+    exe = shutil.which("chromium") or shutil.which("chromium-browser")
+    if exe is None:
+        pytest.skip("chromium is not installed (apt-get install chromium)")
+    cmd = [exe, *CHROMIUM_FLAGS, f"--user-data-dir={tmp_path / 'chromium-profile'}",
+           "--virtual-time-budget=10000", "--dump-dom", Path(path).resolve().as_uri()]
+    dom = subprocess.run(cmd, capture_output=True, text=True, timeout=120, check=True).stdout
+    tag = re.search(r"<html[^>]*>", dom)
+    assert tag, f"no <html> element in Chromium's DOM dump: {dom[:200]!r}"
+    return dict(re.findall(r'data-([a-z-]+)="([^"]*)"', tag.group(0)))

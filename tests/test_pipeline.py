@@ -1,0 +1,174 @@
+"""The main job's machinery: content keys and resumable stores, progress, the run record and
+the report (checked in a real browser), and a small cohort end to end, interrupted and
+resumed."""
+
+import io
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from fowljax.config import config_path, load_settings  # noqa: E402
+from fowljax.progress import Progress  # noqa: E402
+from fowljax.report import Section, write_report  # noqa: E402
+from fowljax.store import Store, content_key  # noqa: E402
+from helpers import render_in_chromium  # noqa: E402
+
+
+def test_content_key_follows_every_input():
+    settings = load_settings().sai
+    a = np.arange(12.0).reshape(4, 3)
+    key = content_key("sai", a, settings)
+    assert key == content_key("sai", a.copy(), load_settings().sai)
+    b = a.copy()
+    b[2, 1] += 1e-12
+    import dataclasses
+
+    others = {content_key("sai", b, settings),
+              content_key("sai", a.astype(np.float32), settings),
+              content_key("sai", a, dataclasses.replace(settings, alpha=0.31)),
+              content_key("fit", a, settings)}
+    assert key not in others and len(others) == 4
+
+
+def test_store_commits_only_finished_units(tmp_path):
+    store = Store(tmp_path / "stage")
+    f = store.path("a.txt")
+    f.write_text("x")
+    assert not store.done("a", "k1")
+    store.commit("a", "k1", [f], {"steps": 3})
+    assert store.done("a", "k1") and store.load("a", "k1")["info"] == {"steps": 3}
+    assert not store.done("a", "k2"), "another key is not finished"
+    f.unlink()
+    assert not store.done("a", "k1"), "a deleted artefact is not finished"
+    (tmp_path / "stage" / ".done" / "b.json").write_text("{trunc")
+    assert not store.done("b", "k1"), "a torn manifest is not finished"
+
+
+class _Tty(io.StringIO):
+    def isatty(self):
+        return True
+
+
+def test_progress_modes():
+    lines = io.StringIO()
+    with Progress("sai", 3, stream=lines) as p:
+        p.update("a", reused=True)
+        p.update("b")
+        p.update("c", failed=True)
+    text = lines.getvalue()
+    assert text.count("\n") == 1 and text.startswith("sai: 3/3 done, 1 reused, 1 failed in ")
+    tty = _Tty()
+    with Progress("sai", 2, stream=tty) as p:
+        p.update("gifu01")
+    assert "\r" in tty.getvalue() and "1/2 gifu01" in tty.getvalue()
+    quiet = io.StringIO()
+    with Progress("sai", 2, stream=quiet, mode="quiet") as p:
+        p.update("x")
+    assert quiet.getvalue() == ""
+
+
+def test_report_is_self_contained_and_every_figure_loads_in_chromium(tmp_path):
+    out = tmp_path / "results"
+    (out / "figs").mkdir(parents=True)
+    for k in range(2):
+        fig, ax = plt.subplots(figsize=(2, 2))
+        ax.plot([0, 1], [k, 1 - k])
+        fig.savefig(out / "figs" / f"f{k}.png")
+        plt.close(fig)
+    (out / "table.csv").write_text("name,value\na,1.5\nb,2\n")
+    (out / "run.json").write_text(json.dumps({"fowljax": "0", "timings_s": {"sai": 1.0},
+                                              "failures": [{"specimen": "bad.ply",
+                                                            "reason": "truncated"}]}))
+    sections = (Section("T", "text", tables=("table.csv",), figures=("figs/*.png",)),
+                Section("Absent", "nothing", figures=("none/*.png",)))
+    page = write_report(out, sections)
+    text = page.read_text()
+    assert "src=\"http" not in text and "src=\"file" not in text, "figures are embedded"
+    assert "Absent" not in text and "bad.ply" in text and "<td>1.5</td>" in text
+    assert render_in_chromium(page, tmp_path) == {"errors": "0", "figures": "2/2"}
+
+    # The check itself can fail: a corrupt figure and a script error are both seen.
+    (out / "figs" / "f1.png").write_bytes(b"\x89PNG not really")
+    page = write_report(out, sections)
+    page.write_text(page.read_text().replace("</body>", "<script>undefined_fn()</script></body>"))
+    assert render_in_chromium(page, tmp_path) == {"errors": "1", "figures": "1/2"}
+
+
+def _mini_configs(tmp_path):
+    """A 10-specimen cohort (2 a breed) at a coarse voxel, and quick SAI settings."""
+    import re
+
+    spec = re.sub(r"(?m)^count = \d+", "count = 2", config_path("cohort.toml").read_text())
+    spec = spec.replace("voxel_size_mm = 0.45", "voxel_size_mm = 0.9")
+    (tmp_path / "cohort.toml").write_text(spec)
+    (tmp_path / "mini.toml").write_text(
+        "[sai]\ndome_level = 2\nmax_steps = 150\n[run]\nsai_batch_size = 2\n")
+    return tmp_path / "cohort.toml", tmp_path / "mini.toml"
+
+
+def _phi(out):
+    from fowljax.io.saifile import load_sai
+
+    return {p.name: load_sai(p)["phi"] for p in sorted((out / "sai").glob("*.sai.npz"))}
+
+
+@pytest.fixture
+def float32():
+    """JAX's default precision, as the ``fowljax`` command runs (the suite enables x64)."""
+    import jax
+
+    jax.config.update("jax_enable_x64", False)
+    yield
+    jax.config.update("jax_enable_x64", True)
+
+
+@pytest.mark.slow
+def test_killed_run_resumes_without_redoing_finished_specimens(tmp_path, float32):
+    from fowljax.pipeline import run
+
+    spec, config = _mini_configs(tmp_path)
+    settings = load_settings(config)
+    reference = run(settings, tmp_path / "whole", cohort_spec=spec, progress="quiet",
+                    log=lambda *a: None)
+    assert not reference.failures
+
+    out = tmp_path / "killed"
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    proc = subprocess.Popen([sys.executable, "-m", "fowljax", "run", "-o", str(out),
+                             "--config", str(config), "--cohort-spec", str(spec)],
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    done = out / "sai" / ".done"
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and len(list(done.glob("*.json"))) < 4:
+        assert proc.poll() is None, "the run ended before it could be killed"
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    finished = len(list(done.glob("*.json")))
+    assert 4 <= finished < 10, f"killed with {finished} of 10 SAI fits finished"
+
+    logged = []
+    t0 = time.perf_counter()
+    resumed = run(settings, out, cohort_spec=spec, progress="quiet", log=logged.append)
+    seconds = time.perf_counter() - t0
+    assert not resumed.failures
+    line = next(s for s in logged if s.startswith("sai:"))
+    assert f"{10 - finished} fitted, {finished} reused" in line, line
+    record = json.loads((out / "run.json").read_text())
+    assert record["stages"]["sai"] == {"done": 10 - finished, "reused": finished, "failed": 0}
+    print(f"resumed in {seconds:.1f} s: {line}")
+
+    whole, again = _phi(tmp_path / "whole"), _phi(out)
+    assert whole.keys() == again.keys() and len(whole) == 10
+    for name in whole:
+        np.testing.assert_allclose(again[name], whole[name], rtol=0, atol=1e-9, err_msg=name)
