@@ -125,6 +125,7 @@ class SaiSettings:
     full_search_every: int = setting(lo=1, hi=1_000_000)
     closest_point: str = setting(choices=("vertex", "triangle"))
     search: str = setting(choices=("exact", "fast"))
+    near_rings: int = setting(choices=(1, 2))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -86,3 +86,15 @@ def test_triangle_closest_points_fit_closer_than_vertices(bunny):
     vertex = _fit(bunny.vertices, bunny.triangles, closest_point="vertex")
     triangle = _fit(bunny.vertices, bunny.triangles, closest_point="triangle")
     assert _surface_error(bunny, triangle) < _surface_error(bunny, vertex)
+
+
+def test_one_ring_near_sets_hold_each_vertex_and_its_edge_neighbours(bunny):
+    import trimesh
+
+    model, overflow = surface_model(bunny.vertices, bunny.triangles, rings=1)
+    assert not overflow
+    ring = trimesh.Trimesh(bunny.vertices, bunny.triangles, process=False).vertex_neighbors
+    m = len(bunny.vertices)
+    for i in range(0, m, 97):
+        got = {int(j) for j in model.near[i] if j < m}
+        assert got == {i, *ring[i]}, i

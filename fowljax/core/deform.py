@@ -65,7 +65,7 @@ class SurfaceModel(NamedTuple):
     """A model surface prepared for fitting, in normalised units, padded to fixed sizes.
 
     ``points`` (m, 3) vertices, ``(x - centre) / scale``; ``mask`` (m,) real vertices;
-    ``near`` (m, K) each vertex's one- and two-ring (the thesis's near set), padded with m;
+    ``near`` (m, K) each vertex's one- (and two-) ring (the thesis's near set), padded with m;
     ``triangles`` (f, 3), padding rows repeat a real face; ``faces`` (m, Kf) faces incident
     to each vertex, padded with f; ``centre`` (3,) and ``scale`` () map back to model units.
     """
@@ -98,8 +98,9 @@ class DeformSolution(NamedTuple):
 
 def surface_model(vertices: np.ndarray, triangles: np.ndarray, *, n_points: int | None = None,
                   n_triangles: int | None = None, near_capacity: int | None = None,
-                  face_capacity: int | None = None) -> tuple[SurfaceModel, bool]:
-    """Prepare a model on the host: normalise, build the near sets and vertex-face lists,
+                  face_capacity: int | None = None, rings: int = 2) -> tuple[SurfaceModel, bool]:
+    """Prepare a model on the host: normalise, build the near sets (vertices up to ``rings``
+    edges away) and vertex-face lists,
     pad to ``n_points`` / ``n_triangles`` / the capacities. Returns the model and an
     overflow flag (True if a given capacity was too small; the caller reallocates)."""
     v = np.asarray(vertices, dtype=np.float64)
@@ -108,7 +109,7 @@ def surface_model(vertices: np.ndarray, triangles: np.ndarray, *, n_points: int 
     scale = float(np.linalg.norm(np.ptp(v, axis=0)))
     # The sets never change during a fit, so the default capacity is their largest size
     # (no slack for growth, unlike a neighbour list that is rebuilt).
-    near = near_sets(f, len(v), rings=2, capacity=near_capacity)
+    near = near_sets(f, len(v), rings=rings, capacity=near_capacity)
     faces = vertex_faces(f, len(v), capacity=face_capacity)
     if near_capacity is None:
         near = near._replace(idx=near.idx[:, : near.count.max()])
@@ -146,10 +147,11 @@ def _padded(model: SurfaceModel, n_points: int | None, n_triangles: int | None,
                         model.centre, model.scale)
 
 
-def stack_models(meshes: list[tuple[np.ndarray, np.ndarray]]) -> tuple[SurfaceModel, np.ndarray]:
+def stack_models(meshes: list[tuple[np.ndarray, np.ndarray]], *,
+                 rings: int = 2) -> tuple[SurfaceModel, np.ndarray]:
     """A batch of models (vertices, triangles) padded to common sizes and capacities, stacked
     along a leading axis. Returns the batch and the per-model overflow flags."""
-    built = [surface_model(v, f) for v, f in meshes]
+    built = [surface_model(v, f, rings=rings) for v, f in meshes]
     n_points = max(len(m.points) for m, _ in built)
     n_triangles = max(len(m.triangles) for m, _ in built)
     near_cap = max(m.near.shape[1] for m, _ in built)
