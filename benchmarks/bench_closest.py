@@ -31,6 +31,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy.spatial import cKDTree  # noqa: E402
 
+from common import best_time  # noqa: E402
+
 from fowljax.config import data_dir  # noqa: E402
 from fowljax.core.closest import (DEFAULT_CHUNK, near_sets, nearest_vertex,  # noqa: E402
                                   nearest_vertex_local)
@@ -38,16 +40,6 @@ from fowljax.io import load_mesh  # noqa: E402
 
 N_QUERIES = 5120
 BATCH = 24
-
-
-def _best(fn, repeat):
-    """Best wall time of ``fn()`` (its result blocked on) over ``repeat`` runs."""
-    best = float("inf")
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def _sphere_queries(points, n, rng):
@@ -138,10 +130,10 @@ def main():
         qj, pj = jnp.asarray(queries, dtype), jnp.asarray(points, dtype)
         repeat = args.repeat if len(points) < 100_000 else min(args.repeat, 3)
         _, sq = jax.block_until_ready(search(qj, pj))
-        t_jax = _best(lambda: search(qj, pj), repeat)
-        t_build_query = _best(lambda: cKDTree(points).query(queries), repeat)
+        t_jax = best_time(lambda: search(qj, pj), repeat)
+        t_build_query = best_time(lambda: cKDTree(points).query(queries), repeat)
         tree = cKDTree(points)
-        t_query = _best(lambda: tree.query(queries), repeat)
+        t_query = best_time(lambda: tree.query(queries), repeat)
         d_kd, _ = tree.query(queries)
         err = np.abs(np.sqrt(np.asarray(sq, np.float64)) - d_kd).max()
         print(f"{name:24s} {len(points):9d} {1e3 * t_jax:9.1f} {1e3 * t_build_query:10.1f} "
@@ -149,7 +141,7 @@ def main():
               f"{err:.1e}")
         for chunk in chunks:
             jax.block_until_ready(search(qj, pj, chunk=chunk))
-            t = _best(lambda: search(qj, pj, chunk=chunk), repeat)
+            t = best_time(lambda: search(qj, pj, chunk=chunk), repeat)
             print(f"{'':24s}   chunk {chunk:5d}: {1e3 * t:9.1f} ms")
 
     if not args.no_million:
@@ -191,16 +183,17 @@ def _bench_local(root, dtype, repeat, rng):
     jax.block_until_ready((full(qs[0], pts[0], msk[0]), local(qs[0], pts[0], idx[0], previous[0])))
     trees = [cKDTree(mesh.vertices) for mesh in meshes]
     rows = [
-        ("nearest_vertex", 1, _best(lambda: full(qs[0], pts[0], msk[0]), repeat)),
-        ("nearest_vertex, vmap", len(meshes), _best(lambda: full_batch(qs, pts, msk), repeat)),
+        ("nearest_vertex", 1, best_time(lambda: full(qs[0], pts[0], msk[0]), repeat)),
+        ("nearest_vertex, vmap", len(meshes), best_time(lambda: full_batch(qs, pts, msk), repeat)),
         ("nearest_vertex_local", 1,
-         _best(lambda: local(qs[0], pts[0], idx[0], previous[0]), repeat)),
+         best_time(lambda: local(qs[0], pts[0], idx[0], previous[0]), repeat)),
         ("nearest_vertex_local, vmap", len(meshes),
-         _best(lambda: local_batch(qs, pts, idx, previous), repeat)),
+         best_time(lambda: local_batch(qs, pts, idx, previous), repeat)),
         ("cKDTree query, loop", len(meshes),
-         _best(lambda: [t.query(q) for t, q in zip(trees, queries)], repeat)),
+         best_time(lambda: [t.query(q) for t, q in zip(trees, queries)], repeat)),
         ("cKDTree build+query, loop", len(meshes),
-         _best(lambda: [cKDTree(m.vertices).query(q) for m, q in zip(meshes, queries)], repeat)),
+         best_time(lambda: [cKDTree(m.vertices).query(q) for m, q in zip(meshes, queries)],
+                   repeat)),
     ]
     print(f"\n{len(meshes)} finch skulls padded to {m_pad} vertices, near sets of capacity {cap} "
           f"(built in {1e3 * t_near:.0f} ms per skull); {N_QUERIES} queries near the surface")

@@ -48,25 +48,45 @@ def _cmd_info(args) -> int:
     return 1 if failed else 0
 
 
-def _cmd_sai(args) -> int:
-    import dataclasses
+def _error(args, exc: Exception) -> None:
+    """Print ``exc`` as a one-line error (re-raise it with ``--debug``)."""
+    if args.debug:
+        raise exc
+    print(f"fowljax: error: {exc}", file=sys.stderr)
 
-    from .config import load_settings
+
+def _load_meshes(args) -> tuple[list, int]:
+    """``(stem, Mesh)`` of every loadable ``args.meshes``, and how many failed (each
+    printed)."""
     from .io import load_mesh
-    from .sai import fit_sais, write_sai_outputs
 
-    settings = load_settings(args.config).sai
-    if args.level is not None:
-        settings = dataclasses.replace(settings, dome_level=args.level)
     specimens, failed = [], 0
     for path in args.meshes:
         try:
             specimens.append((path.stem, load_mesh(path)))
         except FowljaxError as exc:
-            if args.debug:
-                raise
-            print(f"fowljax: error: {exc}", file=sys.stderr)
+            _error(args, exc)
             failed += 1
+    return specimens, failed
+
+
+def _enable_x64() -> None:
+    """Float64 for the stages whose accuracy needs it (Jacobi, NURBS, ICP, inverse maps)."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+
+
+def _cmd_sai(args) -> int:
+    import dataclasses
+
+    from .config import load_settings
+    from .sai import fit_sais, write_sai_outputs
+
+    settings = load_settings(args.config).sai
+    if args.level is not None:
+        settings = dataclasses.replace(settings, dome_level=args.level)
+    specimens, failed = _load_meshes(args)
     if not specimens:
         return 1
     for fit in fit_sais(specimens, settings, method=args.method):
@@ -82,6 +102,70 @@ def _cmd_sai(args) -> int:
     return 1 if failed else 0
 
 
+def _cmd_profile(args) -> int:
+    from .config import load_settings
+    from .section import profile_specimens, write_profile_outputs
+
+    _enable_x64()
+    settings = load_settings(args.config).section
+    specimens, failed = _load_meshes(args)
+    if not specimens:
+        return 1
+    results = profile_specimens(specimens, settings)
+    write_profile_outputs(results, args.output, degree=settings.nurbs_degree)
+    for r in results:
+        if r.ok:
+            print(f"{r.name}: plane {r.plane.rule} (axis w{r.plane.chosen + 1}), horizontal "
+                  f"line {r.profile.line_length:.3f}, NURBS fit RMS {r.fit_rms:.2e}")
+        else:
+            print(f"fowljax: error: {r.reason}", file=sys.stderr)
+            failed += 1
+    print(f"wrote {args.output}")
+    return 1 if failed else 0
+
+
+def _cmd_cluster(args) -> int:
+    from .cluster import cluster_files, cluster_options
+    from .config import load_settings
+
+    _enable_x64()
+    options = cluster_options(load_settings(args.config).section)
+    for key, value in (("n_components", args.pcs), ("linkage", args.linkage),
+                       ("bootstrap_replicates", args.bootstrap), ("seed", args.seed)):
+        if value is not None:
+            options[key] = value
+    result, paths = cluster_files(
+        args.output, features_csv=args.features, scores_csv=args.scores,
+        proportions=args.proportions, distances_csv=args.distances, groups_csv=args.groups,
+        title=(args.features or args.scores or args.distances).stem, **options)
+    if result.proportions is not None:
+        shown = ", ".join(f"{p:.2f}" for p in result.proportions[:result.n_components])
+        print(f"PC proportions (%): {shown}")
+    if result.ari is not None:
+        print(f"{result.linkage} tree, k = {result.k}: adjusted Rand index {result.ari:.3f}, "
+              f"leave-one-out nearest-neighbour accuracy {result.loo_accuracy:.3f}")
+    if result.inversions:
+        print(f"{result.inversions} inversion(s) in the {result.linkage} tree")
+    print(f"wrote {len(paths)} files to {args.output}")
+    return 0
+
+
+def _cmd_scan(args) -> int:
+    from .config import load_settings
+    from .io import load_mesh
+    from .scan import scan_mesh
+
+    settings = load_settings(args.config)
+    mesh = None if args.port else load_mesh(args.mesh)
+    error = settings.scan.turntable_error_deg if args.turntable_error is None \
+        else args.turntable_error
+    result = scan_mesh(mesh, args.output, settings, port=args.port, views=args.views,
+                       turntable_error_deg=0.0 if args.port else error, seed=args.seed)
+    print(f"{len(result.files)} views ({len(result.captured)} captured, {len(result.kept)} "
+          f"kept from an earlier run) in {result.seconds:.1f} s; wrote {result.conf_path}")
+    return 0
+
+
 def _cmd_run(args) -> int:
     from .config import load_settings
     from .pipeline import STAGES, run
@@ -94,6 +178,11 @@ def _cmd_run(args) -> int:
                   stages=stages, redo=redo,
                   progress=args.progress)
     return 1 if summary.failures else 0
+
+
+def _add_config(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, default=None, metavar="TOML",
+                   help="settings merged over the shipped configs/thesis.toml")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -135,15 +224,67 @@ def build_parser() -> argparse.ArgumentParser:
                    help="thesis: exact search, no spring force; spring: + spring force; "
                         "fast: + fast search; both: spring force and fast search (default: "
                         "what the config's search and gamma say, shipped: both)")
-    p.add_argument("--config", type=Path, default=None, metavar="TOML",
-                   help="settings merged over the shipped configs/thesis.toml")
+    _add_config(p)
     p.set_defaults(func=_cmd_sai)
+
+    p = sub.add_parser("profile", help="cross-section profiles and their feature vectors",
+                       description="For every mesh: the characteristic plane, the mid-sagittal "
+                                   "profile, its least-squares NURBS and the feature vectors "
+                                   "(thesis ch. 3). Writes heights.csv, curvatures.csv, "
+                                   "size_free_heights.csv, semilandmarks.csv, planes.csv and "
+                                   "per specimen the curve, control points and a picture.")
+    p.add_argument("meshes", nargs="+", type=Path, metavar="MESH")
+    p.add_argument("-o", "--output", required=True, type=Path, metavar="DIR")
+    _add_config(p)
+    p.set_defaults(func=_cmd_profile)
+
+    p = sub.add_parser("cluster", help="PCA, clustering, bootstrap tree of a feature table",
+                       description="PCA (Jacobi) of a feature table (rows = specimens, first "
+                                   "column name), weighted scores, clustering (thesis: centroid "
+                                   "linkage) with bootstrap support, the variance tables of eq. "
+                                   "3.13-3.14, and agreement with the groups. Or re-analyse "
+                                   "published PC scores (--scores with --proportions), or "
+                                   "cluster a distance matrix (--distances).")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("features", nargs="?", type=Path, default=None, metavar="FEATURES.csv")
+    src.add_argument("--scores", type=Path, default=None, metavar="CSV",
+                     help="published PC scores (name, PC1, PC2, ...)")
+    src.add_argument("--distances", type=Path, default=None, metavar="CSV",
+                     help="a square distance matrix with a name column")
+    p.add_argument("--proportions", default=None, metavar="P1,P2,...",
+                   help="the proportions (%%) of the PCs in --scores")
+    p.add_argument("--groups", type=Path, default=None, metavar="CSV",
+                   help="table with name,group columns (for colours, variance and agreement)")
+    p.add_argument("-o", "--output", required=True, type=Path, metavar="DIR")
+    p.add_argument("--pcs", type=int, default=None, help="number of PCs (default: config's)")
+    p.add_argument("--linkage", default=None, choices=("centroid", "upgma", "ward", "nj"))
+    p.add_argument("--bootstrap", type=int, default=None, metavar="N",
+                   help="bootstrap replicates (default: config's; 0 for none)")
+    p.add_argument("--seed", type=int, default=None, help="bootstrap seed")
+    _add_config(p)
+    p.set_defaults(func=_cmd_cluster)
+
+    p = sub.add_parser("scan", help="capture range images of a specimen (virtual or real rig)",
+                       description="Capture the configured views through the scanner protocol "
+                                   "(docs/SCANNER.md): with no --port, a virtual scanner renders "
+                                   "MESH. Writes DIR/viewNN.ply (range grids) and DIR/scan.conf "
+                                   "(the rig's nominal poses); a re-run resumes.")
+    p.add_argument("mesh", type=Path, metavar="MESH", nargs="?",
+                   help="the specimen (needed for the virtual scanner)")
+    p.add_argument("-o", "--output", required=True, type=Path, metavar="DIR")
+    p.add_argument("--views", type=int, default=None, help="the first N configured views")
+    p.add_argument("--port", default=None, metavar="URL",
+                   help="serial URL of a scanner (e.g. /dev/ttyUSB0); default: virtual")
+    p.add_argument("--turntable-error", type=float, default=None, metavar="DEG",
+                   help="virtual rig's turntable error (default: the config's)")
+    p.add_argument("--seed", type=int, default=None, help="seed of the virtual rig's noise")
+    _add_config(p)
+    p.set_defaults(func=_cmd_scan)
 
     p = sub.add_parser("run", help="the main job (default: on the built-in cohort)",
                        description="Run the pipeline on the built-in cohort, or on a folder of "
                                    "meshes with groups from a CSV or a file-name pattern.")
-    p.add_argument("--config", type=Path, default=None, metavar="TOML",
-                   help="settings merged over the shipped configs/thesis.toml")
+    _add_config(p)
     p.add_argument("-o", "--output", type=Path, default=Path("results"), metavar="DIR",
                    help="output folder (default: results)")
     p.add_argument("--specimens", type=Path, default=None, metavar="DIR",
@@ -179,6 +320,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("run --specimens needs --groups CSV or --group-by PATTERN")
     if args.command == "run" and args.specimens is None and (args.groups or args.group_by):
         parser.error("--groups and --group-by apply only with --specimens")
+    if args.command == "scan" and (args.mesh is None) == (args.port is None):
+        parser.error("scan needs MESH (virtual scanner) or --port URL (a real one)")
     if not args.debug:
         warnings.showwarning = _show_warning
     try:

@@ -45,9 +45,11 @@ class ScanSettings:
     view_azimuths_deg: tuple[float, ...] = setting(lo=-360.0, hi=360.0)
     view_elevations_deg: tuple[float, ...] = setting(lo=-90.0, hi=90.0)
     field_of_view_deg: float = setting(lo=1.0, hi=120.0)
+    stand_off_mm: float = setting(lo=0.0, lo_open=True)
     working_distance_mm: tuple[float, ...] = setting(lo=0.0, lo_open=True, length=2)
     depth_noise_mm: float = setting(lo=0.0)
     grazing_dropout_deg: float = setting(lo=0.0, hi=90.0)
+    turntable_error_deg: float = setting(lo=0.0, hi=45.0)
     seed: int = setting(lo=0)
 
     def __post_init__(self):
@@ -96,8 +98,19 @@ class SectionSettings:
     n_components: int = setting(lo=1, hi=1000)
     linkage: str = setting(choices=("centroid", "upgma", "ward", "nj"))
     bootstrap_replicates: int = setting(lo=0, hi=100_000)
+    beak_direction: tuple[float, ...] = setting()
+    dorsal_direction: tuple[float, ...] = setting()
+    profile_points: int = setting(lo=10, hi=100_000)
+    n_semilandmarks: int = setting(lo=3, hi=10_000)
+    symmetry_samples: int = setting(lo=100, hi=1_000_000)
+    refine_plane: bool = setting()
+    feature_dense_samples: int = setting(lo=100, hi=1_000_000)
 
     def __post_init__(self):
+        if len(self.beak_direction) != len(self.dorsal_direction) or len(
+                self.beak_direction) not in (0, 3):
+            raise ConfigError("[section] beak_direction and dorsal_direction are both [] "
+                              "(decide by shape) or both 3-vectors (a known pose)")
         if self.nurbs_control_points <= self.nurbs_degree:
             raise ConfigError(f"nurbs_control_points = {self.nurbs_control_points} "
                               f"must exceed nurbs_degree = {self.nurbs_degree}")

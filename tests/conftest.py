@@ -19,3 +19,11 @@ def data_dir():
     if not (path / "finch-skulls").is_dir():
         pytest.skip(f"real data not found at {path}; set FOWLJAX_DATA to the shared data folder")
     return path
+
+
+@pytest.fixture(scope="session")
+def builtin():
+    """The built-in cohort (24 phantom skulls, generated once per test session)."""
+    from fowljax.phantom import builtin_cohort
+
+    return builtin_cohort()

@@ -18,6 +18,15 @@ def numpy_reference():
     return numpy_deform
 
 
+def finch_profile(path, **kw):
+    """A real ordered profile curve of a finch skull (benchmarks/common.py)."""
+    if str(BENCHMARKS) not in sys.path:
+        sys.path.insert(0, str(BENCHMARKS))
+    from common import finch_profile as profile
+
+    return profile(path, **kw)
+
+
 def surface_distances(vertices, triangles, points):
     """Exact point-to-triangle distances of ``points`` to the mesh (trimesh, rtree)."""
     mesh = trimesh.Trimesh(vertices, triangles, process=False)

@@ -16,8 +16,8 @@ THESIS_BREEDS = {"gifu": 5, "syamo": 5, "satsuma": 5, "kosyamo": 4, "wl": 5}
 
 
 @pytest.fixture(scope="module")
-def cohort():
-    return builtin_cohort()
+def cohort(builtin):
+    return builtin
 
 
 @pytest.fixture(scope="module")
