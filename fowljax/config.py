@@ -139,6 +139,7 @@ class SaiSettings:
     closest_point: str = setting(choices=("vertex", "triangle"))
     search: str = setting(choices=("exact", "fast"))
     near_rings: int = setting(choices=(1, 2))
+    precision: str = setting(choices=("float32", "float64"))
 
 
 @dataclasses.dataclass(frozen=True)

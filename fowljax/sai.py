@@ -140,8 +140,10 @@ def _fit_batch(specimens, settings: SaiSettings, dome, search: str, spring: bool
         batch = _shard(batch, n_devices)
     run = _batched_deform(settings.max_steps, search, settings.full_search_every,
                           settings.closest_point)
-    args = (batch, jnp.asarray(dome.sphere), jnp.asarray(dome.neighbours), jnp.asarray(edges),
-            params)
+    dtype = jnp.dtype(settings.precision) if jax.config.jax_enable_x64 else jnp.float32
+    fit_batch = batch._replace(points=jnp.asarray(batch.points, dtype))
+    args = (fit_batch, jnp.asarray(dome.sphere, dtype), jnp.asarray(dome.neighbours),
+            jnp.asarray(edges), params)
     t0 = time.perf_counter()
     compiled = run.lower(*args).compile()
     t1 = time.perf_counter()

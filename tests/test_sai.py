@@ -22,7 +22,7 @@ from fowljax.io.saifile import SaiFileError, load_sai
 from fowljax.mesh import Mesh
 from fowljax.sai import angle_colors, fit_sais, write_sai_outputs
 
-FAST = dataclasses.replace(load_settings().sai, dome_level=3, max_steps=300)
+FAST = dataclasses.replace(load_settings().sai, dome_level=3, max_steps=300, precision="float64")
 
 
 @pytest.fixture(scope="module")
@@ -147,7 +147,7 @@ from fowljax.sai import fit_sais
 assert len(jax.devices()) == 2, jax.devices()
 names = ["G.FortisA", "T.BicolorA", "C.flaveolaA"]
 meshes = [(n, load_mesh({str(data_dir)!r} + "/finch-skulls/" + n + ".stl")) for n in names]
-sai = dataclasses.replace(load_settings().sai, dome_level=2, max_steps=100)
+sai = dataclasses.replace(load_settings().sai, dome_level=2, max_steps=100, precision="float64")
 fits = fit_sais(meshes, sai)
 assert fits[0].params["devices"] == 2
 np.save({str(tmp_path / "sharded.npy")!r}, np.stack([f.positions for f in fits]))
@@ -159,7 +159,8 @@ np.save({str(tmp_path / "sharded.npy")!r}, np.stack([f.positions for f in fits])
     assert result.returncode == 0, result.stderr[-2000:]
     names = ["G.FortisA", "T.BicolorA", "C.flaveolaA"]
     meshes = [(n, load_mesh(data_dir / "finch-skulls" / f"{n}.stl")) for n in names]
-    sai = dataclasses.replace(load_settings().sai, dome_level=2, max_steps=100)
+    sai = dataclasses.replace(load_settings().sai, dome_level=2, max_steps=100,
+                              precision="float64")
     single = np.stack([f.positions for f in fit_sais(meshes, sai)])
     sharded = np.load(tmp_path / "sharded.npy")
     np.testing.assert_allclose(sharded, single, atol=1e-6 * np.abs(single).max())
