@@ -1,8 +1,9 @@
 """The main job: a cohort (built-in phantoms or a folder of meshes) through every stage to a
 report, resumable and failure-tolerant.
 
-Stages, in order (``STAGES``): ``cohort`` (always), then ``sai`` (fit the 2-simplex mesh,
-write each SAI) and ``report``. Each unit of work (one specimen in one stage) is written
+Stages, in order (``STAGES``): ``cohort`` (always), ``section`` (cross-section profiles,
+their features, PCA and clustering; thesis ch. 3), ``sai`` (fit the 2-simplex mesh, write
+each SAI) and ``report``. Each unit of work (one specimen in one stage) is written
 atomically under a content key of its inputs and parameters (:mod:`fowljax.store`): a
 re-run reuses finished work, an interrupted run resumes, and a specimen that fails is
 recorded with its reason while the others go on. ``out/run.json`` records settings,
@@ -34,7 +35,7 @@ from .store import Store, content_key
 
 __all__ = ["STAGES", "RunSummary", "StageError", "run", "cohort_table"]
 
-STAGES = ("sai", "report")
+STAGES = ("section", "sai", "report")
 
 
 class StageError(FowljaxError):
@@ -115,6 +116,9 @@ def run(settings: Settings, out_dir: str | os.PathLike = "results", *,
     unknown = sorted(set(stages) - set(STAGES)) + sorted(set(redo) - set(STAGES))
     if unknown:
         raise StageError(f"unknown stage {unknown[0]!r}; stages: {', '.join(STAGES)}")
+    import jax
+
+    jax.config.update("jax_enable_x64", True)  # Jacobi, NURBS, ICP; SAI fits keep float32
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     ctx = _Context(settings, out, log, progress, frozenset(redo))
@@ -219,6 +223,59 @@ def _analysis_meshes(ctx: _Context) -> list[Specimen]:
     return list(ctx.cohort)
 
 
+# --- section -----------------------------------------------------------------------------
+
+SECTION_FEATURES = ("heights", "curvatures", "size_free_heights", "semilandmarks")
+
+
+def _stage_section(ctx: _Context) -> None:
+    """Profiles and features of every specimen (one batched NURBS fit; the semilandmarks'
+    Procrustes superimposition spans the cohort, so the stage is one unit), then PCA and
+    clustering of each feature set into ``section/FEATURES/``."""
+    from .cluster import cluster_features, cluster_options, write_cluster_outputs
+    from .section import profile_specimens, write_profile_outputs
+
+    settings = ctx.settings.section
+    store = ctx.store("section")
+    specimens = _analysis_meshes(ctx)
+    key = content_key("section", [ctx.keys[s.name] for s in specimens], settings)
+    manifest = None if "section" in ctx.redo else store.load("section", key)
+    if manifest is None:
+        with ctx.progress_bar("section", len(specimens)) as bar:
+            results = profile_specimens([(s.name, s.mesh) for s in specimens], settings)
+            bar.update(n=len(specimens))
+        files = write_profile_outputs(results, store.root / "profiles",
+                                      degree=settings.nurbs_degree)
+        groups = dict(zip(ctx.cohort.names, ctx.cohort.groups))
+        ok = [r for r in results if r.ok]
+        info = {"failed": {r.name: r.reason for r in results if not r.ok}, "trees": {}}
+        if len(ok) >= 3:
+            options = cluster_options(settings)
+            options["n_components"] = min(options["n_components"], len(ok) - 1)
+            for feature in SECTION_FEATURES:
+                x = np.stack([np.asarray(getattr(r, feature)).reshape(-1) for r in ok])
+                result = cluster_features([r.name for r in ok], x,
+                                          groups=[groups[r.name] for r in ok], **options)
+                files += write_cluster_outputs(result, store.root / feature,
+                                               title=f"{feature} ({result.linkage})")
+                info["trees"][feature] = {"ari": result.ari, "loo_accuracy": result.loo_accuracy,
+                                          "inversions": result.inversions}
+        manifest = store.commit("section", key, files, info)
+        counts = {"done": len(ok), "reused": 0, "failed": len(results) - len(ok)}
+    else:
+        counts = {"done": 0, "reused": len(specimens) - len(manifest["info"]["failed"]),
+                  "failed": len(manifest["info"]["failed"])}
+    for name, reason in manifest["info"]["failed"].items():
+        ctx.fail(name, "section", reason)
+    ctx.stages["section"] = counts
+    ctx.record["section"] = manifest["info"]["trees"]
+    for feature, t in manifest["info"]["trees"].items():
+        ctx.log(f"section: {feature:<18} ARI {t['ari']:.3f}, leave-one-out accuracy "
+                f"{t['loo_accuracy']:.3f}")
+    ctx.log(f"section: {counts['done'] + counts['reused']} profiles ({counts['reused']} "
+            f"reused), {counts['failed']} failed; wrote {store.root}")
+
+
 # --- sai ---------------------------------------------------------------------------------
 
 def _stage_sai(ctx: _Context) -> None:
@@ -274,4 +331,4 @@ def _stage_report(ctx: _Context) -> None:
     ctx.log(f"report: wrote {path}")
 
 
-_STAGE_FUNCTIONS = {"sai": _stage_sai, "report": _stage_report}
+_STAGE_FUNCTIONS = {"section": _stage_section, "sai": _stage_sai, "report": _stage_report}

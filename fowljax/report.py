@@ -37,6 +37,25 @@ class Section:
 SECTIONS = (
     Section("Cohort", "The specimens, their groups and mesh facts (size: cube root of the "
             "volume).", tables=("meshes.csv",)),
+    Section("Profile curves (thesis 3.1.1-3.1.3)",
+            "Each specimen's characteristic plane (rule and mirror-asymmetry scores of the "
+            "three PCA planes), mid-sagittal section, outer profile, horizontal line and "
+            "least-squares NURBS.", figures=("section/profiles/*.profile.png",)),
+    *(Section(title, text, tables=(f"section/{name}/pca.csv", f"section/{name}/variance.csv",
+                                   f"section/{name}/agreement.csv"),
+              figures=(f"section/{name}/eigenvectors.png", f"section/{name}/scatter.png",
+                       f"section/{name}/dendrogram.png"))
+      for name, title, text in (
+          ("heights", "Heights (Table 3.1, Fig. 3.8-3.10)",
+           "100 heights of the profile above the horizontal line: PCA proportions, the "
+           "variance decomposition (eq. 3.13-3.14), eigenvectors, PC1-PC2 scores and the "
+           "centroid-linkage tree of the weighted scores with bootstrap support."),
+          ("curvatures", "Curvatures (Tables 3.2-3.3, Fig. 3.11-3.14)",
+           "100 turning-angle curvatures on 110 arc-length samples: as above."),
+          ("size_free_heights", "Size-free heights (beyond the thesis)",
+           "Heights divided by the horizontal line's length."),
+          ("semilandmarks", "Profile semilandmarks (beyond the thesis)",
+           "The curve resampled at equal arc length, Procrustes-superimposed."))),
     Section("Spherical Attribute Images (thesis 4.3, 4.8.1)",
             "Each specimen's fitted 2-simplex mesh and its SAI sphere coloured by simplex "
             "angle (red convex, blue concave); steps and final errors as fractions of the "
