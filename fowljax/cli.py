@@ -166,6 +166,20 @@ def _cmd_scan(args) -> int:
     return 0
 
 
+def _cmd_merge(args) -> int:
+    from .config import load_settings
+    from .merge import merge_directory
+
+    _enable_x64()
+    result = merge_directory(args.directory, args.conf, args.output,
+                             load_settings(args.config).merge, voxel=args.voxel,
+                             units_per_mm=args.units_per_mm)
+    mesh, stats = result.mesh, result.stats
+    print(f"merged into {mesh.n_vertices} vertices, {mesh.n_triangles} triangles "
+          f"(voxel {stats.voxel:.4g}); wrote {args.output}")
+    return 0
+
+
 def _cmd_run(args) -> int:
     from .config import load_settings
     from .pipeline import STAGES, run
@@ -280,6 +294,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None, help="seed of the virtual rig's noise")
     _add_config(p)
     p.set_defaults(func=_cmd_scan)
+
+    p = sub.add_parser("merge", help="fuse aligned range images into one mesh",
+                       description="Volumetric signed-distance fusion (Curless & Levoy; thesis "
+                                   "2.3) of the scans a .conf lists, at its poses, in a sparse "
+                                   "band of voxel blocks; marching cubes; small fragments "
+                                   "dropped.")
+    p.add_argument("directory", type=Path, metavar="DIR")
+    p.add_argument("--conf", required=True, type=Path, metavar="POSES.conf")
+    p.add_argument("-o", "--output", required=True, type=Path, metavar="MESH.ply")
+    p.add_argument("--voxel", type=float, default=None, metavar="SIZE",
+                   help="voxel size in the data's units (default: the config's voxel_size_mm "
+                        "times --units-per-mm)")
+    p.add_argument("--units-per-mm", type=float, default=1.0, metavar="F",
+                   help="data units per mm (the Stanford bunny, in metres: 0.001)")
+    _add_config(p)
+    p.set_defaults(func=_cmd_merge)
 
     p = sub.add_parser("run", help="the main job (default: on the built-in cohort)",
                        description="Run the pipeline on the built-in cohort, or on a folder of "

@@ -5,7 +5,6 @@ import shutil
 import subprocess
 import sys
 
-import pytest
 import trimesh
 
 from fowljax.cli import main
@@ -101,13 +100,3 @@ def test_run_on_a_folder_with_a_corrupt_mesh_names_it_and_exits_1(data_dir, tmp_
     assert "3 specimens in 2 groups" in captured.out
     rows = list(csv.DictReader((tmp_path / "out" / "meshes.csv").open()))
     assert [r["name"] for r in rows] == ["G.FortisA", "G.FortisB", "T.BicolorA"]
-
-
-@pytest.mark.slow
-def test_main_job_on_the_built_in_cohort(tmp_path, capsys):
-    out = tmp_path / "results"
-    assert main(["run", "-o", str(out)]) == 0
-    assert len(list((out / "cohort").glob("*.ply"))) == 24
-    rows = list(csv.DictReader((out / "meshes.csv").open()))
-    assert len(rows) == 24 and {r["genus"] for r in rows} == {"2"}
-    assert "24 specimens in 5 groups" in capsys.readouterr().out

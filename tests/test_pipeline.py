@@ -112,6 +112,7 @@ def _mini_configs(tmp_path):
     spec = spec.replace("voxel_size_mm = 0.45", "voxel_size_mm = 0.9")
     (tmp_path / "cohort.toml").write_text(spec)
     (tmp_path / "mini.toml").write_text(
+        "[section]\nbootstrap_replicates = 50\n"
         "[sai]\ndome_level = 2\nmax_steps = 150\n[run]\nsai_batch_size = 2\n")
     return tmp_path / "cohort.toml", tmp_path / "mini.toml"
 
@@ -172,3 +173,25 @@ def test_killed_run_resumes_without_redoing_finished_specimens(tmp_path, float32
     assert whole.keys() == again.keys() and len(whole) == 10
     for name in whole:
         np.testing.assert_allclose(again[name], whole[name], rtol=0, atol=1e-9, err_msg=name)
+
+
+@pytest.mark.slow
+def test_main_job_end_to_end_writes_every_stage_and_a_report_that_loads(tmp_path):
+    from fowljax.cli import main
+
+    spec, config = _mini_configs(tmp_path)
+    out = tmp_path / "results"
+    assert main(["run", "-o", str(out), "--config", str(config), "--cohort-spec", str(spec),
+                 "--progress", "lines"]) == 0
+    assert len(list((out / "cohort").glob("*.ply"))) == 10
+    for feature in ("heights", "curvatures"):
+        for name in ("pca.csv", "variance.csv", "tree.nwk", "dendrogram.png"):
+            assert (out / "section" / feature / name).is_file(), (feature, name)
+    assert len(list((out / "sai").glob("*.sai.npz"))) == 10
+    record = json.loads((out / "run.json").read_text())
+    assert set(record["timings_s"]) >= {"cohort", "section", "sai"}
+    assert record["seeds"]["cohort"] == 2004 and record["versions"]["jax"]
+    assert record["specimens"]["gifu01"]["sai"]["result"] in ("successful", "max_steps_reached")
+    view = render_in_chromium(out / "report.html", tmp_path)
+    loaded, total = map(int, view["figures"].split("/"))
+    assert view["errors"] == "0" and loaded == total and total >= 10 + 10 + 12

@@ -1,0 +1,440 @@
+"""Volumetric signed-distance fusion of aligned range images (thesis 2.3; SPEC 1).
+
+Per voxel centre x and view k (sensor-to-world pose ``[R_k t_k]``, voxel in the sensor frame
+``x_k = R_k^T (x - t_k)``) the view's signed distance is the distance to the tangent plane of
+the surface that view measured on the voxel's line of sight,
+
+    d_k(x) = (x_k - p) . n        (n the unit normal, oriented toward the sensor),
+
+so d > 0 in front of the surface (seen-empty space) and d < 0 behind it. The fused field is
+the weighted mean of the truncated distances (Curless & Levoy 1996; Wheeler, Sato & Ikeuchi
+1998, whose consensus surfaces also use the distance to each view's surface):
+
+    D(x) = sum_k w_k d_k / sum_k w_k    over the views with |d_k| < max(T cos(theta_k), 2 voxels),
+    w_k  = cos(theta_k) * max(0.05, min(1, 2 (1 - r_k / T))),    r_k = |d_k| / cos(theta_k),
+
+theta the angle between the line of sight and n, so grazing views count little (views with
+cos theta below ``cos_min`` not at all). The band is cut on r, the distance *along the line
+of sight* (Curless & Levoy's ray distance): a voxel just outside a convex surface that a
+grazing view sees only through the body (its ray has crossed a chord of the object) lies far
+behind that view's surface along the ray, and must not be called "inside" by it. The band
+itself stays at least 2 voxels thick along the normal (every cube that the surface crosses
+has its corners within sqrt(3) voxels of it, so a region seen only at grazing angles still
+closes), but beyond T along the ray a view keeps only 5 % of its weight: it fills in where
+no other view looks and is outvoted where one does. The taper brings each view's weight down
+over the outer half of its band, so a band edge makes almost no step in D. The zero set
+of D is the merged surface; ``W = sum_k w_k`` > 0 marks the voxels some view saw.
+
+Why a plane image, not the pixel grid. Projective fusion projects x_k into the view's pixel
+grid, which needs the sensor's intrinsics. The Stanford Cyberware grids state none and are not
+pinhole images (x is an orthographic sweep, alternate rows are interlaced half a column apart,
+only y is perspective), so each view is resampled on its own regular *lateral* grid instead:
+an orthographic sensor (``focal = 0``) uses the sight frame's (y_1, y_2), a perspective one
+(viewpoint c) the pinhole coordinates ``focal (y_1, y_2) / (-y_3)``, with ``y = S (x_k - c)``
+and S the rotation taking the sensor frame to the sight frame (+z toward the sensor). Every
+valid point is splatted onto the 2 x 2 lateral nodes nearest to it; each node gets the plane
+through the Gaussian-weighted mean (sigma = ``sigma_cells`` cells) of the points within one
+cell of it along each lateral axis, with their normalised mean normal, using only the points
+on the layer of the laterally nearest one (within ``layer_cells`` cells along its normal), so
+a silhouette never mixes a near surface with one behind it. A node is valid when its nearest
+point lies within one cell. A voxel takes the plane of the node under it; the plane
+extrapolates to the voxel's own lateral position, so the lookup error is second order in the
+node spacing, and the small average smooths the scanner's noise a little. (Measured on the
+bunny: 0.053 mm mean symmetric distance to ``bun_zipper.ply`` at 0.5 mm voxels.)
+
+Sparse band. Space is cut into blocks of ``BLOCK_EDGE``^3 voxels, indexed on a dense grid of
+*blocks* (1/512 the cells of the voxel grid); a block is allocated when a view's valid point
+lies within T of it (per point, the blocks that its cube ``[p - T, p + T]`` touches), and each
+(view, block) pair is fused only there. Block and pair lists have fixed capacities with
+overflow flags and true counts (jax-md style: the host reallocates with the counts); fusion is
+a bounded loop over chunks of pairs, so memory is O(blocks x 512 + chunk x 512).
+:func:`grid_geometry` (normals, lateral coordinates) and :func:`block_tiles` (the 9^3 tiles
+marching cubes reads) are the host stage's array work, jitted.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float, Int
+
+from ._results import RESULTS
+from ._safe import safe_div, safe_normalize
+
+__all__ = ["BLOCK_EDGE", "FusionViews", "PlaneImages", "BlockAllocation", "FusionSolution",
+           "lateral_coordinates", "plane_images", "allocate_blocks",
+           "fuse_blocks", "fusion_weight", "block_corners", "grid_geometry", "block_tiles"]
+
+BLOCK_EDGE = 8
+"""Voxels along each edge of a block (512 voxels a block)."""
+
+_BLOCK_VOXELS = BLOCK_EDGE**3
+
+
+class FusionViews(NamedTuple):
+    """A padded batch of V views of at most N points, prepared on the host.
+
+    ``points`` (V, N, 3) in each sensor frame; ``normals`` (V, N, 3) unit, toward the sensor;
+    ``valid`` (V, N) real points with a normal; ``pose`` (V, 4, 4) sensor-to-world;
+    ``to_sight`` (V, 3, 3) rotation S, sensor frame to sight frame (its +z toward the sensor);
+    ``centre`` (V, 3) viewpoint in the sensor frame (unused when orthographic);
+    ``focal`` (V,) > 0 perspective (lateral = focal y_12 / -y_3), 0 orthographic (y_12);
+    ``lateral_origin`` (V, 2) corner of the lateral grid; ``cell`` (V,) lateral cell size.
+    """
+
+    points: Float[Array, "V N 3"]
+    normals: Float[Array, "V N 3"]
+    valid: Bool[Array, "V N"]
+    pose: Float[Array, "V 4 4"]
+    to_sight: Float[Array, "V 3 3"]
+    centre: Float[Array, "V 3"]
+    focal: Float[Array, " V"]
+    lateral_origin: Float[Array, "V 2"]
+    cell: Float[Array, " V"]
+
+
+class PlaneImages(NamedTuple):
+    """Per view and lateral node (row-major over (Gu, Gv)): ``planes`` (V, Gu*Gv, 5), the
+    node's plane in the *world* frame, ``n . x = offset`` (unit normal n (3) toward the
+    sensor, offset (1)), and the cos of its sight angle (0 where the node is not valid)."""
+
+    planes: Float[Array, "V G 5"]
+
+
+class BlockAllocation(NamedTuple):
+    """Blocks of the sparse band on a dense (cx, cy, cz) grid of blocks.
+
+    ``coords`` (B, 3) int32 block indices (block b covers voxels ``coords[b] * 8 + 0..7``);
+    ``lookup`` (cx*cy*cz,) int32 block id of each grid cell, -1 where none (ids >= B when
+    ``block_overflow``); ``n_blocks`` true count; ``pair_view``, ``pair_block`` (P,) the
+    (view, block) pairs to fuse, padded with view 0 and block B; ``n_pairs`` true count.
+    """
+
+    coords: Int[Array, "B 3"]
+    lookup: Int[Array, " C"]
+    n_blocks: Int[Array, ""]
+    pair_view: Int[Array, " P"]
+    pair_block: Int[Array, " P"]
+    n_pairs: Int[Array, ""]
+    block_overflow: Bool[Array, ""]
+    pair_overflow: Bool[Array, ""]
+
+
+class FusionSolution(eqx.Module):
+    """The fused field on the allocated blocks: ``sdf`` (B, 512) weighted mean distance D
+    (0 where unseen), ``weight`` (B, 512) sum of weights W, voxels in C order over the
+    block's (x, y, z) offsets; ``result`` :class:`RESULTS` (``degenerate_input`` when no
+    view has a valid point, ``nonfinite`` when D is not finite)."""
+
+    sdf: Float[Array, "B 512"]
+    weight: Float[Array, "B 512"]
+    result: Int[Array, ""]
+
+
+def lateral_coordinates(x: Float[Array, "3"], to_sight: Float[Array, "3 3"],
+                        centre: Float[Array, "3"], focal: Float[Array, ""]
+                        ) -> tuple[Float[Array, "2"], Bool[Array, ""]]:
+    """Lateral position of one sensor-frame point and whether it is in front of a
+    perspective sensor: ``y = S (x - c)``; ``y_12`` (orthographic, focal = 0) or
+    ``focal y_12 / -y_3`` (perspective)."""
+    y = to_sight @ (x - centre)
+    persp = focal > 0
+    depth = -y[2]
+    scale = jnp.where(persp, safe_div(focal, depth), 1.0)
+    return y[:2] * scale, jnp.logical_or(~persp, depth > 0)
+
+
+def _sight_direction(x, to_sight, centre, focal):
+    """Unit vector from a sensor-frame point toward the sensor."""
+    return jnp.where(focal > 0, safe_normalize(centre - x), to_sight[2])
+
+
+def _plane_image(points, normals, valid, pose, to_sight, centre, focal, origin, cell, *,
+                 dims, sigma_cells, layer_cells):
+    """The plane image of one view (see the module docstring), (Gu*Gv, 5), by splatting:
+    every point reaches the 2 x 2 nodes nearest to it (so a node sees the points within one
+    cell of it along each lateral axis). Pass 1 finds each node's laterally
+    nearest point (scatter-min), pass 2 adds the Gaussian-weighted points on its layer."""
+    n = points.shape[0]
+    gu, gv = dims
+    g = gu * gv
+    q, front = jax.vmap(lateral_coordinates, in_axes=(0, None, None, None))(
+        points, to_sight, centre, focal)
+    ok_pt = valid & front
+    t = (q - origin) / cell
+    ij = jnp.floor(t).astype(jnp.int32)
+    side = jnp.where(t - ij < 0.5, -1, 1)  # toward the nearer neighbour, per axis
+    off = jnp.array([(0, 0), (0, 1), (1, 0), (1, 1)], dtype=jnp.int32)
+    nij = ij[:, None, :] + off[None] * side[:, None, :]  # (N, 4, 2): the 2 x 2 nearest nodes
+    inside = (ok_pt[:, None] & (nij[..., 0] >= 0) & (nij[..., 0] < gu) & (nij[..., 1] >= 0)
+              & (nij[..., 1] < gv))
+    node = jnp.where(inside, nij[..., 0] * gv + nij[..., 1], g)  # (N, 4), g = none
+    centre_q = origin + (nij.astype(q.dtype) + 0.5) * cell
+    l2 = jnp.sum((q[:, None, :] - centre_q) ** 2, axis=-1)
+    l2 = jnp.where(inside, l2, jnp.inf)
+    best = jnp.full(g, jnp.inf, q.dtype).at[node].min(l2, mode="drop")
+    pid = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[:, None], node.shape)
+    is_best = inside & (l2 <= best[jnp.minimum(node, g - 1)])
+    ref = jnp.full(g, n, jnp.int32).at[jnp.where(is_best, node, g)].min(pid, mode="drop")
+    ref_safe = jnp.minimum(ref, n - 1)
+    p_ref, n_ref = points[ref_safe], normals[ref_safe]  # (G, 3)
+    nn = jnp.minimum(node, g - 1)
+    offset = jnp.sum((points[:, None, :] - p_ref[nn]) * n_ref[nn], axis=-1)  # (N, 4)
+    same = inside & (jnp.abs(offset) <= layer_cells * cell)
+    sigma2 = (sigma_cells * cell) ** 2
+    w = jnp.where(same, jnp.exp(-jnp.where(same, l2, 0.0) / (2.0 * sigma2)), 0.0)
+    acc = jnp.concatenate([w[..., None] * points[:, None, :], w[..., None] * normals[:, None, :],
+                           w[..., None]], axis=-1)  # (N, 4, 7)
+    acc = jnp.zeros((g, 7), points.dtype).at[node].add(acc, mode="drop")
+    wsum = acc[:, 6]
+    p_node = safe_div(acc[:, :3], wsum[:, None])
+    n_node = safe_normalize(acc[:, 3:6])
+    ok = (best <= cell * cell) & (wsum > 0)
+    sight = jax.vmap(_sight_direction, in_axes=(0, None, None, None))(p_node, to_sight,
+                                                                      centre, focal)
+    cos = jnp.where(ok, jnp.sum(n_node * sight, axis=-1), 0.0)
+    rot, trans = pose[:3, :3].astype(points.dtype), pose[:3, 3].astype(points.dtype)
+    n_world = n_node @ rot.T
+    offset = jnp.sum(n_world * (p_node @ rot.T + trans), axis=-1)
+    return jnp.concatenate([n_world, offset[:, None], cos[:, None]], axis=-1)
+
+
+@eqx.filter_jit
+def plane_images(views: FusionViews, dims: tuple[int, int], *, sigma_cells: float = 0.5,
+                 layer_cells: float = 1.0) -> PlaneImages:
+    """Every view's plane image on a common (Gu, Gv) lateral grid, one view at a time
+    (``lax.map``: memory O(Gu Gv + 9N) per view)."""
+    dims = (int(dims[0]), int(dims[1]))
+
+    def one(args):
+        return _plane_image(*args, dims=dims, sigma_cells=sigma_cells,
+                            layer_cells=layer_cells)
+
+    planes = jax.lax.map(one, (views.points, views.normals, views.valid, views.pose,
+                               views.to_sight,
+                               views.centre, views.focal, views.lateral_origin, views.cell))
+    return PlaneImages(planes)
+
+
+@eqx.filter_jit
+def allocate_blocks(views: FusionViews, origin: Float[Array, "3"], voxel: Float[Array, ""],
+                    radius: Float[Array, ""], dims: tuple[int, int, int], capacity: int,
+                    pair_capacity: int, corners: int) -> BlockAllocation:
+    """Blocks within ``radius`` of each view's valid points (world frame), on the dense
+    ``dims`` grid of blocks whose corner is ``origin``; ``corners`` per axis must be at least
+    ceil(2 radius / block size) + 1 (the host passes it; it is static)."""
+    cx, cy, cz = (int(d) for d in dims)
+    n_cells = cx * cy * cz
+    size = voxel * BLOCK_EDGE
+    world = (jnp.einsum("vij,vnj->vni", views.pose[:, :3, :3], views.points)
+             + views.pose[:, None, :3, 3])
+    lo = jnp.floor((world - radius - origin) / size).astype(jnp.int32)
+    hi = jnp.floor((world + radius - origin) / size).astype(jnp.int32)
+    n_views = world.shape[0]
+    occupied = jnp.zeros((n_views, n_cells), dtype=bool)
+    view_ix = jnp.broadcast_to(jnp.arange(n_views)[:, None], views.valid.shape)
+    dmax = jnp.array([cx, cy, cz], dtype=jnp.int32)
+    for a in range(corners):
+        for b in range(corners):
+            for c in range(corners):
+                idx = lo + jnp.array([a, b, c], dtype=jnp.int32)
+                ok = (views.valid & jnp.all(idx <= hi, axis=-1) & jnp.all(idx >= 0, axis=-1)
+                      & jnp.all(idx < dmax, axis=-1))
+                flat = jnp.where(ok, (idx[..., 0] * cy + idx[..., 1]) * cz + idx[..., 2],
+                                 n_cells)
+                occupied = occupied.at[view_ix, flat].set(True, mode="drop")
+    any_view = jnp.any(occupied, axis=0)
+    n_blocks = jnp.sum(any_view, dtype=jnp.int32)
+    lookup = jnp.where(any_view, jnp.cumsum(any_view, dtype=jnp.int32) - 1, -1)
+    (cells,) = jnp.nonzero(any_view, size=capacity, fill_value=0)
+    coords = jnp.stack([cells // (cy * cz), (cells // cz) % cy, cells % cz], -1)
+    (pairs,) = jnp.nonzero(occupied.reshape(-1), size=pair_capacity, fill_value=0)
+    n_pairs = jnp.sum(occupied, dtype=jnp.int32)
+    real = jnp.arange(pair_capacity) < n_pairs
+    block = lookup[pairs % n_cells]
+    pair_block = jnp.where(real & (block < capacity), block, capacity).astype(jnp.int32)
+    pair_view = jnp.where(real, pairs // n_cells, 0).astype(jnp.int32)
+    return BlockAllocation(coords.astype(jnp.int32), lookup, n_blocks, pair_view, pair_block,
+                           n_pairs, n_blocks > capacity, n_pairs > pair_capacity)
+
+
+def fusion_weight(d: Float[Array, "*b"], cos: Float[Array, "*b"], truncation, cos_min,
+                  min_band, floor: float = 0.05) -> Float[Array, "*b"]:
+    """A view's weight for a voxel at signed distance d (to the plane, along its normal):
+    ``cos theta * max(floor, min(1, 2 (1 - r / T)))`` with ``r = |d| / cos theta`` the
+    distance along the line of sight, inside the band ``|d| < max(T cos theta, min_band)``
+    (at least ``min_band`` thick along the normal), 0 outside it or where
+    ``cos theta < cos_min``."""
+    ok = cos >= cos_min
+    c = jnp.where(ok, cos, 1.0)
+    r = jnp.abs(d) / c
+    taper = jnp.maximum(jnp.clip(2.0 * (1.0 - r / truncation), 0.0, 1.0), floor)
+    band = jnp.abs(d) < jnp.maximum(truncation * c, min_band)
+    return jnp.where(ok & band, cos * taper, 0.0)
+
+
+@eqx.filter_jit
+def fuse_blocks(views: FusionViews, images: PlaneImages, blocks: BlockAllocation,
+                origin: Float[Array, "3"], voxel: Float[Array, ""],
+                truncation: Float[Array, ""], lateral_dims: tuple[int, int], *,
+                chunk: int = 128, cos_min: float = 0.05) -> FusionSolution:
+    """The weighted truncated signed-distance mean D and weight W on every allocated block,
+    by a bounded loop over chunks of ``chunk`` (view, block) pairs (see the module
+    docstring). Voxel (i, j, k) of the global grid has centre ``origin + (i+.5, j+.5, k+.5)
+    voxel``."""
+    gu, gv = (int(d) for d in lateral_dims)
+    n_views, g = images.planes.shape[:2]
+    capacity = blocks.coords.shape[0]
+    dtype = images.planes.dtype
+    planes = images.planes.reshape(n_views * g, 5)
+    e = jnp.arange(BLOCK_EDGE, dtype=dtype) * jnp.asarray(voxel, dtype)
+    local = jnp.stack(jnp.meshgrid(e, e, e, indexing="ij"), -1).reshape(-1, 3)  # (512, 3)
+    n_pairs = blocks.pair_view.shape[0]
+    n_chunks = -(-n_pairs // chunk)
+    pad = n_chunks * chunk - n_pairs
+    pair_view = jnp.pad(blocks.pair_view, (0, pad))
+    pair_block = jnp.pad(blocks.pair_block, (0, pad), constant_values=capacity)
+    # World point x -> sight frame y = A x + b, A = S R^T, b = -S (R^T t + c); lateral node
+    # coordinates u = (y_12 [* focal / -y_3] - lateral_origin) / cell.
+    rot = views.pose[:, :3, :3].astype(dtype)
+    trans = views.pose[:, :3, 3].astype(dtype)
+    sight = views.to_sight.astype(dtype)
+    amat = jnp.einsum("vij,vkj->vik", sight, rot)
+    bvec = -jnp.einsum("vij,vj->vi", sight, jnp.einsum("vji,vj->vi", rot, trans)
+                       + views.centre.astype(dtype))
+    focal = views.focal.astype(dtype)
+    lat0 = views.lateral_origin.astype(dtype)
+    cell = views.cell.astype(dtype)
+    origin = jnp.asarray(origin, dtype)
+    half = 0.5 * jnp.asarray(voxel, dtype)
+    truncation = jnp.asarray(truncation, dtype)
+
+    def body(c, state):
+        s_sum, w_sum = state
+        pv = jax.lax.dynamic_slice_in_dim(pair_view, c * chunk, chunk)
+        pb = jax.lax.dynamic_slice_in_dim(pair_block, c * chunk, chunk)
+        corner = (origin + half + blocks.coords[jnp.minimum(pb, capacity - 1)].astype(dtype)
+                  * (BLOCK_EDGE * 2 * half))  # (c, 3) centre of the block's first voxel
+        a = amat[pv]  # (c, 3, 3)
+        yc = jnp.einsum("cij,cj->ci", a, corner) + bvec[pv]  # (c, 3)
+        y = [yc[:, None, i] + local[None, :, 0] * a[:, None, i, 0]
+             + local[None, :, 1] * a[:, None, i, 1] + local[None, :, 2] * a[:, None, i, 2]
+             for i in range(3)]  # 3 x (c, 512)
+        f = focal[pv][:, None]
+        persp = f > 0
+        scale = jnp.where(persp, safe_div(f, -y[2]), 1.0)
+        iu = jnp.floor((y[0] * scale - lat0[pv, None, 0]) / cell[pv, None]).astype(jnp.int32)
+        iv = jnp.floor((y[1] * scale - lat0[pv, None, 1]) / cell[pv, None]).astype(jnp.int32)
+        inside = ((iu >= 0) & (iu < gu) & (iv >= 0) & (iv < gv) & (~persp | (y[2] < 0))
+                  & (pb < capacity)[:, None])
+        node = pv[:, None] * g + jnp.clip(iu, 0, gu - 1) * gv + jnp.clip(iv, 0, gv - 1)
+        plane = planes[node]  # (c, 512, 5)
+        d = (plane[..., 0] * (corner[:, None, 0] + local[None, :, 0])
+             + plane[..., 1] * (corner[:, None, 1] + local[None, :, 1])
+             + plane[..., 2] * (corner[:, None, 2] + local[None, :, 2]) - plane[..., 3])
+        w = jnp.where(inside, fusion_weight(d, plane[..., 4], truncation, cos_min,
+                                            2 * half * 2), 0.0)
+        s_sum = s_sum.at[pb].add(w * d, mode="drop")
+        w_sum = w_sum.at[pb].add(w, mode="drop")
+        return s_sum, w_sum
+
+    zeros = jnp.zeros((capacity, _BLOCK_VOXELS), dtype)
+    used_chunks = jnp.minimum(-(-blocks.n_pairs // chunk), n_chunks)
+    s_sum, w_sum = jax.lax.fori_loop(0, used_chunks, body, (zeros, zeros))
+    sdf = safe_div(s_sum, w_sum)
+    any_valid = jnp.any(views.valid)
+    result = jnp.where(~any_valid, RESULTS.degenerate_input,
+                       jnp.where(jnp.all(jnp.isfinite(sdf)), RESULTS.successful,
+                                 RESULTS.nonfinite))
+    return FusionSolution(sdf, w_sum, result.astype(jnp.int32))
+
+
+def block_corners(radius_voxels: float) -> int:
+    """Corners per axis that :func:`allocate_blocks` must try for a cube of half-side
+    ``radius_voxels`` voxels: ceil(2 r / 8) + 1."""
+    return int(math.ceil(2.0 * radius_voxels / BLOCK_EDGE)) + 1
+
+
+@eqx.filter_jit
+def grid_geometry(points: Float[Array, "V H W 3"], mask: Bool[Array, "V H W"],
+                  to_sight: Float[Array, "V 3 3"], centre: Float[Array, "V 3"],
+                  focal: Float[Array, " V"]):
+    """Per-pixel normals, lateral coordinates and grid spacings of padded range grids.
+
+    Normals as :func:`fowljax.rangeimage.grid_normals`: ``n = (P[r, c+1] - P[r, c-1]) x
+    (P[r+1, c] - P[r-1, c])`` normalised, flipped toward the sensor (the sight frame's +z for
+    an orthographic view, ``c - p`` for a perspective one), valid where the pixel and its four
+    neighbours are valid and n != 0. Returns ``normals`` (V, H, W, 3), ``normal_ok``
+    (V, H, W), lateral ``q`` (V, H, W, 2), and the lateral lengths of the valid row and
+    column grid steps, ``step_c`` (V, H, W-1) and ``step_r`` (V, H-1, W), NaN where either
+    end is invalid."""
+
+    def one(p, m, s, c, f):
+        du = p[1:-1, 2:] - p[1:-1, :-2]
+        dv = p[2:, 1:-1] - p[:-2, 1:-1]
+        n = jnp.cross(du, dv)
+        length = jnp.sqrt(jnp.sum(n * n, axis=-1))
+        inner = (m[1:-1, 1:-1] & m[1:-1, 2:] & m[1:-1, :-2] & m[2:, 1:-1] & m[:-2, 1:-1]
+                 & (length > 0))
+        n = jnp.where(inner[..., None], n / jnp.where(inner, length, 1.0)[..., None], 0.0)
+        pc = p[1:-1, 1:-1]
+        sight = jnp.where(f > 0, c - pc, s[2])
+        n = n * jnp.where(jnp.sum(n * sight, axis=-1) < 0, -1.0, 1.0)[..., None]
+        normals = jnp.zeros_like(p).at[1:-1, 1:-1].set(n)
+        ok = jnp.zeros(m.shape, bool).at[1:-1, 1:-1].set(inner)
+        q, front = jax.vmap(jax.vmap(lateral_coordinates, in_axes=(0, None, None, None)),
+                            in_axes=(0, None, None, None))(p, s, c, f)
+        good = m & front
+        step_c = jnp.where(good[:, 1:] & good[:, :-1],
+                           jnp.sqrt(jnp.sum((q[:, 1:] - q[:, :-1]) ** 2, axis=-1)), jnp.nan)
+        step_r = jnp.where(good[1:] & good[:-1],
+                           jnp.sqrt(jnp.sum((q[1:] - q[:-1]) ** 2, axis=-1)), jnp.nan)
+        return normals, ok & front, q, step_c, step_r
+
+    return jax.vmap(one)(points, mask, to_sight, centre, focal)
+
+
+@eqx.filter_jit
+def block_tiles(sdf: Float[Array, "B 512"], weight: Float[Array, "B 512"],
+                coords: Int[Array, "B 3"], lookup: Int[Array, " C"],
+                coarse: tuple[int, int, int], eps: Float[Array, ""]):
+    """Each block's 8^3 fused values and one voxel layer of its +x/+y/+z neighbours,
+    ``tiles`` (B, 9, 9, 9) float32 (NaN where unseen, W = 0, or not allocated; values within
+    ``eps`` of 0 moved to +-eps), and ``cubes`` (B, 8, 8, 8): the cubes whose eight corners
+    are seen and whose values change sign, i.e. those marching cubes must visit."""
+    cx, cy, cz = (int(c) for c in coarse)
+    b = sdf.shape[0]
+    d = jnp.where(jnp.abs(sdf) < eps, jnp.where(sdf < 0, -eps, eps), sdf)
+    d = jnp.where(weight > 0, d, jnp.nan).astype(jnp.float32).reshape(b, 8, 8, 8)
+    d = jnp.concatenate([d, jnp.full((1, 8, 8, 8), jnp.nan, jnp.float32)])  # row b: none
+
+    def neighbour(off):
+        n = coords + jnp.array(off, jnp.int32)
+        inside = jnp.all((n >= 0) & (n < jnp.array([cx, cy, cz])), axis=1)
+        flat = (n[:, 0] * cy + n[:, 1]) * cz + n[:, 2]
+        nid = jnp.where(inside, lookup[jnp.clip(flat, 0, cx * cy * cz - 1)], -1)
+        return d[jnp.where(nid >= 0, nid, b)]
+
+    x, y, z = neighbour((1, 0, 0)), neighbour((0, 1, 0)), neighbour((0, 0, 1))
+    xy, xz, yz = neighbour((1, 1, 0)), neighbour((1, 0, 1)), neighbour((0, 1, 1))
+    xyz = neighbour((1, 1, 1))
+    own = d[:b]
+    top = jnp.concatenate([own, x[:, :1]], axis=1)  # (b, 9, 8, 8)
+    top_y = jnp.concatenate([y[:, :, :1], xy[:, :1, :1]], axis=1)  # (b, 9, 1, 8)
+    t2 = jnp.concatenate([top, top_y], axis=2)  # (b, 9, 9, 8)
+    z_face = jnp.concatenate([jnp.concatenate([z[:, :, :, :1], xz[:, :1, :, :1]], axis=1),
+                              jnp.concatenate([yz[:, :, :1, :1], xyz[:, :1, :1, :1]],
+                                              axis=1)], axis=2)  # (b, 9, 9, 1)
+    tiles = jnp.concatenate([t2, z_face], axis=3)
+    lo = hi = tiles[:, :8, :8, :8]
+    for a in (0, 1):
+        for bb in (0, 1):
+            for c in (0, 1):
+                corner = tiles[:, a:a + 8, bb:bb + 8, c:c + 8]
+                lo, hi = jnp.minimum(lo, corner), jnp.maximum(hi, corner)  # NaN propagates
+    cubes = (lo < 0) & (hi > 0)
+    return tiles, cubes

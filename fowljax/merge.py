@@ -1,0 +1,424 @@
+"""Merging aligned range images into one mesh (thesis 2.3; SPEC 1): the host stage.
+
+:func:`merge_views` prepares the views for the JAX kernels of :mod:`fowljax.core.tsdf`
+(per-pixel normals from the grid, the lateral grid of each view, padded float32 batches),
+runs plane images -> block allocation -> fusion, reallocating a fixed-capacity structure
+when its overflow flag is raised (jax-md style: the kernels return the true counts), and
+extracts the zero level set of the fused distance D with scikit-image's marching cubes:
+
+- per allocated block, a 9^3 tile (the block and one voxel layer of its +x/+y/+z
+  neighbours), so every cube of the sparse band belongs to exactly one tile; all tiles go
+  through one ``marching_cubes`` call as a mosaic whose mask skips the cubes that straddle
+  two tiles and every cube with an unseen corner (W = 0), so no surface comes from empty or
+  unseen space;
+- vertices are identified by the global voxel edge they lie on (or the voxel they sit on),
+  which makes the pieces of neighbouring tiles one consistent, deduplicated mesh;
+- edge-connected pieces with fewer than ``min_fragment_fraction`` of the faces are dropped;
+  surfaces seen by a single view are kept (a voxel needs only one view's weight).
+
+Lengths are in the data's units; ``settings.voxel_size_mm`` is converted with
+``units_per_mm`` (1 for millimetre data, 1e-3 for the Stanford scans in metres), or ``voxel``
+gives the size directly in data units.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import pathlib
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.sparse
+import scipy.sparse.csgraph
+
+from .config import MergeSettings
+from .core import tsdf
+from .errors import FowljaxError
+from .mesh import Mesh, face_areas
+from .rangeimage import RangeImage, check_pose
+
+__all__ = ["MergeError", "MergeStats", "MergeResult", "merge_views", "merge_directory",
+           "extract_surface"]
+
+_E = tsdf.BLOCK_EDGE
+
+
+class MergeError(FowljaxError, ValueError):
+    """The views cannot be merged (none given, no valid point, a voxel size that does not
+    fit the data); the message names the views or the setting."""
+
+
+@dataclasses.dataclass(frozen=True)
+class MergeStats:
+    """What a merge used: ``voxel`` and ``truncation`` (data units); ``n_views``,
+    ``n_points`` (valid points with a normal); ``n_blocks`` allocated blocks of 8^3 voxels
+    and ``n_pairs`` (view, block) pairs fused; ``n_voxels_seen`` voxels with W > 0;
+    ``overflow``: some fixed capacity overflowed (and was reallocated ``reallocations``
+    times); ``fragments_dropped`` pieces removed; ``timings`` seconds per stage;
+    ``peak_device_bytes`` the largest float arrays the fusion held (sdf, weight, planes)."""
+
+    voxel: float
+    truncation: float
+    n_views: int
+    n_points: int
+    n_blocks: int
+    n_pairs: int
+    n_voxels_seen: int
+    overflow: bool
+    reallocations: int
+    fragments_dropped: int
+    timings: dict
+    peak_device_bytes: int
+
+
+@dataclasses.dataclass(frozen=True)
+class MergeResult:
+    """The merged ``mesh`` (:class:`fowljax.mesh.Mesh`, in world units) and its ``stats``."""
+
+    mesh: Mesh
+    stats: MergeStats
+
+
+def _round_up(n: int, m: int) -> int:
+    return max(m, -(-int(n) // m) * m)
+
+
+def _sight_frame(image: RangeImage) -> tuple[np.ndarray, np.ndarray, float]:
+    """(to_sight (3, 3), centre (3,), focal) of a view (see :mod:`fowljax.core.tsdf`)."""
+    if image.viewpoint is None:
+        return np.eye(3), np.zeros(3), 0.0
+    c = np.asarray(image.viewpoint, dtype=np.float64)
+    axis = c - image.sensor_points().mean(axis=0)
+    focal = float(np.linalg.norm(axis))
+    if focal == 0.0:
+        raise MergeError(f"view {image.name or '?'}: the viewpoint is at the points' centroid")
+    e3 = axis / focal
+    helper = np.eye(3)[int(np.argmin(np.abs(e3)))]
+    e1 = np.cross(helper, e3)
+    e1 /= np.linalg.norm(e1)
+    return np.stack([e1, np.cross(e3, e1), e3]), c, focal
+
+
+def _median_step(steps: np.ndarray) -> float:
+    s = steps[np.isfinite(steps) & (steps > 0)]
+    return float(np.median(s)) if s.size else np.nan
+
+
+def _prepare(views: list[RangeImage], poses: np.ndarray):
+    """The padded float32 :class:`tsdf.FusionViews` and the common lateral grid size.
+
+    Normals, lateral coordinates and grid steps come from :func:`tsdf.grid_geometry` on the
+    padded grids; each view's lateral cell is sqrt(median column step x median row step)."""
+    k = len(views)
+    h = max(v.shape[0] for v in views)
+    w = max(v.shape[1] for v in views)
+    grid = np.zeros((k, h, w, 3), np.float32)
+    gmask = np.zeros((k, h, w), bool)
+    to_sight = np.tile(np.eye(3, dtype=np.float32), (k, 1, 1))
+    centre = np.zeros((k, 3), np.float32)
+    focal = np.zeros(k, np.float32)
+    for i, view in enumerate(views):
+        hh, ww = view.shape
+        grid[i, :hh, :ww] = view.points
+        gmask[i, :hh, :ww] = view.mask
+        if view.n_points:
+            to_sight[i], centre[i], focal[i] = _sight_frame(view)
+    normals, ok, q, step_c, step_r = (np.asarray(a) for a in tsdf.grid_geometry(
+        grid, gmask, to_sight, centre, focal))
+    n_max = max(1, max(v.n_points for v in views))
+    pts = np.zeros((k, n_max, 3), np.float32)
+    nrm = np.zeros((k, n_max, 3), np.float32)
+    valid = np.zeros((k, n_max), bool)
+    lat_origin = np.zeros((k, 2), np.float32)
+    cell = np.ones(k, np.float32)
+    dims = np.ones((k, 2), np.int64)
+    for i in range(k):
+        m = gmask[i]
+        n = int(m.sum())
+        pts[i, :n], nrm[i, :n], valid[i, :n] = grid[i][m], normals[i][m], ok[i][m]
+        steps = [x for x in (_median_step(step_c[i]), _median_step(step_r[i])) if x > 0]
+        qv = q[i][ok[i]]
+        qv = qv[np.isfinite(qv).all(axis=1)]
+        if not steps or qv.size == 0:
+            valid[i] = False
+            continue
+        cell[i] = float(np.sqrt(np.prod(steps))) if len(steps) == 2 else steps[0]
+        lo, hi = qv.min(axis=0) - cell[i], qv.max(axis=0) + cell[i]
+        lat_origin[i] = lo
+        dims[i] = np.ceil((hi - lo) / cell[i]).astype(np.int64) + 1
+    lateral_dims = (_round_up(dims[:, 0].max(), 16), _round_up(dims[:, 1].max(), 16))
+    fv = tsdf.FusionViews(pts, nrm, valid, poses.astype(np.float32), to_sight, centre, focal,
+                          lat_origin, cell)
+    return fv, lateral_dims
+
+
+def merge_views(views: list[RangeImage], poses=None, settings: MergeSettings | None = None,
+                *, voxel: float | None = None, units_per_mm: float = 1.0,
+                block_capacity: int | None = None,
+                chunk: int = 128, max_reallocations: int = 4) -> MergeResult:
+    """Fuse aligned range images into one mesh (thesis 2.3; see the module docstring).
+
+    ``views``: the range images; ``poses`` (k, 4, 4) sensor-to-world poses replacing the
+    views' own (None: use ``view.pose``). ``settings``: :class:`fowljax.config.MergeSettings`
+    (voxel size in mm, truncation in voxels, fragment fraction); ``voxel`` overrides the
+    voxel size, in data units. ``block_capacity``: initial block capacity (grown with the
+    true counts on overflow, at most ``max_reallocations`` times); ``chunk``: (view, block) pairs
+    per fusion step. Raises :class:`MergeError` for no views, no valid point, or a voxel
+    size that does not fit the data.
+    """
+    t_start = time.perf_counter()
+    timings = {}
+    views = list(views)
+    if not views:
+        raise MergeError("no range images to merge")
+    for v in views:
+        if not isinstance(v, RangeImage):
+            raise ValueError(f"views must be RangeImage objects, got {type(v).__name__}")
+    if poses is None:
+        poses = np.stack([v.pose for v in views])
+    else:
+        poses = np.asarray(poses, dtype=np.float64)
+        if poses.shape != (len(views), 4, 4):
+            raise ValueError(f"poses must be ({len(views)}, 4, 4), got {poses.shape}")
+        poses = np.stack([check_pose(p, source=v.name or None) for p, v in zip(poses, views)])
+    if settings is None:
+        from .config import load_settings
+        settings = load_settings().merge
+    if voxel is None:
+        voxel = settings.voxel_size_mm * units_per_mm
+    voxel = float(voxel)
+    if not np.isfinite(voxel) or voxel <= 0:
+        raise MergeError(f"voxel size must be positive, got {voxel}")
+    truncation = settings.truncation_voxels * voxel
+    if sum(v.n_points for v in views) == 0:
+        names = ", ".join(v.name or "?" for v in views)
+        raise MergeError(f"no valid points in any of the {len(views)} views ({names})")
+
+    fv, lateral_dims = _prepare(views, poses)
+    n_points = int(fv.valid.sum())
+    if n_points == 0:
+        raise MergeError(f"none of the {len(views)} views has a valid point with a grid "
+                         f"normal (a pixel needs its four grid neighbours)")
+    world = np.einsum("vij,vnj->vni", poses[:, :3, :3], fv.points.astype(np.float64)) \
+        + poses[:, None, :3, 3]
+    wv = world[fv.valid]
+    lo, hi = wv.min(axis=0), wv.max(axis=0)
+    extent = float(np.max(hi - lo))
+    if voxel > 0.25 * max(extent, 1e-300):
+        raise MergeError(f"voxel size {voxel:g} is more than a quarter of the data's extent "
+                         f"{extent:g} (data units); check the units (units_per_mm) or pass "
+                         f"a smaller voxel")
+    if extent / voxel > 1e5:
+        raise MergeError(f"voxel size {voxel:g} is too small for the data's extent {extent:g} "
+                         f"(over 100000 voxels across); check the units")
+    block_size = voxel * _E
+    margin = truncation + block_size
+    origin = np.floor((lo - margin) / block_size) * block_size
+    coarse = tuple(_round_up(int(np.ceil((hi + margin - origin)[i] / block_size)) + 1, 4)
+                   for i in range(3))
+    timings["prepare"] = time.perf_counter() - t_start
+
+    reallocations, overflow = 0, False
+    t = time.perf_counter()
+    images = _dev(fv)
+    planes = tsdf.plane_images(images, lateral_dims)
+    jax.block_until_ready(planes.planes)
+    timings["plane_images"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    if block_capacity is None:
+        # Twice the scanned area (summed over the views) in block faces: a first guess.
+        area = float(np.sum(fv.valid.sum(axis=1) * fv.cell.astype(np.float64) ** 2))
+        block_capacity = _round_up(2 * area / block_size**2, 256)
+    corners = tsdf.block_corners(settings.truncation_voxels)
+    pair_capacity = _round_up(max(block_capacity * 4, 1024), chunk * 8)
+    for _ in range(max_reallocations + 1):
+        alloc = tsdf.allocate_blocks(images, jnp.asarray(origin, jnp.float32),
+                                     jnp.float32(voxel), jnp.float32(truncation), coarse,
+                                     block_capacity, pair_capacity, corners)
+        n_blocks, n_pairs = int(alloc.n_blocks), int(alloc.n_pairs)
+        if not (bool(alloc.block_overflow) or bool(alloc.pair_overflow)):
+            break
+        overflow, reallocations = True, reallocations + 1
+        block_capacity = max(block_capacity, _round_up(1.25 * n_blocks, 256))
+        pair_capacity = max(pair_capacity, _round_up(1.25 * n_pairs, chunk * 8))
+    else:
+        raise MergeError(f"block allocation still overflows ({n_blocks} blocks, "
+                         f"{n_pairs} pairs)")
+    timings["allocate"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    sol = tsdf.fuse_blocks(images, planes, alloc, jnp.asarray(origin, jnp.float32),
+                           jnp.float32(voxel), jnp.float32(truncation), lateral_dims,
+                           chunk=chunk)
+    sdf = np.asarray(sol.sdf)[:n_blocks]
+    weight = np.asarray(sol.weight)[:n_blocks]
+    timings["fuse"] = time.perf_counter() - t
+    result = int(sol.result)
+    if result != 0:
+        from .core._results import RESULTS
+        raise MergeError(f"fusion failed: {RESULTS(result).message}")
+
+    t = time.perf_counter()
+    coords = np.asarray(alloc.coords)[:n_blocks]
+    lookup = np.asarray(alloc.lookup)
+    vertices, faces = extract_surface(sdf, weight, coords, lookup, coarse, voxel, truncation)
+    if len(faces) == 0:
+        raise MergeError("the fused field has no zero crossing in the seen voxels "
+                         "(no surface); check the poses and the voxel size")
+    vertices = origin + (vertices + 0.5) * voxel
+    # Marching cubes makes a few zero-area faces (vertices on a voxel, or collinear ones);
+    # drop them with mesh_from_arrays's own rule so that it has nothing to repair.
+    diag = float(np.linalg.norm(np.ptp(vertices, axis=0)))
+    faces = faces[face_areas(vertices, faces) > 1e-12 * diag**2]
+    faces, dropped = _drop_fragments(faces, len(vertices), settings.min_fragment_fraction)
+    mesh = _surface_mesh(vertices, faces)
+    timings["extract"] = time.perf_counter() - t
+    timings["total"] = time.perf_counter() - t_start
+    stats = MergeStats(
+        voxel=voxel, truncation=truncation, n_views=len(views), n_points=n_points,
+        n_blocks=n_blocks, n_pairs=n_pairs, n_voxels_seen=int(np.count_nonzero(weight > 0)),
+        overflow=overflow, reallocations=reallocations, fragments_dropped=dropped,
+        timings=timings,
+        peak_device_bytes=int(2 * sol.sdf.nbytes + planes.planes.nbytes))
+    return MergeResult(mesh, stats)
+
+
+def _dev(fv: tsdf.FusionViews) -> tsdf.FusionViews:
+    return tsdf.FusionViews(*(jnp.asarray(a) for a in fv))
+
+
+def _drop_fragments(faces: np.ndarray, n_vertices: int, fraction: float
+                    ) -> tuple[np.ndarray, int]:
+    """Faces without the edge-connected pieces (faces meeting only at a vertex are apart,
+    as in :func:`fowljax.mesh.face_components`) holding fewer than ``fraction`` x all faces;
+    and how many pieces were dropped."""
+    f = len(faces)
+    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    key = e[:, 0] * np.int64(n_vertices) + e[:, 1]
+    order = np.argsort(key)
+    same = key[order[1:]] == key[order[:-1]]  # consecutive copies of one edge
+    a, b = order[:-1][same] % f, order[1:][same] % f
+    graph = scipy.sparse.coo_matrix((np.ones(len(a), np.int8), (a, b)), shape=(f, f))
+    n, labels = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    sizes = np.bincount(labels, minlength=n)
+    keep = sizes >= fraction * f
+    n_dropped = int(np.count_nonzero(~keep))
+    if n_dropped == 0:
+        return faces, 0
+    return faces[keep[labels]], n_dropped
+
+
+def _surface_mesh(vertices: np.ndarray, faces: np.ndarray) -> Mesh:
+    """The :class:`Mesh` of the extracted surface, unused vertices dropped.
+
+    The extraction guarantees what :func:`fowljax.mesh.mesh_from_arrays` checks and repairs
+    (finite vertices, faces (F, 3) in range, no zero-area face under its own area rule,
+    no duplicate face: every cube belongs to one tile), so the Mesh is built directly; with
+    numpy 2.4 the ``np.unique`` calls in ``mesh_from_arrays`` alone cost over a second on the
+    0.5 mm bunny. tests/test_merge.py checks that ``mesh_from_arrays`` repairs nothing.
+    """
+    used = np.zeros(len(vertices), bool)
+    used[faces.ravel()] = True
+    remap = np.cumsum(used) - 1
+    return Mesh(vertices[used], remap[faces])
+
+
+def extract_surface(sdf: np.ndarray, weight: np.ndarray, coords: np.ndarray,
+                    lookup: np.ndarray, coarse, voxel: float, truncation: float
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Zero level set of the fused field on the allocated blocks, by scikit-image's marching
+    cubes, as one deduplicated mesh: vertices (n, 3) in global voxel-index coordinates
+    (voxel (i, j, k) at (i, j, k)), faces (f, 3) with outward normals (D > 0 outside).
+    Only cubes whose eight corners have W > 0 are used.
+
+    The active tiles go through one ``marching_cubes`` call, packed as a 3-D mosaic (small
+    coordinates, so its float32 vertices locate their edge unambiguously). Values within
+    1e-3 voxel of 0 are moved to +-1e-3 voxel, so no vertex falls on a voxel; each vertex is
+    then recomputed in float64 on its edge, ``base + t e_axis`` with ``t = D0 / (D0 - D1)``,
+    and keyed by (base voxel, axis), which merges the copies of neighbouring tiles. The few
+    vertices Lewiner's method puts inside a cube (to resolve ambiguous cases) belong to that
+    cube alone and keep scikit-image's position."""
+    from skimage.measure import marching_cubes
+
+    eps = 1e-3 * max(1.0, truncation / voxel / 4.0)
+    tiles_all, cubes = tsdf.block_tiles(jnp.asarray(sdf / voxel), jnp.asarray(weight),
+                                        jnp.asarray(coords, jnp.int32),
+                                        jnp.asarray(lookup, jnp.int32), tuple(coarse),
+                                        jnp.float32(eps))
+    cubes = np.asarray(cubes)
+    active = np.flatnonzero(cubes.reshape(len(cubes), -1).any(axis=1))
+    if active.size == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    d, ok = np.asarray(tiles_all)[active], cubes[active]
+    t = _E + 1
+    side = int(np.ceil(len(active) ** (1 / 3)))
+    ny = side
+    nz = side
+    nx = -(-len(active) // (ny * nz))
+    n_pad = nx * ny * nz
+    tiles = np.zeros((n_pad, t, t, t), np.float32)
+    tiles[:len(active)] = np.nan_to_num(d, nan=0.0)
+    mask = np.zeros((n_pad, t, t, t), bool)
+    mask[:len(active), 1:, 1:, 1:] = ok  # skimage runs the cube whose upper corner
+    # is masked True (checked in tests/test_merge.py through the sphere's closed surface)
+
+    def mosaic(a):
+        return a.reshape(nx, ny, nz, t, t, t).transpose(0, 3, 1, 4, 2, 5).reshape(
+            nx * t, ny * t, nz * t)
+
+    verts, faces, _, _ = marching_cubes(mosaic(tiles), 0.0, mask=mosaic(mask),
+                                        gradient_direction="ascent")
+    verts = verts.astype(np.float64)
+    tile3 = np.floor((verts + 0.5) / t).astype(np.int64)
+    local = verts - tile3 * t
+    tid = (tile3[:, 0] * ny + tile3[:, 1]) * nz + tile3[:, 2]
+    frac_axes = np.abs(local - np.round(local)) > 5e-5
+    on_edge = frac_axes.sum(axis=1) == 1  # else a vertex inside a cube (Lewiner's cases)
+    axis = np.argmax(frac_axes, axis=1)
+    base = np.round(local).astype(np.int64)
+    rows = np.flatnonzero(on_edge)
+    base[rows, axis[rows]] = np.floor(local[rows, axis[rows]]).astype(np.int64)
+    step = np.zeros_like(base)
+    step[rows, axis[rows]] = 1
+    d0 = tiles[tid, base[:, 0], base[:, 1], base[:, 2]].astype(np.float64)
+    top = base + step
+    d1 = tiles[tid, top[:, 0], top[:, 1], top[:, 2]].astype(np.float64)
+    frac = np.where(on_edge, d0 / np.where(on_edge, d0 - d1, 1.0), 0.0)
+    g = coords[active][tid] * _E + base  # global base voxel
+    dims = np.asarray(coarse, np.int64) * _E + 1
+    key = ((g[:, 0] * dims[1] + g[:, 1]) * dims[2] + g[:, 2]) * 3 + axis
+    key = np.where(on_edge, key, -1 - np.arange(len(key)))  # inner vertices: never shared
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    new = np.ones(len(ks), bool)
+    new[1:] = ks[1:] != ks[:-1]
+    inverse = np.empty(len(ks), np.int64)
+    inverse[order] = np.cumsum(new) - 1
+    first = order[new]
+    vertices = g[first].astype(np.float64)
+    vertices[np.arange(len(first)), axis[first]] += frac[first]
+    inner = ~on_edge[first]
+    vertices[inner] = (coords[active][tid[first[inner]]] * _E + local[first[inner]])
+    faces = inverse[faces]
+    faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2])
+                  & (faces[:, 2] != faces[:, 0])]
+    return vertices, faces
+
+
+def merge_directory(directory: str | os.PathLike, conf: str | os.PathLike,
+                    out_path: str | os.PathLike, settings: MergeSettings | None = None, *,
+                    voxel: float | None = None, units_per_mm: float = 1.0) -> MergeResult:
+    """``fowljax merge DIR --conf POSES.conf -o MESH [--voxel SIZE]``: read every scan the
+    conf lists from ``directory`` at its pose, merge (:func:`merge_views`) and write the mesh
+    (any format :func:`fowljax.io.save_mesh` knows) atomically."""
+    from .io.meshfile import save_mesh
+    from .io.rangefile import read_conf_views
+
+    views = read_conf_views(conf, directory)
+    result = merge_views(views, None, settings, voxel=voxel, units_per_mm=units_per_mm)
+    save_mesh(result.mesh, pathlib.Path(out_path))
+    return result
