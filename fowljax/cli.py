@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import argparse
 import sys
+
+import numpy as np
 import warnings
 from pathlib import Path
 
@@ -166,6 +168,20 @@ def _cmd_scan(args) -> int:
     return 0
 
 
+def _cmd_align(args) -> int:
+    from .align import align_directory
+    from .config import load_settings
+
+    _enable_x64()
+    result = align_directory(args.directory, args.conf, args.output,
+                             load_settings(args.config).align, fixed=args.fixed,
+                             units_per_mm=args.units_per_mm)
+    print(f"{len(result.poses)} views aligned ({result.iterations} multi-view iterations); "
+          f"mean point-to-plane residual {np.mean(result.residuals):.4g} (pairwise ICP alone "
+          f"{np.mean(result.pairwise_residuals):.4g}); wrote {args.output}")
+    return 0
+
+
 def _cmd_merge(args) -> int:
     from .config import load_settings
     from .merge import merge_directory
@@ -189,7 +205,7 @@ def _cmd_run(args) -> int:
     redo = () if args.redo is None else tuple(args.redo.split(","))
     summary = run(settings, args.output, specimens=args.specimens, groups_csv=args.groups,
                   group_by=args.group_by, seed=args.seed, cohort_spec=args.cohort_spec,
-                  stages=stages, redo=redo,
+                  scan=True if args.scan else None, stages=stages, redo=redo,
                   progress=args.progress)
     return 1 if summary.failures else 0
 
@@ -295,6 +311,20 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config(p)
     p.set_defaults(func=_cmd_scan)
 
+    p = sub.add_parser("align", help="register range images: ICP and multi-view refinement",
+                       description="Pairwise ICP of each view against the views already placed, "
+                                   "then a simultaneous multi-view refinement (point-to-plane, "
+                                   "Lorentzian weights, one view fixed), from the poses of "
+                                   "IN.conf; writes the refined poses (thesis 2.2).")
+    p.add_argument("directory", type=Path, metavar="DIR")
+    p.add_argument("--conf", required=True, type=Path, metavar="IN.conf")
+    p.add_argument("-o", "--output", required=True, type=Path, metavar="OUT.conf")
+    p.add_argument("--fixed", type=int, default=0, help="the view that keeps its pose")
+    p.add_argument("--units-per-mm", type=float, default=1.0, metavar="F",
+                   help="data units per mm (the Stanford bunny, in metres: 0.001)")
+    _add_config(p)
+    p.set_defaults(func=_cmd_align)
+
     p = sub.add_parser("merge", help="fuse aligned range images into one mesh",
                        description="Volumetric signed-distance fusion (Curless & Levoy; thesis "
                                    "2.3) of the scans a .conf lists, at its poses, in a sparse "
@@ -326,6 +356,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="'species' (name minus a trailing specimen letter), 'breed' "
                              "(name minus trailing digits) or a regex with (?P<group>...)")
     p.add_argument("--seed", type=int, default=None, help="seed of the built-in cohort")
+    p.add_argument("--scan", action="store_true",
+                   help="with --specimens: scan, align and merge each mesh through the virtual "
+                        "rig first and analyse the merged meshes (the built-in cohort always "
+                        "does)")
     p.add_argument("--cohort-spec", type=Path, default=None, metavar="TOML",
                    help="spec of the built-in cohort (default: the shipped configs/cohort.toml)")
     p.add_argument("--stages", default=None, metavar="LIST",

@@ -1,13 +1,19 @@
 """The main job: a cohort (built-in phantoms or a folder of meshes) through every stage to a
 report, resumable and failure-tolerant.
 
-Stages, in order (``STAGES``): ``cohort`` (always), ``section`` (cross-section profiles,
+Stages, in order (``STAGES``): ``cohort`` (always); ``scan`` (11 range images through the
+virtual scanner, with a simulated turntable error), ``align`` (pairwise ICP and multi-view
+refinement from the rig's nominal poses) and ``merge`` (signed-distance fusion; thesis
+ch. 2), which the built-in cohort runs by default and a folder of meshes with ``scan=True``;
+``section`` (cross-section profiles,
 their features, PCA and clustering; thesis ch. 3), ``sai`` (fit the 2-simplex mesh, write
-each SAI) and ``report``. Each unit of work (one specimen in one stage) is written
-atomically under a content key of its inputs and parameters (:mod:`fowljax.store`): a
-re-run reuses finished work, an interrupted run resumes, and a specimen that fails is
-recorded with its reason while the others go on. ``out/run.json`` records settings,
-versions, seeds, device, per-stage timings and per-specimen diagnostics.
+each SAI), ``compare`` (all-pairs SAI matching, PCA and trees of the matched SAIs, each
+group's typical shape by inverse mapping; thesis 4.4-4.5, 4.8.2) and ``report``. Each unit
+of work (one specimen in one stage) is written atomically under a content key of its inputs
+and parameters (:mod:`fowljax.store`): a re-run reuses finished work, an interrupted run
+resumes, and a specimen that fails is recorded with its reason while the others go on.
+``out/run.json`` records settings, versions, seeds, device, per-stage timings and
+per-specimen diagnostics.
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ import os
 import platform
 import sys
 import time
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -35,7 +42,8 @@ from .store import Store, content_key
 
 __all__ = ["STAGES", "RunSummary", "StageError", "run", "cohort_table"]
 
-STAGES = ("section", "sai", "report")
+STAGES = ("scan", "align", "merge", "section", "sai", "compare", "report")
+SCAN_STAGES = ("scan", "align", "merge")
 
 
 class StageError(FowljaxError):
@@ -79,7 +87,10 @@ class _Context:
     log: object
     progress: str
     redo: frozenset
+    scan: bool = False
     cohort: Cohort | None = None
+    merged: dict = dataclasses.field(default_factory=dict)    # specimen -> merged Mesh
+    analysis_keys: dict = dataclasses.field(default_factory=dict)  # of the analysed meshes
     keys: dict = dataclasses.field(default_factory=dict)      # specimen -> mesh key
     timings: dict = dataclasses.field(default_factory=dict)
     stages: dict = dataclasses.field(default_factory=dict)    # stage -> counts
@@ -104,14 +115,17 @@ class _Context:
 def run(settings: Settings, out_dir: str | os.PathLike = "results", *,
         specimens: str | os.PathLike | None = None, groups_csv: str | os.PathLike | None = None,
         group_by: str | None = None, seed: int | None = None,
-        cohort_spec: str | os.PathLike | None = None, stages: tuple[str, ...] = STAGES,
+        cohort_spec: str | os.PathLike | None = None, scan: bool | None = None,
+        stages: tuple[str, ...] = STAGES,
         redo: tuple[str, ...] = (), progress: str = "auto", log=print) -> RunSummary:
     """Run ``stages`` (default all) on the built-in cohort or on the folder ``specimens``.
 
-    ``cohort_spec``: the built-in cohort's spec (default ``configs/cohort.toml``). Stages
-    not selected are not run; the stages a selected one needs must have finished in
-    an earlier run into the same ``out_dir`` (else :class:`StageError`). ``redo``: stages
-    whose finished work is recomputed anyway. ``progress``: see :class:`Progress`.
+    ``cohort_spec``: the built-in cohort's spec (default ``configs/cohort.toml``). ``scan``:
+    run the scan, align and merge stages and analyse the merged meshes (default: True for
+    the built-in cohort, False for a folder of meshes). Stages not selected are not run;
+    the stages a selected one needs must have finished in an earlier run into the same
+    ``out_dir`` (else :class:`StageError`). ``redo``: stages whose finished work is
+    recomputed anyway. ``progress``: see :class:`Progress`.
     """
     unknown = sorted(set(stages) - set(STAGES)) + sorted(set(redo) - set(STAGES))
     if unknown:
@@ -121,7 +135,10 @@ def run(settings: Settings, out_dir: str | os.PathLike = "results", *,
     jax.config.update("jax_enable_x64", True)  # Jacobi, NURBS, ICP; SAI fits keep float32
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    ctx = _Context(settings, out, log, progress, frozenset(redo))
+    scan = specimens is None if scan is None else scan
+    if not scan:
+        stages = tuple(s for s in stages if s not in SCAN_STAGES)
+    ctx = _Context(settings, out, log, progress, frozenset(redo), scan)
     ctx.record = {"fowljax": __version__, "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                   "command": sys.argv, "settings": dataclasses.asdict(settings),
                   "versions": _versions(), "platform": platform.platform()}
@@ -219,8 +236,139 @@ def _stage_cohort(ctx: _Context, specimens, groups_csv, group_by, seed, spec_pat
 
 
 def _analysis_meshes(ctx: _Context) -> list[Specimen]:
-    """The mesh each analysis stage works on: the specimen's own mesh."""
-    return list(ctx.cohort)
+    """The mesh each analysis stage works on: the merged reconstruction when the scan
+    stages run (specimens whose reconstruction failed are left out), else the specimen's
+    own mesh; with their content keys in ``ctx.keys``."""
+    if not ctx.scan:
+        ctx.analysis_keys = dict(ctx.keys)
+        return list(ctx.cohort)
+    if not ctx.merged:
+        _load_merged(ctx)
+    return [dataclasses.replace(s, mesh=ctx.merged[s.name]) for s in ctx.cohort
+            if s.name in ctx.merged]
+
+
+# --- scan, align, merge ------------------------------------------------------------------
+
+def _scan_key(ctx: _Context, name: str) -> str:
+    return content_key("scan", ctx.keys[name], ctx.settings.scan)
+
+
+def _align_key(ctx: _Context, name: str) -> str:
+    return content_key("align", _scan_key(ctx, name), ctx.settings.align)
+
+
+def _merge_key(ctx: _Context, name: str) -> str:
+    return content_key("merge", _align_key(ctx, name), ctx.settings.merge)
+
+
+def _per_specimen(ctx: _Context, stage: str, key_fn, work, needs: str | None) -> None:
+    """Run ``work(specimen) -> (files, info)`` for every specimen not finished under
+    ``key_fn``; a :class:`FowljaxError` fails that specimen only. ``needs``: the stage whose
+    finished unit each specimen must have (else it is skipped as failed there)."""
+    store = ctx.store(stage)
+    counts = {"done": 0, "reused": 0, "failed": 0}
+    with ctx.progress_bar(stage, len(ctx.cohort)) as bar:
+        for s in ctx.cohort:
+            if needs is not None and not ctx.store(needs).done(s.name, _KEYS[needs](ctx, s.name)):
+                counts["failed"] += 1
+                bar.update(s.name, failed=True)
+                continue
+            key = key_fn(ctx, s.name)
+            manifest = None if stage in ctx.redo else store.load(s.name, key)
+            if manifest is not None:
+                ctx.note(s.name, stage, manifest["info"])
+                counts["reused"] += 1
+                bar.update(s.name, reused=True)
+                continue
+            try:
+                files, info = work(s, store)
+            except FowljaxError as exc:
+                ctx.fail(s.name, stage, str(exc))
+                counts["failed"] += 1
+                bar.update(s.name, failed=True)
+                continue
+            store.commit(s.name, key, files, info)
+            ctx.note(s.name, stage, info)
+            counts["done"] += 1
+            bar.update(s.name)
+    ctx.stages[stage] = counts
+    ctx.log(f"{stage}: {counts['done']} done, {counts['reused']} reused, {counts['failed']} "
+            f"failed; wrote {store.root}")
+
+
+def _stage_scan(ctx: _Context) -> None:
+    from .scan import scan_mesh
+
+    scan = ctx.settings.scan
+
+    def work(s: Specimen, store: Store):
+        seed = (scan.seed + zlib.crc32(s.name.encode())) % 2**32
+        result = scan_mesh(s.mesh, store.root / s.name, ctx.settings, seed=seed,
+                           turntable_error_deg=scan.turntable_error_deg)
+        info = {"views": len(result.files), "seconds": round(result.seconds, 3),
+                "seed": seed, "retries": result.stats.retries}
+        if result.true_poses is not None:
+            info["true_poses"] = np.round(result.true_poses, 12).tolist()
+        return [*result.files, result.conf_path], info
+
+    _per_specimen(ctx, "scan", _scan_key, work, None)
+
+
+def _stage_align(ctx: _Context) -> None:
+    from .align import align_views
+    from .io.rangefile import read_conf, write_conf
+    from .scan import read_scan
+
+    def work(s: Specimen, store: Store):
+        folder = ctx.out / "scan" / s.name
+        conf = read_conf(folder / "scan.conf")
+        result = align_views(read_scan(folder), conf.poses, ctx.settings.align)
+        path = store.path(f"{s.name}.conf")
+        write_conf(path, conf.names, result.poses, camera=conf.camera)
+        info = {"iterations": int(result.iterations), "result": int(result.result),
+                "residual_rms": float(np.mean(result.residuals)),
+                "pairwise_residual_rms": float(np.mean(result.pairwise_residuals))}
+        return [path], info
+
+    _per_specimen(ctx, "align", _align_key, work, "scan")
+
+
+def _stage_merge(ctx: _Context) -> None:
+    from .io import save_mesh
+    from .merge import merge_views
+    from .scan import read_scan
+
+    def work(s: Specimen, store: Store):
+        views = read_scan(ctx.out / "scan" / s.name, ctx.out / "align" / f"{s.name}.conf")
+        result = merge_views(views, None, ctx.settings.merge)
+        path = store.path(f"{s.name}.ply")
+        save_mesh(result.mesh, path)
+        info = {"vertices": result.mesh.n_vertices, "triangles": result.mesh.n_triangles,
+                "voxel": float(result.stats.voxel),
+                "fragments_dropped": int(result.stats.fragments_dropped)}
+        return [path], info
+
+    _per_specimen(ctx, "merge", _merge_key, work, "align")
+    ctx.merged = {}
+
+
+def _load_merged(ctx: _Context) -> None:
+    """The finished merged meshes (and their keys) of this run's specimens."""
+    from .io import load_mesh
+
+    store = ctx.store("merge")
+    for s in ctx.cohort:
+        if store.done(s.name, _merge_key(ctx, s.name)):
+            mesh = load_mesh(store.root / f"{s.name}.ply")
+            ctx.merged[s.name] = mesh
+            ctx.analysis_keys[s.name] = content_key(mesh.vertices, mesh.triangles)
+    if not ctx.merged:
+        raise StageError(f"{store.root}: no merged meshes; run the scan, align and merge "
+                         "stages first")
+
+
+_KEYS = {"scan": _scan_key, "align": _align_key, "merge": _merge_key}
 
 
 # --- section -----------------------------------------------------------------------------
@@ -238,7 +386,7 @@ def _stage_section(ctx: _Context) -> None:
     settings = ctx.settings.section
     store = ctx.store("section")
     specimens = _analysis_meshes(ctx)
-    key = content_key("section", [ctx.keys[s.name] for s in specimens], settings)
+    key = content_key("section", [ctx.analysis_keys[s.name] for s in specimens], settings)
     manifest = None if "section" in ctx.redo else store.load("section", key)
     if manifest is None:
         with ctx.progress_bar("section", len(specimens)) as bar:
@@ -286,7 +434,8 @@ def _stage_sai(ctx: _Context) -> None:
     settings = ctx.settings.sai
     store = ctx.store("sai")
     specimens = _analysis_meshes(ctx)
-    keys = {s.name: content_key("sai", ctx.keys[s.name], settings) for s in specimens}
+    keys = {s.name: content_key("sai", ctx.analysis_keys[s.name], settings)
+            for s in specimens}
     todo = [s for s in specimens
             if "sai" in ctx.redo or not store.done(s.name, keys[s.name])]
     counts = {"done": 0, "reused": len(specimens) - len(todo), "failed": 0}
@@ -321,6 +470,84 @@ def _stage_sai(ctx: _Context) -> None:
             f"failed (dome level {settings.dome_level}); wrote {store.root}")
 
 
+# --- compare -----------------------------------------------------------------------------
+
+def _stage_compare(ctx: _Context) -> None:
+    """All-pairs matching of the fitted SAIs (one unit for the cohort): the distance matrix
+    and its UPGMA tree, the SAIs matched to the medoid as vectors through PCA and the
+    thesis's centroid clustering, and every group's typical SAI reconstructed as a mesh."""
+    from .cluster import cluster_features, cluster_options, write_cluster_outputs
+    from .core.match import resample_sai
+    from .reconstruct import match_all, read_sai, reconstruct, save_reconstruction
+
+    sai_store, store = ctx.store("sai"), ctx.store("compare")
+    specimens = _analysis_meshes(ctx)
+    done = [s for s in specimens
+            if sai_store.done(s.name, content_key("sai", ctx.analysis_keys[s.name],
+                                                  ctx.settings.sai))]
+    if len(done) < 3:
+        raise StageError(f"compare needs at least 3 fitted SAIs in {sai_store.root}, found "
+                         f"{len(done)}; run the sai stage first")
+    names = [s.name for s in done]
+    key = content_key("compare", [sai_store.load(n, content_key(
+        "sai", ctx.analysis_keys[n], ctx.settings.sai))["key"] for n in names],
+        ctx.settings.section, ctx.settings.inverse)
+    manifest = None if "compare" in ctx.redo else store.load("compare", key)
+    if manifest is None:
+        sais = [read_sai(sai_store.root / f"{n}.sai.npz") for n in names]
+        level = int(sais[0]["level"])
+        phis = np.stack([s["phi"] for s in sais])
+        groups = dict(zip(ctx.cohort.names, ctx.cohort.groups))
+        group_of = [groups[n] for n in names]
+        with ctx.progress_bar("compare", len(names) + len(set(group_of))) as bar:
+            dist, trans = match_all(phis, level)
+            bar.update("all pairs", n=len(names))
+            rows = [{"name": n, **{m: repr(float(d)) for m, d in zip(names, row)}}
+                    for n, row in zip(names, dist)]
+            files = [store.path("distances.csv")]
+            write_csv(files[0], rows, ["name", *names])
+            options = cluster_options(ctx.settings.section)
+            options["n_components"] = min(options["n_components"], len(names) - 1)
+            by_distance = cluster_features(names, distances=dist, groups=group_of,
+                                           **{**options, "linkage": "upgma",
+                                              "bootstrap_replicates": 0})
+            files += write_cluster_outputs(by_distance, store.root / "distances",
+                                           title="SAI distances (UPGMA)")
+            medoid = int(np.argmin(dist.sum(axis=1)))
+            matched = np.stack([np.asarray(resample_sai(phis[i], trans[medoid, i], level))
+                                for i in range(len(names))])
+            by_vector = cluster_features(names, matched, groups=group_of, **options)
+            files += write_cluster_outputs(by_vector, store.root / "vectors",
+                                           title=f"matched SAIs ({by_vector.linkage})")
+            typical = {}
+            for group in dict.fromkeys(group_of):
+                members = [i for i, g in enumerate(group_of) if g == group]
+                mean = matched[members].mean(axis=0)  # eq. 4.11 over the group
+                scale = float(np.mean([sais[i]["scale"] for i in members]))
+                rec = reconstruct(mean, level, settings=ctx.settings.inverse, scale=scale)
+                path = store.path("typical", f"{group}.ply")
+                save_reconstruction(rec.positions, level, path, phi=mean,
+                                    picture=path.with_suffix(".png"),
+                                    title=f"{group}: typical shape ({len(members)} SAIs)")
+                files += [path, path.with_suffix(".png")]
+                typical[group] = {"members": len(members), "result": rec.result.name,
+                                  "steps": rec.steps, "phi_rms": rec.phi_rms}
+                bar.update(group)
+        info = {"trees": {"distances": {"ari": by_distance.ari,
+                                        "loo_accuracy": by_distance.loo_accuracy},
+                          "vectors": {"ari": by_vector.ari,
+                                      "loo_accuracy": by_vector.loo_accuracy}},
+                "medoid": names[medoid], "typical": typical}
+        manifest = store.commit("compare", key, files, info)
+    ctx.record["compare"] = manifest["info"]
+    ctx.stages["compare"] = {"done": int(manifest is not None), "reused": 0, "failed": 0}
+    for what, t in manifest["info"]["trees"].items():
+        ctx.log(f"compare: SAI {what:<10} ARI {t['ari']:.3f}, leave-one-out accuracy "
+                f"{t['loo_accuracy']:.3f}")
+    ctx.log(f"compare: {len(names)} SAIs matched, typical shapes of "
+            f"{len(manifest['info']['typical'])} groups; wrote {store.root}")
+
+
 # --- report ------------------------------------------------------------------------------
 
 def _stage_report(ctx: _Context) -> None:
@@ -331,4 +558,6 @@ def _stage_report(ctx: _Context) -> None:
     ctx.log(f"report: wrote {path}")
 
 
-_STAGE_FUNCTIONS = {"section": _stage_section, "sai": _stage_sai, "report": _stage_report}
+_STAGE_FUNCTIONS = {"scan": _stage_scan, "align": _stage_align, "merge": _stage_merge,
+                    "section": _stage_section, "sai": _stage_sai, "compare": _stage_compare,
+                    "report": _stage_report}

@@ -1,0 +1,365 @@
+"""The alignment stage: range images into one world frame (thesis 2.2; SPEC 1 "Alignment").
+
+Host side. :func:`align_views` starts from given poses (a rig's nominal ones, or a ``.conf``)
+and runs
+
+1. **pairwise ICP, sequentially** (Besl & McKay; :func:`fowljax.core.icp.icp`): the fixed view
+   is placed first; then, repeatedly, the not yet placed view that overlaps the placed ones
+   most is registered against all of them together (views often do not overlap the first
+   one), coarse to fine (``schedule``: correspondence distances with grid subsampling);
+2. **simultaneous multi-view refinement** (Nishino & Ikeuchi;
+   :func:`fowljax.core.multiview.multiview_refine`) of all views from the pairwise result,
+   over the ordered pairs of views that overlap, point-to-plane, robust weights, the fixed
+   view as the gauge.
+
+Lengths in :class:`fowljax.config.AlignSettings` are millimetres; ``units_per_mm`` says what
+one millimetre is in the data (0.001 for the Stanford bunny, in metres; 1 for the finch
+skulls). :func:`align_directory` is the ``fowljax align DIR --conf IN.conf -o OUT.conf``
+command's work.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import pathlib
+import time
+
+import jax
+import numpy as np
+
+from .core._results import RESULTS
+from .core.icp import block_capacity, icp, point_blocks
+from .core.multiview import multiview_refine
+from .errors import FowljaxError
+from .io.rangefile import read_conf, read_range_image, write_conf
+from .rangeimage import RangeImage, check_pose, grid_normals
+
+__all__ = ["AlignResult", "AlignError", "align_views", "align_directory", "pair_residuals",
+           "overlapping_pairs", "perturb_poses", "pose_differences", "DEFAULT_SCHEDULE"]
+
+_log = logging.getLogger(__name__)
+
+DEFAULT_SCHEDULE = ((8.0, 4, 4), (3.0, 4, 2), (1.5, 2, 2))
+"""Pairwise ICP stages: (max correspondence distance in mm, source grid step, target grid
+step); each stage starts from the previous one's pose."""
+
+
+class AlignError(FowljaxError, ValueError):
+    """The views cannot be aligned (no view overlaps the placed ones, a solve failed)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class AlignResult:
+    """Result of :func:`align_views`. ``poses`` (k, 4, 4) refined sensor-to-world poses (the
+    multi-view result); ``pairwise_poses`` (k, 4, 4) after sequential pairwise ICP alone;
+    ``residuals`` (k,) RMS point-to-plane residual of each view against its overlapping
+    views at ``poses`` (data units); ``pairwise_residuals`` the same at ``pairwise_poses``;
+    ``iterations`` of the multi-view loop, ``result`` its :class:`RESULTS` code;
+    ``pairwise_iterations`` (k,) summed over the stages (0 for the fixed view),
+    ``pairwise_results`` (k,) each view's last stage code; ``order`` the placement order;
+    ``pairs`` (P, 2) the (source, target) view pairs of the refinement."""
+
+    poses: np.ndarray
+    pairwise_poses: np.ndarray
+    residuals: np.ndarray
+    pairwise_residuals: np.ndarray
+    iterations: int
+    result: int
+    pairwise_iterations: np.ndarray
+    pairwise_results: np.ndarray
+    order: list
+    pairs: np.ndarray
+
+
+class _Prepared:
+    """Per view: subsampled source points and target points/normals/usable in the sensor
+    frame (normals from the full grid, then subsampled)."""
+
+    def __init__(self, views: list[RangeImage]):
+        self.views = views
+        self.normals = [grid_normals(v) for v in views]
+        self._cache = {}
+
+    def source(self, i, step):
+        v = self.views[i]
+        return v.points[::step, ::step][v.mask[::step, ::step]]
+
+    def target(self, i, step):
+        key = (i, step)
+        if key not in self._cache:
+            v = self.views[i]
+            n, ok = self.normals[i]
+            m = v.mask[::step, ::step]
+            self._cache[key] = (v.points[::step, ::step][m], n[::step, ::step][m],
+                                ok[::step, ::step][m])
+        return self._cache[key]
+
+
+def _world(pose, pts):
+    return pts @ pose[:3, :3].T + pose[:3, 3]
+
+
+def _stack_targets(prep: _Prepared, step: int, block: int):
+    """Stacked blocks and padded target arrays of every view (sensor frames)."""
+    k = len(prep.views)
+    tg = [prep.target(i, step) for i in range(k)]
+    m = max(len(t[0]) for t in tg)
+    nb = 1 << max(0, int(np.round(np.log2(max(1.0, m / block)))))
+    bs = -(-m // nb)
+    pts = np.zeros((k, m, 3))
+    nrm = np.zeros((k, m, 3))
+    use = np.zeros((k, m), bool)
+    blocks = []
+    for i, (p, n, u) in enumerate(tg):
+        pts[i, :len(p)], nrm[i, :len(p)], use[i, :len(p)] = p, n, u
+        mask = np.zeros(m, bool)
+        mask[:len(p)] = True
+        blocks.append(point_blocks(pts[i], mask, n_blocks=nb, block_size=bs))
+    return _stack(blocks), pts, nrm, use
+
+
+def _stack_sources(prep: _Prepared, step: int, block: int):
+    k = len(prep.views)
+    src = [prep.source(i, step) for i in range(k)]
+    m = max(len(s) for s in src)
+    nb = 1 << max(0, int(np.round(np.log2(max(1.0, m / block)))))
+    bs = -(-m // nb)
+    return _stack([point_blocks(s, n_blocks=nb, block_size=bs) for s in src])
+
+
+def _stack(blocks):
+    return jax.tree.map(lambda *x: jax.numpy.stack(x), *blocks)
+
+
+def _multiview(prep, poses, pairs, *, max_distance, source_step, target_step, fixed,
+               iterations, tolerance, loss, scale, block):
+    sources = _stack_sources(prep, source_step, block)
+    targets, pts, nrm, use = _stack_targets(prep, target_step, block)
+    return multiview_refine(sources, targets, pts, nrm, use, poses, pairs,
+                            max_distance=max_distance, fixed=fixed, max_iterations=iterations,
+                            tolerance=tolerance, robust_loss=loss, robust_scale=scale)
+
+
+def overlapping_pairs(views: list[RangeImage], poses, *, max_distance: float,
+                      min_overlap: float = 0.05, source_step: int = 4, target_step: int = 2,
+                      block: int = 64, prep=None) -> tuple[np.ndarray, np.ndarray]:
+    """Ordered pairs (i, j) whose overlap, the fraction of view i's (subsampled) points
+    with a usable correspondence in view j within ``max_distance``, is at least
+    ``min_overlap``: ``(pairs (P, 2), overlap (k, k))``."""
+    k = len(views)
+    allp = np.array([(i, j) for i in range(k) for j in range(k) if i != j], dtype=np.int32)
+    prep = _Prepared(views) if prep is None else prep
+    sol = _multiview(prep, np.asarray(poses), allp, max_distance=max_distance,
+                     source_step=source_step, target_step=target_step, fixed=0, iterations=0,
+                     tolerance=1.0, loss="none", scale=1.0, block=block)
+    n = np.array([len(prep.source(i, source_step)) for i in range(k)])
+    frac = np.zeros((k, k))
+    frac[allp[:, 0], allp[:, 1]] = np.asarray(sol.pair_inliers) / np.maximum(n[allp[:, 0]], 1)
+    return allp[frac[allp[:, 0], allp[:, 1]] >= min_overlap], frac
+
+
+def pair_residuals(views: list[RangeImage], poses, pairs, *, max_distance: float,
+                   source_step: int = 2, target_step: int = 1, block: int = 64,
+                   prep=None) -> np.ndarray:
+    """Mean absolute point-to-plane residual (P,) of each ordered pair (i, j) at ``poses``:
+    view i's points (every ``source_step``-th row and column) against their closest usable
+    points of view j within ``max_distance``, ``|(T_i p - T_j q) . R_j n_q|``."""
+    prep = _Prepared(views)
+    sol = _multiview(prep, np.asarray(poses), np.asarray(pairs, np.int32),
+                     max_distance=max_distance, source_step=source_step,
+                     target_step=target_step, fixed=0, iterations=0, tolerance=1.0,
+                     loss="none", scale=1.0, block=block)
+    return np.asarray(sol.pair_residual)
+
+
+def _pairwise(prep: _Prepared, poses: np.ndarray, *, fixed, schedule, mm, method,
+              max_iterations, tolerance, min_overlap, block):
+    k = len(prep.views)
+    poses = poses.copy()
+    placed = [fixed]
+    iters = np.zeros(k, np.int64)
+    codes = np.zeros(k, np.int64)
+    capacity = {}
+    d0, s0, t0 = schedule[0]
+    # overlaps at the starting poses, at the coarsest stage's distance
+    _, frac = overlapping_pairs(prep.views, poses, max_distance=d0 * mm, min_overlap=0.0,
+                                source_step=s0, target_step=t0, block=block, prep=prep)
+    while len(placed) < k:
+        # the unplaced view that overlaps the placed ones most
+        score = frac[:, placed].sum(axis=1)
+        score[placed] = -1.0
+        best = int(np.argmax(score))
+        best_frac = float(frac[best, placed].max())
+        if best_frac < min_overlap:
+            raise AlignError(f"{prep.views[best].name or f'view {best}'}: no unplaced view "
+                             f"overlaps the placed ones (best overlap {best_frac:.1%} at "
+                             f"{d0:g} mm)")
+        i = best
+        tick = time.perf_counter()
+        for dist, s_step, t_step in schedule:
+            tp, tn, tu = _union(prep, poses, placed, t_step)
+            src = _world(poses[i], prep.source(i, s_step))
+            # one padded shape per stage (the largest view; all views together), so the
+            # stage compiles once
+            n_src = max(len(prep.source(j, s_step)) for j in range(k))
+            n_tgt = sum(len(prep.target(j, t_step)[0]) for j in range(k))
+            sb = point_blocks(src, **_block_shape(n_src, block))
+            tb = point_blocks(tp, **_block_shape(n_tgt, block))
+            key = (dist, s_step, t_step)
+            if key not in capacity:  # one capacity per stage (ample), one compilation
+                capacity[key] = block_capacity(sb, tb, dist * mm, slack=3.0)
+            sol = icp(src, tp, target_normals=tn, target_usable=tu, max_distance=dist * mm,
+                      method=method, max_iterations=max_iterations, tolerance=tolerance,
+                      source_blocks=sb, target_blocks=tb, pad_to=n_tgt,
+                      capacity=capacity[key])
+            if int(sol.result) in (RESULTS.nonfinite, RESULTS.degenerate_input):
+                raise AlignError(f"{prep.views[i].name or f'view {i}'}: pairwise ICP failed "
+                                 f"at {dist:g} mm: {RESULTS(int(sol.result)).message}")
+            poses[i] = np.asarray(sol.transform) @ poses[i]
+            _log.debug("pairwise %s at %g mm: %d iterations, result %d, rmse %.3g, "
+                       "fitness %.3f (%.1f s)", prep.views[i].name or i, dist,
+                       int(sol.iterations), int(sol.result), float(sol.rmse),
+                       float(sol.fitness), time.perf_counter() - tick)
+            tick = time.perf_counter()
+            iters[i] += int(sol.iterations)
+            codes[i] = int(sol.result)
+        placed.append(i)
+    return poses, iters, codes, placed
+
+
+def _block_shape(n, block):
+    nb = 1 << max(0, int(np.round(np.log2(max(1.0, n / block)))))
+    return dict(n_blocks=nb, block_size=16 * max(1, -(-n // (16 * nb))))
+
+
+def _union(prep, poses, placed, step):
+    pts, nrm, use = [], [], []
+    for j in placed:
+        p, n, u = prep.target(j, step)
+        pts.append(_world(poses[j], p))
+        nrm.append(n @ poses[j][:3, :3].T)
+        use.append(u)
+    return np.concatenate(pts), np.concatenate(nrm), np.concatenate(use)
+
+
+def align_views(views: list[RangeImage], poses, settings, *, fixed: int = 0,
+                units_per_mm: float = 1.0, schedule=DEFAULT_SCHEDULE,
+                min_overlap: float = 0.05, multiview_distance_mm: float = 1.5,
+                multiview_source_step: int = 2, multiview_target_step: int = 2,
+                residual_distance_mm: float = 1.0, block: int = 64) -> AlignResult:
+    """Align range images: pairwise ICP, sequential, then multi-view refinement.
+
+    ``views`` k range images (their own poses are ignored); ``poses`` (k, 4, 4) starting
+    sensor-to-world poses; ``settings`` :class:`fowljax.config.AlignSettings` (``icp_method``,
+    ``icp_max_iterations`` and ``icp_tolerance`` per pairwise stage, ``multiview_iterations``,
+    ``icp_tolerance`` also for the multi-view loop, ``robust_loss``, ``robust_scale_mm``);
+    ``fixed`` the view that keeps its pose (the gauge). ``units_per_mm``: one mm in the
+    data's units. ``schedule``: pairwise stages (mm, source step, target step).
+    ``min_overlap``: pairs overlapping less (fraction of the source's points) are not used.
+    ``multiview_distance_mm``, ``multiview_source_step``, ``multiview_target_step``: the
+    refinement's correspondence distance and grid subsampling. ``residual_distance_mm``:
+    correspondence distance of the reported residuals. Raises :class:`AlignError` when a
+    view overlaps none of the others.
+    """
+    k = len(views)
+    if k < 2:
+        raise ValueError(f"need at least 2 views, got {k}")
+    poses = np.asarray(poses, dtype=np.float64)
+    if poses.shape != (k, 4, 4):
+        raise ValueError(f"poses must be ({k}, 4, 4), got {poses.shape}")
+    for i, p in enumerate(poses):
+        check_pose(p, source=views[i].name or None, what=f"pose of view {i}")
+    if not 0 <= fixed < k:
+        raise ValueError(f"fixed must be in 0..{k - 1}, got {fixed}")
+    mm = float(units_per_mm)
+    prep = _Prepared(views)
+    pw, iters, codes, order = _pairwise(
+        prep, poses, fixed=fixed, schedule=schedule, mm=mm, method=settings.icp_method,
+        max_iterations=settings.icp_max_iterations, tolerance=settings.icp_tolerance,
+        min_overlap=min_overlap, block=block)
+    pairs, _ = overlapping_pairs(views, pw, max_distance=multiview_distance_mm * mm,
+                                 min_overlap=min_overlap, block=block, prep=prep)
+    lonely = sorted(set(range(k)) - set(pairs.ravel().tolist()))
+    if lonely:
+        raise AlignError(f"views {[views[i].name or i for i in lonely]} overlap no other view")
+    sol = _multiview(prep, pw, pairs, max_distance=multiview_distance_mm * mm,
+                     source_step=multiview_source_step, target_step=multiview_target_step,
+                     fixed=fixed, iterations=settings.multiview_iterations,
+                     tolerance=settings.icp_tolerance, loss=settings.robust_loss,
+                     scale=settings.robust_scale_mm * mm, block=block)
+    refined = np.asarray(sol.poses)
+    _log.debug("multiview: %d pairs, %d iterations, result %d", len(pairs),
+               int(sol.iterations), int(sol.result))
+    if int(sol.result) in (RESULTS.nonfinite, RESULTS.degenerate_input):
+        raise AlignError(f"multi-view refinement failed: {RESULTS(int(sol.result)).message}")
+
+    def view_rms(p):
+        s = _multiview(prep, p, pairs, max_distance=residual_distance_mm * mm, source_step=2,
+                       target_step=1, fixed=fixed, iterations=0, tolerance=1.0, loss="none",
+                       scale=1.0, block=block)
+        return np.asarray(s.residual)
+
+    return AlignResult(refined, pw, view_rms(refined), view_rms(pw), int(sol.iterations),
+                       int(sol.result), iters, codes, order, pairs)
+
+
+def perturb_poses(poses, rotation_deg: float, translation: float, *, seed: int,
+                  fixed: int | None = 0, centres=None) -> np.ndarray:
+    """Every pose but ``fixed`` moved by a rotation of exactly ``rotation_deg`` about a
+    random axis through ``centres[i]`` (default the world origin) and a translation of
+    length ``translation`` in a random direction (``numpy.random.default_rng(seed)``):
+    ``p -> R (p - c) + c + t`` applied after the pose."""
+    poses = np.array(poses, dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    k = len(poses)
+    centres = np.zeros((k, 3)) if centres is None else np.asarray(centres, dtype=np.float64)
+    out = poses.copy()
+    for i in range(k):
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        direction = rng.normal(size=3)
+        direction /= np.linalg.norm(direction)
+        if i == fixed:
+            continue
+        a = np.deg2rad(rotation_deg)
+        kx = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+        r = np.eye(3) + np.sin(a) * kx + (1 - np.cos(a)) * kx @ kx
+        step = np.eye(4)
+        step[:3, :3] = r
+        step[:3, 3] = centres[i] - r @ centres[i] + translation * direction
+        out[i] = step @ poses[i]
+    return out
+
+
+def pose_differences(poses, reference, *, fixed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation angles (degrees) and translation distances (k,) between ``poses`` and
+    ``reference``, both taken relative to view ``fixed`` (``T_f^-1 T_i``)."""
+    poses, reference = np.asarray(poses), np.asarray(reference)
+
+    def rel(p):
+        inv = np.linalg.inv(p[fixed])
+        return np.einsum("ij,kjl->kil", inv, p)
+
+    a, b = rel(poses), rel(reference)
+    dr = np.einsum("kji,kjl->kil", b[:, :3, :3], a[:, :3, :3])
+    cos = np.clip((np.trace(dr, axis1=1, axis2=2) - 1) / 2, -1, 1)
+    return np.rad2deg(np.arccos(cos)), np.linalg.norm(a[:, :3, 3] - b[:, :3, 3], axis=1)
+
+
+def align_directory(directory: str | os.PathLike, conf_in: str | os.PathLike,
+                    conf_out: str | os.PathLike, settings, *, fixed: int = 0,
+                    units_per_mm: float = 1.0, **kwargs) -> AlignResult:
+    """``fowljax align DIR --conf IN.conf -o OUT.conf``: read the scans ``conf_in`` lists
+    (file names relative to ``directory``), align them from its poses
+    (:func:`align_views`, ``kwargs`` passed on), and write the refined poses to
+    ``conf_out`` (same names and camera line)."""
+    conf = read_conf(conf_in)
+    folder = pathlib.Path(directory)
+    views = [read_range_image(folder / name, pose=pose)
+             for name, pose in zip(conf.names, conf.poses)]
+    result = align_views(views, conf.poses, settings, fixed=fixed, units_per_mm=units_per_mm,
+                         **kwargs)
+    write_conf(conf_out, conf.names, result.poses, camera=conf.camera)
+    return result

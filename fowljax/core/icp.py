@@ -1,0 +1,518 @@
+"""Pairwise ICP: point-to-point (Besl & McKay 1992) and point-to-plane (Chen & Medioni 1992)
+in a bounded, jitted loop (thesis 2.2; SPEC 1 "Alignment").
+
+Each iteration pairs every source point ``p`` (moved by the current transform ``T``) with its
+closest target point ``q`` and updates ``T``:
+
+- point-to-point: the closed-form rigid motion minimising ``sum w |R p + t - q|^2`` (Kabsch /
+  Umeyama by SVD of the weighted cross-covariance ``H = sum w (p - pbar)(q - qbar)^T``,
+  ``R = V diag(1, 1, det(V U^T)) U^T``: a proper rotation, never a reflection);
+- point-to-plane: the linearised 6-dof step minimising ``sum w ((p - q).n + omega.(p x n)
+  + tau.n)^2`` (a 6 x 6 normal-equation solve), applied as the exact rotation
+  ``exp([omega]x)`` (Rodrigues) and translation ``tau``.
+
+Correspondences farther than ``max_distance`` (or to a target point flagged unusable, e.g. a
+range image's boundary pixel) are rejected; optionally only the ``trim`` fraction of the
+closest ones is kept (trimmed ICP), and the rest are weighted by a robust M-estimator
+(:func:`robust_weights`). The loop stops when the relative change of the mean squared
+correspondence distance falls below ``tolerance`` (``successful``), after ``max_iterations``
+(``max_steps_reached``), when values become non-finite (``nonfinite``), or when fewer
+correspondences than the step needs remain / the source has no extent (``degenerate_input``).
+
+Closest points come from :func:`block_nearest`: the target is split once into spatially
+compact blocks (the leaves of a median-split k-d tree, :func:`point_blocks`), and so is the
+source (which moves rigidly, so its blocks stay compact). Each source block is compared with
+the target blocks whose bounding boxes lie within ``max_distance`` of its own, by one dense
+distance matrix (a matmul: what the CPU and the GPU do fastest), so the nearest target point
+within ``max_distance`` is found exactly; memory O(B^2 x capacity) per block.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Bool, Float, Int
+
+from ._results import RESULTS
+from ._safe import safe_div
+from .closest import _first_min, _sqdist
+
+__all__ = ["PointBlocks", "point_blocks", "block_capacity", "block_nearest", "kabsch",
+           "point_to_plane_step", "rotation_from_vector", "robust_weights", "ICPSolution",
+           "icp", "transform_points", "LOSSES", "METHODS"]
+
+METHODS = ("point_to_point", "point_to_plane")
+LOSSES = ("none", "huber", "lorentzian", "tukey")
+_BATCH = 4  # query blocks per step of the block search (measured: larger is slower on CPU)
+
+
+# ----------------------------------------------------------------------------------------
+# Closest points: blocks of a k-d partition, searched by dense block-pair distances.
+
+
+class PointBlocks(eqx.Module):
+    """Points partitioned into spatially compact blocks of equal size (the leaves of a
+    median-split k-d tree): ``points`` (nb, B, 3), ``mask`` (nb, B) real points (padding rows
+    repeat real points and are masked), ``order`` (nb, B) int32 index of each point in the
+    caller's array (``size`` for padding), ``size`` () int32 the caller's point count."""
+
+    points: Array
+    mask: Array
+    order: Array
+    size: Array
+
+    @property
+    def n_blocks(self) -> int:
+        return self.points.shape[-3]
+
+    @property
+    def block(self) -> int:
+        return self.points.shape[-2]
+
+
+def point_blocks(points: ArrayLike, mask: ArrayLike | None = None, *, block: int = 64,
+                 n_blocks: int | None = None, block_size: int | None = None,
+                 seed: int = 0) -> PointBlocks:
+    """Partition the real points (``mask``) into ``n_blocks`` blocks of ``block_size``
+    points by recursive median splits along the longest axis (host side, numpy).
+
+    Defaults: ``n_blocks`` the power of two nearest count / ``block``, ``block_size`` the
+    smallest multiple of 16 that holds every point (padding stays small, and the shapes
+    take few distinct values, so jitted callers recompile rarely). Padding repeats real points
+    (chosen with ``seed``) and is masked. Give both to pad to common sizes for batching
+    (ValueError if they hold too few points, or ``n_blocks`` is not a power of two)."""
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"points must be (m, 3), got {p.shape}")
+    if block < 1:
+        raise ValueError(f"block must be >= 1, got {block}")
+    keep = np.ones(len(p), bool) if mask is None else np.asarray(mask, bool)
+    idx = np.flatnonzero(keep & np.isfinite(p).all(axis=1))
+    nb = n_blocks
+    if nb is None:
+        nb = 1 << max(0, int(np.round(np.log2(max(1.0, len(idx) / block)))))
+    nb = int(nb)
+    if block_size is None:  # a multiple of 16: few distinct shapes, few recompilations
+        bs = 16 * max(1, -(-len(idx) // (16 * nb)))
+    else:
+        bs = int(block_size)
+    if nb < 1 or nb & (nb - 1) or nb * bs < len(idx):
+        raise ValueError(f"n_blocks ({nb}) must be a power of two and n_blocks x block_size "
+                         f"({nb} x {bs}) at least the {len(idx)} points")
+    block = bs
+    total = nb * block
+    if len(idx) == 0:
+        return PointBlocks(jnp.zeros((nb, block, 3)), jnp.zeros((nb, block), bool),
+                           jnp.full((nb, block), len(p), jnp.int32), jnp.int32(len(p)))
+    rng = np.random.default_rng(seed)
+    fill = rng.choice(len(idx), total - len(idx), replace=total - len(idx) > len(idx))
+    src = np.concatenate([idx, idx[fill]])
+    real = np.concatenate([np.ones(len(idx), bool), np.zeros(total - len(idx), bool)])
+    seg = 1
+    while seg < nb:  # split every segment at its median along its longest axis
+        x = p[src].reshape(seg, total // seg, 3)
+        axis = np.argmax(x.max(axis=1) - x.min(axis=1), axis=1)
+        key = np.take_along_axis(x, axis[:, None, None], axis=2)[..., 0]
+        o = np.argsort(key, axis=1, kind="stable")
+        src = np.take_along_axis(src.reshape(seg, -1), o, axis=1).reshape(-1)
+        real = np.take_along_axis(real.reshape(seg, -1), o, axis=1).reshape(-1)
+        seg *= 2
+    order = np.where(real, src, len(p)).astype(np.int32)
+    return PointBlocks(jnp.asarray(p[src].reshape(nb, block, 3)),
+                       jnp.asarray(real.reshape(nb, block)),
+                       jnp.asarray(order.reshape(nb, block)), jnp.int32(len(p)))
+
+
+def _boxes(points, mask):
+    big = jnp.asarray(1e300, points.dtype)
+    lo = jnp.min(jnp.where(mask[..., None], points, big), axis=-2)
+    hi = jnp.max(jnp.where(mask[..., None], points, -big), axis=-2)
+    return lo, hi
+
+
+def block_capacity(queries: PointBlocks, target: PointBlocks, max_distance: float,
+                   transform: ArrayLike | None = None, slack: float = 1.5) -> int:
+    """Target blocks a query block needs (those whose boxes lie within ``max_distance`` of
+    its box), largest over the query blocks at ``transform``, times ``slack`` (host)."""
+    transform = jnp.eye(4) if transform is None else jnp.asarray(transform)
+    count = _block_counts(queries, target, max_distance, transform)
+    need = int(np.ceil(slack * int(jnp.max(count))))
+    cap = 1 << int(np.ceil(np.log2(max(need, 8))))  # a power of two: few shapes, few compiles
+    return int(min(target.n_blocks, cap))
+
+
+@jax.jit
+def _block_counts(queries, target, max_distance, transform):
+    q = transform_points(transform, queries.points.reshape(-1, 3)).reshape(queries.points.shape)
+    return jnp.max(_block_pairs(q, queries.mask, target, max_distance, 1)[2])
+
+
+def _block_pairs(q, qmask, target, max_distance, capacity):
+    """For each query block: the first ``capacity`` target blocks (in index order) whose
+    boxes lie within ``max_distance`` of its box, padded (validity flags), and the count of
+    such blocks. A cumulative sum and one scatter (``top_k`` and sorts are slow on the
+    CPU)."""
+    qlo, qhi = _boxes(q, qmask)
+    tlo, thi = _boxes(target.points, target.mask)
+    gap2 = 0.0
+    for a in range(3):  # per axis: an (nq, nt, 3) layout is ~25x slower on the CPU
+        g = jnp.maximum(0.0, jnp.maximum(tlo[None, :, a] - qhi[:, None, a],
+                                         qlo[:, None, a] - thi[None, :, a]))
+        gap2 = gap2 + g * g
+    near = gap2 <= max_distance**2  # (nq, nt)
+    pos = jnp.cumsum(near, axis=1, dtype=jnp.int32) - 1
+    nq, nt = near.shape
+    slot = jnp.where(near & (pos < capacity), pos, capacity)
+    rows = jnp.broadcast_to(jnp.arange(nq)[:, None], (nq, nt))
+    cols = jnp.broadcast_to(jnp.arange(nt, dtype=jnp.int32)[None, :], (nq, nt))
+    sel = jnp.zeros((nq, capacity + 1), jnp.int32).at[rows, slot].set(cols, mode="drop")
+    count = pos[:, -1] + 1
+    return sel[:, :capacity], jnp.arange(capacity)[None, :] < count[:, None], count
+
+
+def block_nearest(queries: Float[Array, "nq B 3"], query_mask: Bool[Array, "nq B"],
+                  target: PointBlocks, max_distance: float, capacity: int
+                  ) -> tuple[Int[Array, "nq B"], Float[Array, "nq B"], Bool[Array, ""]]:
+    """Nearest target point of every query, exact whenever it lies within
+    ``max_distance``: ``(index, sqdist, overflow)``, ``index`` into the caller's target
+    array (``target.size`` and sqdist inf where no target point lies within reach).
+
+    Queries come in spatially compact blocks (a :class:`PointBlocks` layout, moved rigidly).
+    Each query block is compared with the ``capacity`` target blocks whose bounding boxes
+    are nearest its own (a box-to-box distance, so every target point within
+    ``max_distance`` of a query is in one of them unless more than ``capacity`` boxes are
+    that near: then ``overflow``) by one dense B x (capacity B) matrix of
+    ``|p|^2 - 2 q.p`` about the block's centre in float32, which picks the target block of
+    each query's nearest point; that block is then searched exactly in the input precision
+    (so a near-tie across blocks at float32 rounding, ~1e-7 of the block's extent squared,
+    may pick the second nearest). Memory O(B^2 x capacity) per block; blocks run in small
+    batches.
+    """
+    sel, sel_ok, count = _block_pairs(queries, query_mask, target, max_distance, capacity)
+    overflow = jnp.any(count > capacity)
+    b = target.block
+
+    def one(args):
+        q, qm, s, ok = args  # (B, 3), (B,), (capacity,), (capacity,)
+        p = target.points[s]  # (capacity, B, 3)
+        pm = target.mask[s] & ok[:, None]
+        c = jnp.mean(q, axis=0)
+        qc, pc = q - c, p - c
+        # coarse pass in float32: the block holding each query's nearest point
+        pp = jnp.where(pm, _sqdist(pc, 0.0 * pc), 1e30)
+        nq = q.shape[0]
+        q4 = jnp.concatenate([-2.0 * qc, jnp.ones((nq, 1), qc.dtype)], axis=1)
+        p4 = jnp.concatenate([pc, pp[..., None]], axis=-1).reshape(-1, 4)
+        d = (q4.astype(jnp.float32) @ p4.astype(jnp.float32).T).reshape(nq, capacity, b)
+        k, _ = _first_min(jnp.min(d, axis=2))
+        # exact pass inside that block
+        pk, pmk = p[k], pm[k]  # (Bq, B, 3), (Bq, B)
+        dd = jnp.where(pmk, _sqdist(q[:, None, :], pk), jnp.inf)
+        j, low = _first_min(dd)
+        hit = jnp.isfinite(low) & qm
+        idx = target.order[s[k], j]
+        return jnp.where(hit, idx, target.size), jnp.where(hit, low, jnp.inf)
+
+    idx, d2 = jax.lax.map(one, (queries, query_mask, sel, sel_ok), batch_size=_BATCH)
+    return idx, d2, overflow
+
+
+# ----------------------------------------------------------------------------------------
+# Closed-form steps.
+
+
+def transform_points(transform: Float[Array, "4 4"], points: Float[Array, "n 3"]) -> Array:
+    """``R p + t`` for every point."""
+    return points @ transform[:3, :3].T + transform[:3, 3]
+
+
+def rotation_from_vector(omega: Float[Array, "3"]) -> Float[Array, "3 3"]:
+    """Rodrigues: ``exp([omega]x) = I + sin(a)/a K + (1 - cos a)/a^2 K^2``, a = |omega|,
+    with the series near 0 (finite values and gradients)."""
+    a2 = omega @ omega
+    small = a2 < 1e-12
+    a = jnp.sqrt(jnp.where(small, 1.0, a2))
+    s = jnp.where(small, 1.0 - a2 / 6.0, jnp.sin(a) / a)
+    c = jnp.where(small, 0.5 - a2 / 24.0, (1.0 - jnp.cos(a)) / jnp.where(small, 1.0, a2))
+    kx = jnp.array([[0.0, -omega[2], omega[1]], [omega[2], 0.0, -omega[0]],
+                    [-omega[1], omega[0], 0.0]], dtype=omega.dtype)
+    return jnp.eye(3, dtype=omega.dtype) + s * kx + c * (kx @ kx)
+
+
+def kabsch(p: Float[Array, "n 3"], q: Float[Array, "n 3"], w: Float[Array, " n"]
+           ) -> tuple[Float[Array, "3 3"], Float[Array, "3"], Bool[Array, ""]]:
+    """Weighted closed-form rigid fit (Besl & McKay's step; Kabsch/Umeyama by SVD):
+    ``(R, t, ok)`` minimising ``sum w |R p + t - q|^2`` with det R = +1. ``ok`` is False
+    (and the identity returned) when fewer than 3 points carry weight or the weighted
+    source has no extent (all points equal, to 1e-10 of the centroid's distance from the
+    origin)."""
+    wsum = jnp.sum(w)
+    pbar = safe_div(jnp.sum(w[:, None] * p, axis=0), wsum)
+    qbar = safe_div(jnp.sum(w[:, None] * q, axis=0), wsum)
+    pc, qc = p - pbar, q - qbar
+    h = (w[:, None] * pc).T @ qc
+    spread = safe_div(jnp.sum(w * jnp.sum(pc * pc, axis=1)), wsum)
+    scale = jnp.sqrt(jnp.maximum(spread, 0.0))
+    # no extent: the spread is rounding noise (relative to the centroid's size)
+    ok = (jnp.sum(w > 0) >= 3) & (spread > 1e-20 * (pbar @ pbar)) & (spread > 0)
+    ok = ok & jnp.all(jnp.isfinite(h))
+    hs = jnp.where(ok, h / jnp.where(ok, wsum * scale**2, 1.0), jnp.eye(3))
+    u, _, vt = jnp.linalg.svd(hs)
+    d = jnp.sign(jnp.linalg.det(vt.T @ u.T))
+    d = jnp.where(d == 0, 1.0, d)
+    r = vt.T @ jnp.diag(jnp.array([1.0, 1.0, 1.0], h.dtype).at[2].set(d)) @ u.T
+    r = jnp.where(ok, r, jnp.eye(3, dtype=h.dtype))
+    t = jnp.where(ok, qbar - r @ pbar, 0.0)
+    return r, t, ok
+
+
+def point_to_plane_step(p: Float[Array, "n 3"], q: Float[Array, "n 3"], n: Float[Array, "n 3"],
+                        w: Float[Array, " n"]
+                        ) -> tuple[Float[Array, "3 3"], Float[Array, "3"], Bool[Array, ""]]:
+    """Linearised point-to-plane step (Chen & Medioni): ``x = (omega, tau)`` minimising
+    ``sum w (r + omega.(p' x n) + tau.n)^2``, r = (p - q).n, p' = p - c (rotation about the
+    weighted centroid c, for conditioning); returns ``(R, t, ok)`` of the rigid motion
+    ``p -> exp([omega]x)(p - c) + c + tau``. ``ok`` False (identity) when the 6 x 6 system is
+    singular (fewer than 6 weighted pairs, a plane that leaves a motion unconstrained)."""
+    wsum = jnp.sum(w)
+    c = safe_div(jnp.sum(w[:, None] * p, axis=0), wsum)
+    pc = p - c
+    r = jnp.sum((p - q) * n, axis=1)
+    a = jnp.concatenate([jnp.cross(pc, n), n], axis=1)  # (n, 6)
+    ext = jnp.sqrt(jnp.maximum(safe_div(jnp.sum(w * jnp.sum(pc * pc, axis=1)), wsum), 0.0))
+    s = jnp.where(ext > 0, ext, 1.0)
+    a = a * jnp.concatenate([jnp.full(3, 1.0 / s), jnp.ones(3)]).astype(a.dtype)
+    hmat = (w[:, None] * a).T @ a
+    g = -(w * r) @ a
+    ev = jnp.linalg.eigvalsh(hmat)
+    ok = (jnp.sum(w > 0) >= 6) & (ev[0] > 1e-10 * jnp.maximum(ev[-1], 1e-300))
+    ok = ok & (ext > 0) & (ext**2 > 1e-20 * (c @ c))
+    ok = ok & jnp.all(jnp.isfinite(hmat)) & jnp.all(jnp.isfinite(g))
+    x = jnp.linalg.solve(jnp.where(ok, hmat, jnp.eye(6, dtype=hmat.dtype)), jnp.where(ok, g, 0.0))
+    omega, tau = x[:3] / s, x[3:]
+    rot = rotation_from_vector(jnp.where(ok, omega, 0.0))
+    t = jnp.where(ok, c + tau - rot @ c, 0.0)
+    return rot, t, ok & jnp.all(jnp.isfinite(x))
+
+
+def robust_weights(r: Float[Array, "*n"], loss: str, scale: float) -> Float[Array, "*n"]:
+    """IRLS weights psi(r)/r of an M-estimator with scale sigma: ``none`` 1; ``huber``
+    min(1, sigma/|r|); ``lorentzian`` (Nishino & Ikeuchi) 1 / (1 + (r/sigma)^2 / 2), the
+    weight of rho = log(1 + (r/sigma)^2 / 2); ``tukey`` (1 - (r/sigma)^2)^2 for |r| < sigma,
+    else 0."""
+    z2 = (r / scale) ** 2
+    if loss == "none":
+        return jnp.ones_like(r)
+    if loss == "huber":
+        return jnp.minimum(1.0, safe_div(jnp.asarray(scale, r.dtype), jnp.abs(r)) +
+                           jnp.where(r == 0, 1.0, 0.0))
+    if loss == "lorentzian":
+        return 1.0 / (1.0 + 0.5 * z2)
+    if loss == "tukey":
+        return jnp.where(z2 < 1.0, (1.0 - z2) ** 2, 0.0)
+    raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
+
+
+# ----------------------------------------------------------------------------------------
+# The loop.
+
+
+class ICPSolution(eqx.Module):
+    """Result of :func:`icp`: ``transform`` (4, 4) mapping source points onto the target
+    (``q ~ R p + t``); at the final transform, by an exact search: ``rmse`` of the inlier
+    correspondence distances, ``plane_rmse`` of their point-to-plane residuals (NaN-free;
+    equal to ``rmse`` without normals), ``fitness`` the inlier fraction of the real source
+    points, ``n_inliers``; ``iterations`` taken; ``result`` a :class:`RESULTS` code;
+    ``overflow``: the closest-point search's capacity was exceeded at some iteration (its
+    answers may then miss a nearer point)."""
+
+    transform: Array
+    rmse: Array
+    plane_rmse: Array
+    fitness: Array
+    n_inliers: Array
+    iterations: Array
+    result: Array
+    overflow: Array
+
+
+class _Params(NamedTuple):
+    method: str
+    max_iterations: int
+    trim: float
+    loss: str
+    capacity: int
+
+
+def _correspond(source: PointBlocks, target: PointBlocks, usable, transform, max_distance,
+                trim, capacity):
+    """Moved source points (flat, block order), their closest target indices (clamped),
+    squared distances, inlier mask and the overflow flag."""
+    moved = transform_points(transform, source.points.reshape(-1, 3)).reshape(
+        source.points.shape)
+    idx, d2, overflow = block_nearest(moved, source.mask, target, max_distance, capacity)
+    idx, d2 = idx.reshape(-1), d2.reshape(-1)
+    found = idx < target.size
+    safe = jnp.where(found, idx, 0)
+    inlier = source.mask.reshape(-1) & found & (d2 <= max_distance**2) & usable[safe]
+    if trim < 1.0:
+        dd = jnp.where(inlier, d2, jnp.inf)
+        k = jnp.floor(trim * jnp.sum(inlier)).astype(jnp.int32)
+        cut = jnp.sort(dd)[jnp.clip(k - 1, 0, dd.shape[0] - 1)]
+        inlier = inlier & (dd <= cut) & (k > 0)
+    return moved.reshape(-1, 3), safe, d2, inlier, overflow
+
+
+@functools.partial(jax.jit, static_argnames=("params",))
+def _icp_run(source: PointBlocks, target: PointBlocks, target_points, normals, usable, init,
+             max_distance, tolerance, scale, params: _Params):
+    point_plane = params.method == "point_to_plane"
+
+    def body(state):
+        transform, it, mse_prev, result, overflow = state
+        moved, safe, d2, inlier, over = _correspond(source, target, usable, transform,
+                                                    max_distance, params.trim, params.capacity)
+        q, nq = target_points[safe], normals[safe]
+        res = jnp.sum((moved - q) * nq, axis=1)
+        count = jnp.sum(inlier)
+        wres = res if point_plane else jnp.sqrt(jnp.where(inlier, d2, 0.0))
+        w = jnp.where(inlier, robust_weights(wres, params.loss, scale), 0.0)
+        if point_plane:
+            rot, t, ok = point_to_plane_step(moved, q, nq, w)
+            err = jnp.where(inlier, res**2, 0.0)
+        else:
+            rot, t, ok = kabsch(moved, q, w)
+            err = jnp.where(inlier, d2, 0.0)
+        mse = safe_div(jnp.sum(err), count.astype(err.dtype))
+        step = jnp.eye(4, dtype=transform.dtype).at[:3, :3].set(rot).at[:3, 3].set(t)
+        new = step @ transform
+        finite = jnp.all(jnp.isfinite(new)) & jnp.isfinite(mse)
+        # relative change of the MSE, or an exact fit (to rounding: 1e-12 of max_distance)
+        converged = ((jnp.abs(mse_prev - mse) <= tolerance * mse)
+                     | (mse <= (1e-12 * max_distance) ** 2))
+        result = jnp.where(~finite, RESULTS.nonfinite,
+                           jnp.where(~ok, RESULTS.degenerate_input,
+                                     jnp.where(converged, RESULTS.successful, result)))
+        new = jnp.where(finite & ok, new, transform)
+        return new, it + 1, mse, result.astype(jnp.int32), overflow | over
+
+    def cond(state):
+        _, it, _, result, _ = state
+        return (result == RESULTS.max_steps_reached) & (it < params.max_iterations)
+
+    finite_in = jnp.all(jnp.isfinite(jnp.where(source.mask[..., None], source.points, 0.0)))
+    start = jnp.where(finite_in, RESULTS.max_steps_reached, RESULTS.degenerate_input)
+    init_state = (init, jnp.int32(0), jnp.asarray(jnp.inf, init.dtype), start.astype(jnp.int32),
+                  jnp.asarray(False))
+    transform, it, _, result, overflow = jax.lax.while_loop(cond, body, init_state)
+
+    # quality at the final transform, all inliers
+    moved, safe, d2, inlier, over = _correspond(source, target, usable, transform,
+                                                max_distance, 1.0, params.capacity)
+    count = jnp.sum(inlier)
+    res = jnp.sum((moved - target_points[safe]) * normals[safe], axis=1)
+    n = count.astype(d2.dtype)
+    rmse = jnp.sqrt(safe_div(jnp.sum(jnp.where(inlier, d2, 0.0)), n))
+    prmse = jnp.sqrt(safe_div(jnp.sum(jnp.where(inlier, res**2, 0.0)), n))
+    fitness = safe_div(n, jnp.sum(source.mask).astype(d2.dtype))
+    return ICPSolution(transform, rmse, prmse, fitness, count, it, result, overflow | over)
+
+
+def icp(source: ArrayLike, target: ArrayLike, *, max_distance: float,
+        target_normals: ArrayLike | None = None, source_mask: ArrayLike | None = None,
+        target_usable: ArrayLike | None = None, init: ArrayLike | None = None,
+        method: str = "point_to_plane", max_iterations: int = 50, tolerance: float = 1e-6,
+        trim: float = 1.0, robust_loss: str = "none", robust_scale: float = 1.0,
+        block: int = 64, capacity: int | None = None,
+        source_blocks: PointBlocks | None = None, target_blocks: PointBlocks | None = None,
+        pad_to: int | None = None, throw: bool = False) -> ICPSolution:
+    """Align ``source`` (n, 3) to ``target`` (m, 3) by ICP; returns :class:`ICPSolution`.
+
+    ``max_distance``: correspondences farther apart are rejected. ``target_normals`` (m, 3)
+    unit normals (needed for ``point_to_plane``; zero rows are fine where ``target_usable``
+    is False). ``source_mask`` (n,) real source points; ``target_usable`` (m,) target points
+    a correspondence may end on (e.g. False on a range image's boundary, Turk & Levoy 1994:
+    the nearest point is still searched among all). ``init`` (4, 4) starting transform.
+    ``method``: ``point_to_point`` or ``point_to_plane``. ``tolerance``: stop when the
+    relative change of the mean squared error is at most this. ``trim`` in (0, 1]: keep that
+    fraction of the closest inliers. ``robust_loss`` / ``robust_scale``: IRLS weights
+    (:func:`robust_weights`). ``block``, ``capacity``: the closest-point search's block size
+    and target blocks per query block (default from the initial pose, x 1.5; on overflow
+    the solve is rerun once with the capacity doubled). ``source_blocks`` /
+    ``target_blocks``: prebuilt :func:`point_blocks` (to reuse across calls, or padded to
+    common sizes); ``pad_to``: pad the per-point target arrays to this length (with the
+    blocks' sizes, calls on different data then share one compilation). ``throw``:
+    raise RuntimeError unless the result is ``successful``. A non-finite real source point
+    or ``init`` gives ``degenerate_input`` without running (mask such points out instead).
+
+    Host wrapper: validates and prepares on the host, then one jitted call.
+    """
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if robust_loss not in LOSSES:
+        raise ValueError(f"robust_loss must be one of {LOSSES}, got {robust_loss!r}")
+    if not 0.0 < trim <= 1.0:
+        raise ValueError(f"trim must lie in (0, 1], got {trim}")
+    if max_iterations < 1:
+        raise ValueError(f"max_iterations must be >= 1, got {max_iterations}")
+    if not max_distance > 0:
+        raise ValueError(f"max_distance must be > 0, got {max_distance}")
+    dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+    src, tgt = np.asarray(source, dtype=np.float64), np.asarray(target, dtype=np.float64)
+    if src.ndim != 2 or src.shape[1] != 3 or tgt.ndim != 2 or tgt.shape[1] != 3:
+        raise ValueError(f"source and target must be (n, 3), got {src.shape} and {tgt.shape}")
+    if tgt.shape[0] == 0 or src.shape[0] == 0:
+        raise ValueError("source and target must hold points")
+    if target_normals is None:
+        if method == "point_to_plane":
+            raise ValueError("point_to_plane needs target_normals")
+        normals = np.zeros_like(tgt)
+    else:
+        normals = np.asarray(target_normals, dtype=np.float64)
+        if normals.shape != tgt.shape:
+            raise ValueError(f"target_normals must be {tgt.shape}, got {normals.shape}")
+    smask = np.ones(len(src), bool) if source_mask is None else np.asarray(source_mask, bool)
+    usable = np.ones(len(tgt), bool) if target_usable is None else np.asarray(target_usable,
+                                                                              bool)
+    if smask.shape != src.shape[:1] or usable.shape != tgt.shape[:1]:
+        raise ValueError("source_mask must be (n,) and target_usable (m,)")
+    usable = usable & np.isfinite(tgt).all(axis=1) & np.isfinite(normals).all(axis=1)
+    init = np.eye(4) if init is None else np.asarray(init, dtype=np.float64)
+    if init.shape != (4, 4):
+        raise ValueError(f"init must be (4, 4), got {init.shape}")
+    if not np.isfinite(src[smask]).all() or not np.isfinite(init).all():
+        # not run: non-finite source points (mask them out to ignore them) or start
+        zero = jnp.asarray(0.0, dtype)
+        sol = ICPSolution(jnp.asarray(np.nan_to_num(init), dtype), zero, zero, zero,
+                          jnp.asarray(0), jnp.int32(0), jnp.int32(RESULTS.degenerate_input),
+                          jnp.asarray(False))
+        if throw:
+            raise RuntimeError(f"icp: {RESULTS.degenerate_input.message}")
+        return sol
+    sblocks = point_blocks(src, smask, block=block) if source_blocks is None else source_blocks
+    tblocks = point_blocks(tgt, block=block) if target_blocks is None else target_blocks
+    if capacity is None:
+        capacity = block_capacity(sblocks, tblocks, max_distance, init)
+    # pad the per-point target arrays to the blocks' size (shapes from few values)
+    size = max(len(tgt), tblocks.n_blocks * tblocks.block, pad_to or 0)
+    pad = size - len(tgt)
+    tgt_p = np.pad(np.where(np.isfinite(tgt), tgt, 0.0), ((0, pad), (0, 0)))
+    nrm_p = np.pad(np.where(usable[:, None], normals, 0.0), ((0, pad), (0, 0)))
+    use_p = np.pad(usable, (0, pad))
+    args = (jnp.asarray(tgt_p, dtype), jnp.asarray(nrm_p, dtype), jnp.asarray(use_p),
+            jnp.asarray(init, dtype), jnp.asarray(max_distance, dtype),
+            jnp.asarray(tolerance, dtype), jnp.asarray(robust_scale, dtype))
+    for attempt in range(2):
+        params = _Params(method, int(max_iterations), float(trim), robust_loss, int(capacity))
+        sol = _icp_run(sblocks, tblocks, *args, params=params)
+        if not bool(sol.overflow) or capacity >= tblocks.n_blocks:
+            break
+        capacity = min(tblocks.n_blocks, 2 * capacity)
+    if throw and int(sol.result) != RESULTS.successful:
+        raise RuntimeError(f"icp: {RESULTS(int(sol.result)).message}")
+    return sol

@@ -1,0 +1,259 @@
+"""Simultaneous multi-view registration (Nishino & Ikeuchi 2002; thesis 2.2; SPEC 1).
+
+All k views are adjusted together. For every ordered pair (i, j) of overlapping views, each
+point p of view i (sensor frame) is paired with its closest point q of view j, and the
+point-to-plane residual in the world frame is
+
+    r = (T_i p - T_j q) . (R_j n_q),
+
+with n_q view j's normal at q. One iteration linearises every pose as a small world-frame
+motion ``T_i <- [exp([omega_i]x), c + tau_i - exp([omega_i]x) c] T_i`` (rotation about the
+data's centre c, for conditioning); to first order r changes by ``a . (x_i - x_j)`` with
+``a = [(P - c) x N, N]`` (P = T_i p, N = R_j n_q: the same rigid motion of both views leaves
+r unchanged), and minimises the robust (IRLS) objective
+
+    sum over pairs and correspondences of  w(r) (r + a . (x_i - x_j))^2,
+
+w the M-estimator weight of the current residual (Lorentzian by default, scale sigma, as in
+Nishino & Ikeuchi), with view ``fixed`` held (the gauge). The 6k x 6k normal equations are
+assembled from one 6 x 6 sum per pair; a view with no correspondences keeps its pose (a
+small damping makes its block regular). The iterations run in one jitted, bounded
+``lax.while_loop``; it stops when the relative change of the weighted error is below
+``tolerance`` (``successful``) or after ``max_iterations`` (``max_steps_reached``).
+
+Closest points use :func:`fowljax.core.icp.block_nearest` in the target view's own frame
+(its blocks are built once): the source points are moved by ``T_j^-1 T_i``.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike
+
+from ._results import RESULTS
+from ._safe import safe_div
+from .icp import (LOSSES, PointBlocks, block_nearest, robust_weights, rotation_from_vector,
+                  transform_points, _block_pairs)
+
+__all__ = ["MultiviewSolution", "multiview_refine", "pair_capacity", "relative_transforms"]
+
+
+class MultiviewSolution(eqx.Module):
+    """Result of :func:`multiview_refine`: ``poses`` (k, 4, 4) sensor-to-world; at the final
+    poses, per view as the source of its pairs: ``residual`` (k,) RMS point-to-plane
+    residual of the inliers, ``n_inliers`` (k,); per pair: ``pair_residual`` (P,) mean
+    absolute point-to-plane residual, ``pair_inliers`` (P,); ``iterations``; ``result`` a
+    :class:`RESULTS` code; ``overflow``: the closest-point search's capacity was exceeded."""
+
+    poses: Array
+    residual: Array
+    n_inliers: Array
+    pair_residual: Array
+    pair_inliers: Array
+    iterations: Array
+    result: Array
+    overflow: Array
+
+
+class _Params(NamedTuple):
+    max_iterations: int
+    loss: str
+    capacity: int
+    fixed: int
+
+
+def relative_transforms(poses: ArrayLike, pairs: ArrayLike) -> Array:
+    """``T_j^-1 T_i`` (P, 4, 4) for every pair (i, j): view i's sensor frame into view j's."""
+    poses, pairs = jnp.asarray(poses), jnp.asarray(pairs)
+    ti, tj = poses[pairs[:, 0]], poses[pairs[:, 1]]
+    rj_t = jnp.swapaxes(tj[:, :3, :3], 1, 2)
+    inv = jnp.zeros_like(tj).at[:, :3, :3].set(rj_t)
+    inv = inv.at[:, :3, 3].set(-jnp.einsum("pij,pj->pi", rj_t, tj[:, :3, 3])).at[:, 3, 3].set(1)
+    return inv @ ti
+
+
+def _take(blocks: PointBlocks, i) -> PointBlocks:
+    return jax.tree.map(lambda x: x[i], blocks)
+
+
+def _pair_terms(sources, targets, tpoints, tnormals, tusable, poses, pair, centre, max_distance,
+                scale, params: _Params):
+    """One pair's 6 x 6 normal matrix, right-hand side, and statistics."""
+    i, j = pair[0], pair[1]
+    src, tgt = _take(sources, i), _take(targets, j)
+    ti, tj = poses[i], poses[j]
+    rel = relative_transforms(poses, pair[None])[0]
+    local = transform_points(rel, src.points.reshape(-1, 3)).reshape(src.points.shape)
+    idx, d2, overflow = block_nearest(local, src.mask, tgt, max_distance, params.capacity)
+    idx, d2 = idx.reshape(-1), d2.reshape(-1)
+    found = idx < tgt.size
+    safe = jnp.where(found, idx, 0)
+    inlier = src.mask.reshape(-1) & found & (d2 <= max_distance**2) & tusable[j][safe]
+    p_world = transform_points(ti, src.points.reshape(-1, 3))
+    q_world = transform_points(tj, tpoints[j][safe])
+    n_world = tnormals[j][safe] @ tj[:3, :3].T
+    r = jnp.sum((p_world - q_world) * n_world, axis=1)
+    w = jnp.where(inlier, robust_weights(r, params.loss, scale), 0.0)
+    a = jnp.concatenate([jnp.cross(p_world - centre, n_world), n_world], axis=1)
+    s = (w[:, None] * a).T @ a
+    g = (w * r) @ a
+    count = jnp.sum(inlier)
+    stats = (jnp.sum(w * r * r), jnp.sum(jnp.where(inlier, r * r, 0.0)),
+             jnp.sum(jnp.where(inlier, jnp.abs(r), 0.0)), count)
+    return s, g, stats, overflow
+
+
+@functools.partial(jax.jit, static_argnames=("params",))
+def _refine(sources, targets, tpoints, tnormals, tusable, poses, pairs, centre, extent,
+            max_distance, tolerance, scale, params: _Params):
+    k = poses.shape[0]
+    dtype = poses.dtype
+    # columns for the rotation scaled by the extent, for conditioning
+    col = jnp.concatenate([jnp.full(3, 1.0 / extent), jnp.ones(3)]).astype(dtype)
+
+    def terms(poses):
+        return jax.lax.map(lambda pair: _pair_terms(
+            sources, targets, tpoints, tnormals, tusable, poses, pair, centre, max_distance,
+            scale, params), pairs)
+
+    def body(state):
+        poses, it, err_prev, result, overflow = state
+        s, g, stats, over = terms(poses)
+        s = s * col[None, :, None] * col[None, None, :]
+        g = g * col[None, :]
+        h = jnp.zeros((k, k, 6, 6), dtype)
+        i, j = pairs[:, 0], pairs[:, 1]
+        h = h.at[i, i].add(s).at[j, j].add(s).at[i, j].add(-s).at[j, i].add(-s)
+        b = jnp.zeros((k, 6), dtype).at[i].add(-g).at[j].add(g)
+        eye = jnp.eye(k, dtype=bool)[:, :, None, None] * jnp.eye(6, dtype=dtype)
+        diag = jnp.einsum("iijj->ij", h)
+        damping = 1e-9 * jnp.maximum(jnp.max(diag), 1e-300)
+        fixed = jnp.arange(k) == params.fixed
+        # gauge: the fixed view's rows and columns become the identity
+        keep = ~fixed
+        h = jnp.where(keep[:, None, None, None] & keep[None, :, None, None], h, 0.0)
+        h = h + eye * jnp.where(fixed, 1.0, damping)[:, None, None, None]
+        b = jnp.where(keep[:, None], b, 0.0)
+        hmat = h.transpose(0, 2, 1, 3).reshape(6 * k, 6 * k)
+        x = jnp.linalg.solve(hmat, b.reshape(-1)).reshape(k, 6) * col[None, :]
+        x = jnp.where(keep[:, None], x, 0.0)
+        rot = jax.vmap(rotation_from_vector)(x[:, :3])
+        t = centre + x[:, 3:] - jnp.einsum("kij,j->ki", rot, centre)
+        step = jnp.zeros((k, 4, 4), dtype).at[:, :3, :3].set(rot).at[:, :3, 3].set(t)
+        step = step.at[:, 3, 3].set(1.0)
+        new = step @ poses
+        werr = jnp.sum(stats[0]) / jnp.maximum(jnp.sum(stats[3]), 1).astype(dtype)
+        finite = jnp.all(jnp.isfinite(new)) & jnp.isfinite(werr)
+        converged = jnp.abs(err_prev - werr) <= tolerance * werr
+        no_data = jnp.sum(stats[3]) == 0
+        result = jnp.where(~finite, RESULTS.nonfinite,
+                           jnp.where(no_data, RESULTS.degenerate_input,
+                                     jnp.where(converged, RESULTS.successful, result)))
+        new = jnp.where(finite & ~no_data, new, poses)
+        return new, it + 1, werr, result.astype(jnp.int32), overflow | jnp.any(over)
+
+    def cond(state):
+        _, it, _, result, _ = state
+        return (result == RESULTS.max_steps_reached) & (it < params.max_iterations)
+
+    init = (poses, jnp.int32(0), jnp.asarray(jnp.inf, dtype),
+            jnp.int32(RESULTS.max_steps_reached), jnp.asarray(False))
+    if params.max_iterations > 0:
+        poses, it, _, result, overflow = jax.lax.while_loop(cond, body, init)
+    else:
+        poses, it, _, result, overflow = init
+    _, _, stats, over = terms(poses)
+    _, sq, ab, count = stats
+    n = count.astype(dtype)
+    src = pairs[:, 0]
+    view_sq = jnp.zeros(k, dtype).at[src].add(sq)
+    view_n = jnp.zeros(k, jnp.int32).at[src].add(count.astype(jnp.int32))
+    residual = jnp.sqrt(safe_div(view_sq, view_n.astype(dtype)))
+    return MultiviewSolution(poses, residual, view_n, safe_div(ab, n), count, it, result,
+                             overflow | jnp.any(over))
+
+
+@jax.jit
+def _pair_counts(sources, targets, poses, pairs, max_distance):
+    def one(pair):
+        src, tgt = _take(sources, pair[0]), _take(targets, pair[1])
+        rel = relative_transforms(poses, pair[None])[0]
+        local = transform_points(rel, src.points.reshape(-1, 3)).reshape(src.points.shape)
+        return jnp.max(_block_pairs(local, src.mask, tgt, max_distance, 1)[2])
+
+    return jax.lax.map(one, pairs)
+
+
+def pair_capacity(sources: PointBlocks, targets: PointBlocks, poses: ArrayLike,
+                  pairs: ArrayLike, max_distance: float, slack: float = 1.5) -> int:
+    """Target blocks per source block the pairs need at ``poses`` (largest, x ``slack``,
+    rounded up to a multiple of 8)."""
+    best = int(jnp.max(_pair_counts(sources, targets, jnp.asarray(poses),
+                                    jnp.asarray(pairs, jnp.int32), max_distance)))
+    need = int(np.ceil(slack * max(best, 1)))
+    return int(min(targets.n_blocks, 8 * max(1, -(-need // 8))))
+
+
+def multiview_refine(sources: PointBlocks, targets: PointBlocks, target_points: ArrayLike,
+                     target_normals: ArrayLike, target_usable: ArrayLike, poses: ArrayLike,
+                     pairs: ArrayLike, *, max_distance: float, fixed: int = 0,
+                     max_iterations: int = 30, tolerance: float = 1e-6,
+                     robust_loss: str = "lorentzian", robust_scale: float = 1.0,
+                     capacity: int | None = None) -> MultiviewSolution:
+    """Refine the poses (k, 4, 4) of k views together; returns :class:`MultiviewSolution`.
+
+    ``sources``: stacked :class:`PointBlocks` (k views, sensor frames, common sizes) of the
+    points each view contributes; ``targets``: stacked blocks of the points each view is
+    searched in, which are ``target_points`` (k, m, 3) (sensor frames, padded), with unit
+    ``target_normals`` (k, m, 3) and ``target_usable`` (k, m) (False on padding and boundary
+    points). ``pairs`` (P, 2): ordered (source view, target view) pairs to use, typically the
+    overlapping ones both ways. ``max_distance``: correspondences farther apart are
+    rejected. ``fixed``: the gauge view. ``robust_loss`` / ``robust_scale`` (in the data's
+    units): IRLS weights (:func:`fowljax.core.icp.robust_weights`). ``capacity``: target
+    blocks per source block (default from the initial poses, x 1.5; rerun once, doubled, on
+    overflow). ``max_iterations`` 0 only evaluates the residuals at ``poses``.
+    """
+    if robust_loss not in LOSSES:
+        raise ValueError(f"robust_loss must be one of {LOSSES}, got {robust_loss!r}")
+    poses = jnp.asarray(poses)
+    k = poses.shape[0]
+    pairs_np = np.asarray(pairs, dtype=np.int32).reshape(-1, 2)
+    if poses.shape != (k, 4, 4) or sources.points.shape[0] != k or targets.points.shape[0] != k:
+        raise ValueError(f"poses must be (k, 4, 4) with k views of sources and targets, got "
+                         f"{poses.shape}, {sources.points.shape[0]}, {targets.points.shape[0]}")
+    if len(pairs_np) == 0:
+        raise ValueError("pairs is empty: no overlapping views to register")
+    if (pairs_np < 0).any() or (pairs_np >= k).any() or (pairs_np[:, 0] == pairs_np[:, 1]).any():
+        raise ValueError("pairs must hold distinct view indices in 0..k-1")
+    if not 0 <= fixed < k:
+        raise ValueError(f"fixed must be in 0..{k - 1}, got {fixed}")
+    if max_iterations < 0:
+        raise ValueError(f"max_iterations must be >= 0, got {max_iterations}")
+    tp = jnp.asarray(target_points, poses.dtype)
+    tn = jnp.asarray(target_normals, poses.dtype)
+    tu = jnp.asarray(target_usable, bool)
+    world = jnp.einsum("kij,kbj->kbi", poses[:, :3, :3], sources.points.reshape(k, -1, 3)) \
+        + poses[:, None, :3, 3]
+    m = sources.mask.reshape(k, -1)
+    centre = jnp.sum(jnp.where(m[..., None], world, 0.0), axis=(0, 1)) / jnp.sum(m)
+    extent = jnp.sqrt(jnp.sum(jnp.where(m, jnp.sum((world - centre) ** 2, -1), 0.0))
+                      / jnp.sum(m))
+    extent = jnp.where(extent > 0, extent, 1.0)
+    if capacity is None:
+        capacity = pair_capacity(sources, targets, poses, pairs_np, max_distance)
+    pairs_j = jnp.asarray(pairs_np)
+    for _ in range(2):
+        params = _Params(int(max_iterations), robust_loss, int(capacity), int(fixed))
+        sol = _refine(sources, targets, tp, tn, tu, poses, pairs_j, centre, extent,
+                      jnp.asarray(max_distance, poses.dtype), jnp.asarray(tolerance, poses.dtype),
+                      jnp.asarray(robust_scale, poses.dtype), params=params)
+        if not bool(sol.overflow) or capacity >= targets.n_blocks:
+            break
+        capacity = min(targets.n_blocks, 2 * capacity)
+    return sol

@@ -1,0 +1,99 @@
+"""The alignment stage on the real bunny scans (thesis 2.2; SPEC 1): pairwise ICP and the
+simultaneous multi-view refinement from perturbed bun.conf poses, compared with bun.conf."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from fowljax.align import (AlignError, align_directory, align_views, overlapping_pairs,
+                           pair_residuals, perturb_poses, pose_differences)
+from fowljax.config import AlignSettings
+from fowljax.io.rangefile import read_conf, read_conf_views, write_conf, write_range_npz
+
+MM = 1e-3  # the bunny is in metres
+
+SETTINGS = AlignSettings(icp_method="point_to_point", icp_max_iterations=50,
+                         icp_tolerance=1e-6, multiview_iterations=30, robust_loss="lorentzian",
+                         robust_scale_mm=0.5)
+SETTINGS_P2PLANE = AlignSettings(**{**SETTINGS.__dict__, "icp_method": "point_to_plane"})
+
+
+@pytest.fixture(scope="module")
+def bunny(data_dir):
+    conf = read_conf(data_dir / "stanford-bunny" / "bun.conf")
+    return read_conf_views(data_dir / "stanford-bunny" / "bun.conf"), conf
+
+
+def _centroids(views, poses):
+    return np.array([v.sensor_points().mean(0) @ p[:3, :3].T + p[:3, 3]
+                     for v, p in zip(views, poses)])
+
+
+def test_perturbation_is_exactly_five_degrees_and_five_mm(bunny):
+    views, conf = bunny
+    centres = _centroids(views, conf.poses)
+    start = perturb_poses(conf.poses, 5.0, 5 * MM, seed=0, fixed=0, centres=centres)
+    np.testing.assert_array_equal(start[0], conf.poses[0])
+    for i in range(1, len(views)):
+        rel = start[i] @ np.linalg.inv(conf.poses[i])
+        angle = np.rad2deg(Rotation.from_matrix(rel[:3, :3]).magnitude())
+        moved = rel[:3, :3] @ centres[i] + rel[:3, 3]
+        assert angle == pytest.approx(5.0) and np.linalg.norm(moved - centres[i]) == \
+            pytest.approx(5 * MM)
+    ang, _ = pose_differences(start, conf.poses)
+    np.testing.assert_allclose(ang[1:], 5.0)
+
+
+@pytest.mark.heavy
+def test_bunny_multiview_alignment_from_perturbed_poses(bunny):
+    views, conf = bunny
+    start = perturb_poses(conf.poses, 5.0, 5 * MM, seed=0, fixed=0,
+                          centres=_centroids(views, conf.poses))
+    result = align_views(views, start, SETTINGS_P2PLANE, fixed=0, units_per_mm=MM,
+                         multiview_source_step=4)
+    pairs, _ = overlapping_pairs(views, conf.poses, max_distance=1.5 * MM)
+    reference = pair_residuals(views, conf.poses, pairs, max_distance=MM, source_step=4).mean()
+    lines = []
+    for name, poses in (("start", start), ("pairwise", result.pairwise_poses),
+                        ("multiview", result.poses)):
+        ang, tr = pose_differences(poses, conf.poses, fixed=0)
+        res = pair_residuals(views, poses, pairs, max_distance=MM, source_step=4).mean()
+        lines.append((name, np.median(ang[1:]), np.median(tr[1:]) / MM, ang.max(),
+                      tr.max() / MM, res / MM))
+    print(f"\nbun.conf mean point-to-plane residual over {len(pairs)} overlapping ordered "
+          f"pairs: {reference / MM:.4f} mm")
+    for name, a, t, amax, tmax, res in lines:
+        print(f"{name:9s}: median {a:.4f} deg, {t:.4f} mm (max {amax:.4f} deg, {tmax:.4f} mm);"
+              f" residual {res:.4f} mm")
+    _, a, t, _, _, res = lines[2]
+    assert a <= 0.25 and t <= 0.35
+    assert res <= reference / MM * 1.001
+    assert result.iterations >= 1 and np.isfinite(result.residuals).all()
+
+
+def test_align_directory_round_trip_and_errors(bunny, tmp_path):
+    """Three overlapping views (subsampled, as .npz) through the CLI's function."""
+    views, conf = bunny
+    pick = [0, 1, 7]  # bun000, bun045, bun315
+    names = []
+    for i in pick:
+        name = views[i].name.replace(".ply", ".npz")
+        write_range_npz(tmp_path / name, views[i].subsampled(2))
+        names.append(name)
+    poses = conf.poses[pick]
+    start = perturb_poses(poses, 2.0, 2 * MM, seed=3, fixed=0,
+                          centres=_centroids([views[i] for i in pick], poses))
+    write_conf(tmp_path / "in.conf", names, start, camera=conf.camera)
+    result = align_directory(tmp_path, tmp_path / "in.conf", tmp_path / "out.conf", SETTINGS,
+                             units_per_mm=MM, multiview_source_step=2, multiview_target_step=1)
+    out = read_conf(tmp_path / "out.conf")
+    assert out.names == names
+    np.testing.assert_allclose(out.poses, result.poses, atol=1e-8)
+    ang, tr = pose_differences(out.poses, poses)
+    assert ang.max() < 0.3 and tr.max() < 0.5 * MM
+
+    far = [v.subsampled(4) for v in (views[0], views[1])]
+    moved = conf.poses[:2].copy()
+    moved[1, :3, 3] += 1.0  # a metre away: overlaps nothing
+    with pytest.raises(AlignError, match="overlap"):
+        align_views(far, moved, SETTINGS, units_per_mm=MM)

@@ -1,0 +1,184 @@
+"""ICP (thesis 2.2; SPEC 1): closed-form steps against numpy/scipy references, the block
+closest-point search against scipy's k-d tree, and recovery of known motions of a real scan."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import random_rotation
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from fowljax.core._results import RESULTS
+from fowljax.core.icp import (block_capacity, block_nearest, icp, point_blocks,
+                              robust_weights, rotation_from_vector)
+from fowljax.core.icp import kabsch as _kabsch
+from fowljax.core.icp import point_to_plane_step as _p2plane
+from fowljax.io.rangefile import read_range_ply
+from fowljax.rangeimage import grid_normals
+
+kabsch = jax.jit(_kabsch)
+point_to_plane_step = jax.jit(_p2plane)
+
+
+@pytest.fixture(scope="module")
+def scan(data_dir):
+    """bun000 on every second row and column (~10k points), normals from the full grid."""
+    image = read_range_ply(data_dir / "stanford-bunny" / "bun000.ply")
+    normals, ok = grid_normals(image)
+    s = np.s_[::2, ::2]
+    m = image.mask[s]
+    return image.points[s][m], normals[s][m], ok[s][m]
+
+
+def _numpy_kabsch(p, q, w):
+    """Reference: weighted Kabsch with numpy's SVD (Umeyama 1991 without scale)."""
+    w = w / w.sum()
+    pm, qm = w @ p, w @ q
+    h = ((p - pm) * w[:, None]).T @ (q - qm)
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    r = vt.T @ np.diag([1, 1, d]) @ u.T
+    return r, qm - r @ pm
+
+
+def _motion(deg, mm, centre, seed=0):
+    """A rotation of ``deg`` about a random axis through ``centre``, then ``mm`` along a
+    random direction (metres)."""
+    rng = np.random.default_rng(seed)
+    axis = rng.normal(size=3)
+    t = np.eye(4)
+    t[:3, :3] = Rotation.from_rotvec(np.deg2rad(deg) * axis / np.linalg.norm(axis)).as_matrix()
+    d = rng.normal(size=3)
+    t[:3, 3] = centre - t[:3, :3] @ centre + 1e-3 * mm * d / np.linalg.norm(d)
+    return t
+
+
+def _angle_deg(r):
+    return np.rad2deg(np.arccos(np.clip((np.trace(r) - 1) / 2, -1, 1)))
+
+
+def test_kabsch_matches_numpy_svd_and_is_proper():
+    rng = np.random.default_rng(0)
+    for trial in range(5):
+        p = rng.normal(size=(50, 3))
+        r_true = random_rotation(rng)
+        q = p @ r_true.T + rng.normal(size=3) + 0.05 * rng.normal(size=(50, 3))
+        w = rng.random(50)
+        r, t, ok = kabsch(jnp.asarray(p), jnp.asarray(q), jnp.asarray(w))
+        r_ref, t_ref = _numpy_kabsch(p, q, w)
+        assert bool(ok)
+        np.testing.assert_allclose(r, r_ref, atol=1e-10)
+        np.testing.assert_allclose(t, t_ref, atol=1e-10)
+    # a mirror image: the unconstrained optimum is a reflection; the step stays proper
+    p = rng.normal(size=(30, 3))
+    q = p * np.array([1.0, 1.0, -1.0])
+    r, _, ok = kabsch(jnp.asarray(p), jnp.asarray(q), jnp.ones(30))
+    assert bool(ok) and np.linalg.det(np.asarray(r)) == pytest.approx(1.0)
+    np.testing.assert_allclose(r, _numpy_kabsch(p, q, np.ones(30))[0], atol=1e-10)
+    # batched under vmap
+    ps = jnp.asarray(rng.normal(size=(4, 20, 3)))
+    rs = jnp.asarray(np.stack([random_rotation(rng) for _ in range(4)]))
+    qs = jnp.einsum("bij,bnj->bni", rs, ps)
+    r, _, _ = jax.vmap(kabsch)(ps, qs, jnp.ones((4, 20)))
+    np.testing.assert_allclose(r, rs, atol=1e-10)
+
+
+def test_point_to_plane_step_matches_linear_least_squares():
+    rng = np.random.default_rng(1)
+    p = rng.normal(size=(200, 3))
+    n = rng.normal(size=(200, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    q = p + 0.01 * rng.normal(size=(200, 3))
+    w = rng.random(200)
+    rot, t, ok = point_to_plane_step(*(jnp.asarray(x) for x in (p, q, n, w)))
+    # reference: numpy lstsq of the linearised residual about the weighted centroid
+    c = w @ p / w.sum()
+    a = np.concatenate([np.cross(p - c, n), n], axis=1) * np.sqrt(w)[:, None]
+    b = -np.sum((p - q) * n, axis=1) * np.sqrt(w)
+    x = np.linalg.lstsq(a, b, rcond=None)[0]
+    r_ref = Rotation.from_rotvec(x[:3]).as_matrix()
+    assert bool(ok)
+    np.testing.assert_allclose(rot, r_ref, atol=1e-10)
+    np.testing.assert_allclose(t, c + x[3:] - r_ref @ c, atol=1e-10)
+    # a plane leaves three motions free: singular, reported, identity step
+    n_flat = np.tile([0.0, 0.0, 1.0], (200, 1))
+    p_flat = p * [1, 1, 0]
+    rot, t, ok = point_to_plane_step(*(jnp.asarray(x) for x in (p_flat, p_flat, n_flat, w)))
+    assert not bool(ok) and np.allclose(rot, np.eye(3)) and np.allclose(t, 0)
+
+
+def test_rotation_from_vector_and_robust_weights():
+    rng = np.random.default_rng(2)
+    for v in [rng.normal(size=3), 1e-9 * rng.normal(size=3), np.zeros(3)]:
+        np.testing.assert_allclose(rotation_from_vector(jnp.asarray(v)),
+                                   Rotation.from_rotvec(v).as_matrix(), atol=1e-14)
+    g = jax.grad(lambda v: jnp.sum(rotation_from_vector(v)))(jnp.zeros(3))
+    assert np.isfinite(g).all()
+    r = jnp.array([0.0, 0.5, 1.0, 2.0, -3.0])
+    np.testing.assert_allclose(robust_weights(r, "lorentzian", 1.0), 1 / (1 + r**2 / 2))
+    np.testing.assert_allclose(robust_weights(r, "huber", 1.0), [1, 1, 1, 0.5, 1 / 3])
+    np.testing.assert_allclose(robust_weights(r, "tukey", 1.0), [1, 0.5625, 0, 0, 0])
+    np.testing.assert_allclose(robust_weights(r, "none", 1.0), 1.0)
+
+
+def test_block_nearest_is_exact_within_the_distance(scan):
+    pts, _, _ = scan
+    rng = np.random.default_rng(3)
+    queries = pts[::3] + 4e-4 * rng.normal(size=(len(pts[::3]), 3))
+    target = point_blocks(pts, block=64)
+    source = point_blocks(queries, block=32)
+    for dist in (5e-4, 2e-3):
+        cap = block_capacity(source, target, dist)
+        idx, d2, overflow = block_nearest(source.points, source.mask, target, dist, cap)
+        order = np.asarray(source.order).ravel()
+        real = order < len(queries)
+        got_i = np.full(len(queries), -1)
+        got_d = np.full(len(queries), np.inf)
+        got_i[order[real]] = np.asarray(idx).ravel()[real]
+        got_d[order[real]] = np.asarray(d2).ravel()[real]
+        ref_d, ref_i = cKDTree(pts).query(queries)
+        within = ref_d <= dist
+        assert not bool(overflow) and within.mean() > 0.3
+        np.testing.assert_allclose(np.sqrt(got_d[within]), ref_d[within], rtol=0, atol=1e-12)
+        assert (got_i[within] == ref_i[within]).mean() > 0.999  # exact ties aside
+
+
+@pytest.mark.parametrize("method", ["point_to_point", "point_to_plane"])
+def test_icp_recovers_a_known_motion_of_a_real_scan(scan, method):
+    pts, normals, ok = scan
+    motion = _motion(3.0, 2.0, pts.mean(axis=0))  # moves points by up to ~5 mm
+    source = pts[::2] @ motion[:3, :3].T + motion[:3, 3]  # half the points, moved
+    sol = icp(source, pts, target_normals=normals, target_usable=ok, max_distance=0.01,
+              method=method, max_iterations=200, tolerance=1e-10)
+    err = np.asarray(sol.transform) @ motion  # identity if recovered
+    assert _angle_deg(err[:3, :3]) < 1e-5
+    assert np.linalg.norm(err[:3, 3]) < 1e-8  # metres: 1e-5 mm
+    assert int(sol.result) == RESULTS.successful and float(sol.rmse) < 1e-8
+    assert float(sol.fitness) > 0.97 and not bool(sol.overflow)
+    assert 1 < int(sol.iterations) < 200
+
+
+def test_icp_degenerate_input_gives_result_codes_not_nan(scan):
+    pts, normals, ok = scan
+    same = np.tile(pts[0], (100, 1))
+    sol = icp(same, pts, max_distance=0.01, method="point_to_point")
+    assert int(sol.result) == RESULTS.degenerate_input
+    assert np.isfinite(np.asarray(sol.transform)).all()
+    far = pts[:500] + [1.0, 0.0, 0.0]  # nothing within the distance
+    for method in ("point_to_point", "point_to_plane"):
+        sol = icp(far, pts, target_normals=normals, max_distance=0.01, method=method)
+        assert int(sol.result) == RESULTS.degenerate_input
+        np.testing.assert_array_equal(sol.transform, np.eye(4))
+        assert float(sol.fitness) == 0.0 and float(sol.rmse) == 0.0
+    bad = pts[:500].copy()
+    bad[3] = np.nan
+    sol = icp(bad, pts, max_distance=0.01, method="point_to_point")
+    assert int(sol.result) == RESULTS.degenerate_input
+    assert np.isfinite(np.asarray(sol.transform)).all()
+    with pytest.raises(RuntimeError, match="not run"):
+        icp(same, pts, max_distance=0.01, method="point_to_point", throw=True)
+    with pytest.raises(ValueError, match="normals"):
+        icp(pts, pts, max_distance=0.01, method="point_to_plane")
+    with pytest.raises(ValueError, match="method"):
+        icp(pts, pts, max_distance=0.01, method="plane")
