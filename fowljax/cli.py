@@ -205,7 +205,7 @@ def _cmd_run(args) -> int:
     redo = () if args.redo is None else tuple(args.redo.split(","))
     summary = run(settings, args.output, specimens=args.specimens, groups_csv=args.groups,
                   group_by=args.group_by, seed=args.seed, cohort_spec=args.cohort_spec,
-                  scan=True if args.scan else None, stages=stages, redo=redo,
+                  scan=args.scan, stages=stages, redo=redo,
                   progress=args.progress)
     return 1 if summary.failures else 0
 
@@ -357,9 +357,8 @@ def build_parser() -> argparse.ArgumentParser:
                              "(name minus trailing digits) or a regex with (?P<group>...)")
     p.add_argument("--seed", type=int, default=None, help="seed of the built-in cohort")
     p.add_argument("--scan", action="store_true",
-                   help="with --specimens: scan, align and merge each mesh through the virtual "
-                        "rig first and analyse the merged meshes (the built-in cohort always "
-                        "does)")
+                   help="scan, align and merge each mesh through the virtual rig first and "
+                        "analyse the merged meshes (thesis ch. 2; minutes per specimen)")
     p.add_argument("--cohort-spec", type=Path, default=None, metavar="TOML",
                    help="spec of the built-in cohort (default: the shipped configs/cohort.toml)")
     p.add_argument("--stages", default=None, metavar="LIST",
