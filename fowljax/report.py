@@ -60,6 +60,17 @@ SECTIONS = (
             "Each specimen's fitted 2-simplex mesh and its SAI sphere coloured by simplex "
             "angle (red convex, blue concave); steps and final errors as fractions of the "
             "bounding-box diagonal.", tables=("sai.csv",), figures=("sai/*.sai.png",)),
+    Section("SAI comparison (thesis 4.4, 4.8.2, Fig. 4.21)",
+            "All pairs of SAIs matched over the 3n node correspondences (then a continuous "
+            "rotation refinement); the tree of the distance matrix (UPGMA), and PCA with "
+            "the thesis's centroid clustering of the SAIs matched to the medoid.",
+            tables=("compare/distances/agreement.csv", "compare/vectors/pca.csv",
+                    "compare/vectors/agreement.csv"),
+            figures=("compare/distances/dendrogram.png", "compare/vectors/dendrogram.png",
+                     "compare/vectors/scatter.png")),
+    Section("Typical shapes (thesis 4.5, Fig. 4.22-4.23)",
+            "Each group's mean matched SAI rebuilt as a mesh by inverse mapping.",
+            figures=("compare/typical/*.png",)),
 )
 
 _SCRIPT = """
