@@ -196,6 +196,48 @@ def _cmd_merge(args) -> int:
     return 0
 
 
+def _cmd_reconstruct(args) -> int:
+    from .config import load_settings
+    from .reconstruct import reconstruct_file
+
+    _enable_x64()
+    rec = reconstruct_file(args.sai, args.output, method=args.method,
+                           settings=load_settings(args.config).inverse, picture=args.picture)
+    print(f"{rec.method}: {rec.steps} steps, {rec.result.message}; simplex-angle RMS "
+          f"{rec.phi_rms:.3g} rad, metric RMS {rec.metric_rms:.3g}; wrote {args.output}")
+    return 0 if rec.converged else 1
+
+
+def _cmd_match(args) -> int:
+    import json
+
+    from .reconstruct import match_files
+
+    _enable_x64()
+    result = match_files(args.a, args.b, mirror=args.mirror)
+    if args.json:
+        print(json.dumps(result))
+    else:
+        r = np.asarray(result["rotation"])
+        angle = np.degrees(np.arccos(np.clip((np.trace(r) - 1) / 2, -1, 1)))
+        print(f"distance {result['distance']:.5g} rad (mean |phi_A - phi_B|), rotation "
+              f"{angle:.2f} degrees{', mirrored' if result['mirrored'] else ''}")
+    return 0
+
+
+def _cmd_interpolate(args) -> int:
+    from .config import load_settings
+    from .reconstruct import interpolate_files
+
+    _enable_x64()
+    rec, match = interpolate_files(args.a, args.b, args.s, args.output, mirror=args.mirror,
+                                   settings=load_settings(args.config).inverse,
+                                   picture=args.picture)
+    print(f"s = {args.s:g}: match distance {match['distance']:.4g}; {rec.method} "
+          f"reconstruction {rec.result.message}; wrote {args.output}")
+    return 0
+
+
 def _cmd_run(args) -> int:
     from .config import load_settings
     from .pipeline import STAGES, run
@@ -340,6 +382,40 @@ def build_parser() -> argparse.ArgumentParser:
                    help="data units per mm (the Stanford bunny, in metres: 0.001)")
     _add_config(p)
     p.set_defaults(func=_cmd_merge)
+
+    p = sub.add_parser("reconstruct", help="rebuild a shape from an SAI's simplex angles",
+                       description="Inverse mapping (thesis 4.3.5): the 2-simplex mesh whose "
+                                   "simplex angles are the SAI's, by the thesis's iteration or "
+                                   "an optimistix least-squares solve, at the fit's scale.")
+    p.add_argument("sai", type=Path, metavar="A.sai.npz")
+    p.add_argument("-o", "--output", required=True, type=Path, metavar="A.rec.ply")
+    p.add_argument("--method", default=None, choices=("thesis", "least_squares"))
+    p.add_argument("--picture", action="store_true", help="also write a PNG beside it")
+    _add_config(p)
+    p.set_defaults(func=_cmd_reconstruct)
+
+    p = sub.add_parser("match", help="match two SAIs: distance and rotation",
+                       description="Score all 3n node correspondences of two SAIs on one "
+                                   "dome as rotations of the sphere (thesis 4.4), refine the "
+                                   "best continuously, print the distance and rotation.")
+    p.add_argument("a", type=Path, metavar="A.sai.npz")
+    p.add_argument("b", type=Path, metavar="B.sai.npz")
+    p.add_argument("--mirror", action="store_true", help="also try the mirror image")
+    p.add_argument("--json", action="store_true",
+                   help="print a JSON object (distance, rotation, mirrored, ...)")
+    p.set_defaults(func=_cmd_match)
+
+    p = sub.add_parser("interpolate", help="a shape between two SAIs (eq. 4.11)",
+                       description="Match B to A, blend phi = (1 - s) phi_A + s phi_B, and "
+                                   "rebuild the shape by inverse mapping.")
+    p.add_argument("a", type=Path, metavar="A.sai.npz")
+    p.add_argument("b", type=Path, metavar="B.sai.npz")
+    p.add_argument("--s", type=float, default=0.5, help="0 gives A, 1 gives B (default 0.5)")
+    p.add_argument("-o", "--output", required=True, type=Path, metavar="C.ply")
+    p.add_argument("--mirror", action="store_true", help="also try the mirror image")
+    p.add_argument("--picture", action="store_true", help="also write a PNG beside it")
+    _add_config(p)
+    p.set_defaults(func=_cmd_interpolate)
 
     p = sub.add_parser("run", help="the main job (default: on the built-in cohort)",
                        description="Run the pipeline on the built-in cohort, or on a folder of "

@@ -1,0 +1,260 @@
+"""Host stages on SAI files: inverse mapping, matching, interpolation, group shapes
+(thesis 4.3.5, 4.4, 4.5; SPEC 3.5-3.7).
+
+Each reads ``NAME.sai.npz`` files (:mod:`fowljax.io.saifile`), calls the JAX core
+(:mod:`fowljax.core.inverse`, :mod:`fowljax.core.match`, :mod:`fowljax.core.interpolate`)
+and writes meshes and pictures atomically. Reconstructions are shapes up to similarity: they
+are returned centred on their centroid and scaled to the bounding-box diagonal ``scale``
+recorded in the SAI file (the fitted model's), in the gauge's orientation.
+"""
+
+from __future__ import annotations
+
+import io
+import itertools
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+
+from .config import InverseSettings, load_settings
+from .core._results import RESULTS
+from .core.dome import cell_triangles, simplex_mesh
+from .core.interpolate import interpolate_sais, mean_sai
+from .core.inverse import inverse_map
+from .core.match import match_sais
+from .io import save_mesh
+from .io.saifile import SaiFileError, load_sai
+from .mesh import Mesh
+
+__all__ = ["Reconstruction", "read_sai", "reconstruct", "reconstruct_file", "match_files",
+           "match_result", "match_all", "interpolate", "interpolate_files", "typical_sai",
+           "save_reconstruction"]
+
+
+@dataclass(frozen=True)
+class Reconstruction:
+    """A shape from simplex angles: ``positions`` (n, 3), ``level``, ``method``, ``result``
+    (:class:`RESULTS`), ``steps``, ``phi_rms`` and ``metric_rms`` (residuals at the
+    solution), ``seconds`` (wall time of the solve, compilation included on first use)."""
+
+    positions: np.ndarray
+    level: int
+    method: str
+    result: RESULTS
+    steps: int
+    phi_rms: float
+    metric_rms: float
+    seconds: float
+
+    @property
+    def converged(self) -> bool:
+        return self.result == RESULTS.successful
+
+
+def read_sai(path: str | os.PathLike) -> dict:
+    """:func:`~fowljax.io.saifile.load_sai`, checked: ``phi`` finite, one value per node of
+    the file's dome level, and neighbours equal to that dome's (else :class:`SaiFileError`
+    naming the file)."""
+    sai = load_sai(path)
+    level = int(sai["level"])
+    if not 0 <= level <= 6:
+        raise SaiFileError(f"{path}: dome level {level} out of range 0..6")
+    dome = simplex_mesh(level)
+    phi = np.asarray(sai["phi"], dtype=np.float64)
+    if phi.shape != (dome.n_nodes,):
+        raise SaiFileError(f"{path}: phi has shape {phi.shape}, dome level {level} has "
+                           f"{dome.n_nodes} nodes (was the fit run? result {int(sai['result'])})")
+    if not np.isfinite(phi).all():
+        raise SaiFileError(f"{path}: phi has {int((~np.isfinite(phi)).sum())} non-finite values")
+    if not np.array_equal(np.asarray(sai["neighbours"]), dome.neighbours):
+        raise SaiFileError(f"{path}: neighbours differ from the level-{level} dome's")
+    sai["phi"] = phi
+    return sai
+
+
+def _settings(settings: InverseSettings | None) -> InverseSettings:
+    return load_settings().inverse if settings is None else settings
+
+
+def reconstruct(phi: np.ndarray, level: int, *, settings: InverseSettings | None = None,
+                method: str | None = None, scale: float | None = None,
+                metric: np.ndarray | None = None, **kwargs) -> Reconstruction:
+    """Inverse mapping of ``phi`` on the dome of ``level``. ``method`` (default the
+    settings') ``"thesis"`` uses the settings' ``max_steps`` and ``tolerance``;
+    ``"least_squares"`` their ``tolerance`` and ``kwargs.get("max_steps", 100)`` (its steps
+    are Gauss-Newton steps). ``scale``: rescale to that bounding-box diagonal. Other
+    ``kwargs`` go to the core method (:func:`~fowljax.core.inverse.inverse_thesis` /
+    :func:`~fowljax.core.inverse.inverse_least_squares`)."""
+    s = _settings(settings)
+    method = s.method if method is None else method
+    steps = kwargs.pop("max_steps", s.max_steps if method == "thesis" else 100)
+    t0 = time.perf_counter()
+    sol = inverse_map(jnp.asarray(phi), level, None if metric is None else jnp.asarray(metric),
+                      method=method, max_steps=steps, tolerance=s.tolerance, **kwargs)
+    p = np.asarray(sol.positions)
+    seconds = time.perf_counter() - t0
+    p = p - p.mean(axis=0)
+    if scale is not None:
+        p *= scale / max(float(np.linalg.norm(np.ptp(p, axis=0))), 1e-300)
+    return Reconstruction(p, level, method, RESULTS(int(sol.result)), int(sol.steps),
+                          float(sol.phi_rms), float(sol.metric_rms), seconds)
+
+
+def save_reconstruction(positions: np.ndarray, level: int, path: str | os.PathLike, *,
+                        phi: np.ndarray | None = None, picture: str | os.PathLike | None = None,
+                        title: str = "") -> Path:
+    """Write the nodes as a triangle mesh (the dome's cells fanned into triangles) to
+    ``path`` (PLY or STL; PLY coloured by ``phi`` if given) and, with ``picture``, a PNG."""
+    from .sai import angle_colors
+
+    faces = cell_triangles(simplex_mesh(level).cells)
+    mesh = Mesh(np.asarray(positions, dtype=np.float64), faces)
+    colors = None if phi is None or Path(path).suffix.lower() != ".ply" else angle_colors(phi)
+    save_mesh(mesh, path, vertex_colors=colors)
+    if picture is not None:
+        _picture(mesh, picture, title, None if phi is None else angle_colors(phi))
+    return Path(path)
+
+
+def _picture(mesh: Mesh, path, title: str, colors) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .io.files import write_bytes_atomic
+    from .plot import draw_mesh
+
+    face_colors = None if colors is None else colors[mesh.triangles].mean(axis=1) / 255.0
+    fig = plt.figure(figsize=(8, 4))
+    for k, view in enumerate(("lateral", "oblique")):
+        ax = fig.add_subplot(1, 2, k + 1, projection="3d")
+        draw_mesh(ax, mesh, view, face_colors=face_colors, title=title if k == 0 else None)
+    fig.subplots_adjust(left=0, right=1, bottom=0, top=0.92, wspace=0)
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=80)
+    plt.close(fig)
+    write_bytes_atomic(path, buffer.getvalue())
+
+
+def reconstruct_file(path: str | os.PathLike, out: str | os.PathLike, *,
+                     method: str | None = None, settings: InverseSettings | None = None,
+                     picture: bool = False, **kwargs) -> Reconstruction:
+    """``fowljax reconstruct A.sai.npz -o A.rec.ply [--method thesis|least_squares]``:
+    reconstruct from the file's simplex angles alone, at the fitted model's scale, write
+    ``out`` (and ``out`` with suffix ``.png`` if ``picture``)."""
+    sai = read_sai(path)
+    rec = reconstruct(sai["phi"], int(sai["level"]), settings=settings, method=method,
+                      scale=float(sai["scale"]), **kwargs)
+    png = Path(out).with_suffix(".png") if picture else None
+    save_reconstruction(rec.positions, rec.level, out, phi=sai["phi"], picture=png,
+                        title=f"{Path(path).name}: {rec.method}")
+    return rec
+
+
+def match_result(sol) -> dict:
+    """A :class:`~fowljax.core.match.MatchSolution` (one pair) as a JSON-ready dict:
+    ``distance`` (mean |phi_A - phi_B(T s)|, rad), ``rotation`` (3 x 3 proper),
+    ``transform`` (3 x 3, T = rotation @ diag(-1, 1, 1) when ``mirrored``), ``mirrored``,
+    ``node`` and ``order`` (A's node 0 went to B's ``node``, neighbours shifted by
+    ``order``), ``candidate_distance`` (before refinement), ``smoothed_distance`` (relative,
+    on smoothed SAIs), ``refinement`` (result)."""
+    return {"distance": float(sol.distance), "rotation": np.asarray(sol.rotation).tolist(),
+            "transform": np.asarray(sol.transform).tolist(), "mirrored": bool(sol.mirrored),
+            "node": int(sol.node), "order": int(sol.order),
+            "candidate_distance": float(sol.candidate_distance),
+            "smoothed_distance": float(sol.smoothed_distance),
+            "refinement": RESULTS(int(sol.result)).name}
+
+
+def match_files(a: str | os.PathLike, b: str | os.PathLike, *, mirror: bool = False,
+                **kwargs) -> dict:
+    """``fowljax match A.sai.npz B.sai.npz [--mirror] [--json]``: :func:`match_result` of
+    :func:`~fowljax.core.match.match_sais` (``kwargs`` go there)."""
+    sa, sb = read_sai(a), read_sai(b)
+    if int(sa["level"]) != int(sb["level"]):
+        raise SaiFileError(f"{a} (level {int(sa['level'])}) and {b} (level "
+                           f"{int(sb['level'])}) are on different domes")
+    sol = match_sais(sa["phi"], sb["phi"], int(sa["level"]), mirror=mirror, **kwargs)
+    return match_result(sol)
+
+
+def match_all(phis, level: int, *, mirror: bool = False, batch: int = 24,
+              smoothed: bool = False, **kwargs) -> tuple[np.ndarray, np.ndarray]:
+    """All-pairs matching: (N, N) symmetric distance matrix (0 diagonal) and (N, N, 3, 3)
+    transforms (T[i, j] maps i's sphere to j's: phi_i(s) ~ phi_j(T s); T[j, i] = T[i, j]^T).
+    Each unordered pair is matched once (i < j), ``batch`` pairs per call. ``smoothed``:
+    the matrix holds the smoothed relative distances instead of the thesis's."""
+    phis = np.asarray(phis, dtype=np.float64)
+    n = len(phis)
+    pairs = list(itertools.combinations(range(n), 2))
+    dist = np.zeros((n, n))
+    trans = np.broadcast_to(np.eye(3), (n, n, 3, 3)).copy()
+    for k in range(0, len(pairs), batch):
+        chunk = pairs[k:k + batch]
+        padded = chunk + [chunk[-1]] * (batch - len(chunk))  # one compiled size
+        i, j = np.array(padded).T
+        sol = match_sais(phis[i], phis[j], level, mirror=mirror, **kwargs)
+        d = np.asarray(sol.smoothed_distance if smoothed else sol.distance)
+        t = np.asarray(sol.transform)
+        for m, (p, q) in enumerate(chunk):
+            dist[p, q] = dist[q, p] = d[m]
+            trans[p, q], trans[q, p] = t[m], t[m].T
+    return dist, trans
+
+
+def interpolate(phi_a: np.ndarray, phi_b: np.ndarray, level: int, s, *, mirror: bool = False,
+                match: dict | None = None, **kwargs) -> tuple[np.ndarray, dict]:
+    """Eq. 4.11: B matched to A (or ``match``, a :func:`match_result` dict), resampled into
+    A's node order and blended; returns phi_C ((n,) or (k, n) for k values of ``s``) and
+    the match."""
+    if match is None:
+        match = match_result(match_sais(phi_a, phi_b, level, mirror=mirror))
+    phi_c = interpolate_sais(jnp.asarray(phi_a), jnp.asarray(phi_b),
+                             jnp.asarray(match["transform"]), s, level)
+    return np.asarray(phi_c), match
+
+
+def interpolate_files(a: str | os.PathLike, b: str | os.PathLike, s: float,
+                      out: str | os.PathLike, *, mirror: bool = False,
+                      method: str | None = None, settings: InverseSettings | None = None,
+                      picture: bool = False, **kwargs) -> tuple[Reconstruction, dict]:
+    """``fowljax interpolate A.sai.npz B.sai.npz --s 0.5 -o C.ply``: match, blend (eq. 4.11),
+    reconstruct at the scale (1 - s) scale_A + s scale_B, write ``out``."""
+    if not 0.0 <= s <= 1.0:
+        raise ValueError(f"s must be in [0, 1], got {s}")
+    sa, sb = read_sai(a), read_sai(b)
+    level = int(sa["level"])
+    if int(sb["level"]) != level:
+        raise SaiFileError(f"{a} and {b} are on different domes")
+    phi_c, match = interpolate(sa["phi"], sb["phi"], level, s, mirror=mirror)
+    scale = (1.0 - s) * float(sa["scale"]) + s * float(sb["scale"])
+    rec = reconstruct(phi_c, level, settings=settings, method=method, scale=scale, **kwargs)
+    png = Path(out).with_suffix(".png") if picture else None
+    save_reconstruction(rec.positions, level, out, phi=phi_c, picture=png,
+                        title=f"s = {s:g}")
+    return rec, match
+
+
+def typical_sai(phis, level: int, *, reference: int | None = None, mirror: bool = False,
+                **kwargs) -> tuple[np.ndarray, int]:
+    """A group's typical SAI: every member matched to the ``reference`` member (default the
+    medoid: least summed distance to the others, from :func:`match_all`), resampled into
+    its node order and averaged. Returns the mean SAI and the reference's index."""
+    phis = np.asarray(phis, dtype=np.float64)
+    if reference is None:
+        dist, trans = match_all(phis, level, mirror=mirror, **kwargs)
+        reference = int(np.argmin(dist.sum(axis=1)))
+        transforms = trans[reference]
+    else:
+        transforms = np.broadcast_to(np.eye(3), (len(phis), 3, 3)).copy()
+        others = [i for i in range(len(phis)) if i != reference]
+        if others:
+            sol = match_sais(np.repeat(phis[reference][None], len(others), axis=0),
+                             phis[others], level, mirror=mirror, **kwargs)
+            transforms[others] = np.asarray(sol.transform)
+    return np.asarray(mean_sai(jnp.asarray(phis), jnp.asarray(transforms), level)), reference

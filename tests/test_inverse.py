@@ -1,0 +1,217 @@
+"""Inverse mapping (thesis 4.3.5; SPEC 3.5): the height of eq. 4.10, both solvers on shapes
+whose simplex angles and metric parameters are known, gradients, error paths, real fits."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fowljax.config import load_settings
+from fowljax.core._results import RESULTS
+from fowljax.core.dome import simplex_mesh
+from fowljax.core.inverse import (dome_edge_length, height_from_angle, inverse_least_squares,
+                                  inverse_map, inverse_thesis, multilevel_basis)
+from fowljax.core.simplex import simplex_angles
+
+
+def umeyama_aligned(x, y):
+    """x moved onto y by the least-squares similarity (Umeyama 1991), numpy."""
+    mx, my = x.mean(0), y.mean(0)
+    xc, yc = x - mx, y - my
+    u, s, vt = np.linalg.svd(yc.T @ xc / len(x))
+    d = np.ones(3)
+    d[-1] = np.sign(np.linalg.det(u @ vt))
+    r = u @ np.diag(d) @ vt
+    c = (s * d).sum() / (xc**2).sum(1).mean()
+    return c * xc @ r.T + my
+
+
+def rms_percent(x, y):
+    """RMS node distance of x (aligned onto y) to y, in % of y's bounding-box diagonal."""
+    a = umeyama_aligned(x, y)
+    return 100 * np.sqrt(((a - y) ** 2).sum(1).mean()) / np.linalg.norm(np.ptp(y, axis=0))
+
+
+def numpy_angle(p, p1, p2, p3):
+    """SPEC 3.1 by its definition with the circumsphere (not the closed form), numpy."""
+    n = np.cross(p2 - p1, p3 - p1)
+    n /= np.linalg.norm(n)
+    a, b = p1 - p3, p2 - p3
+    c = p3 + np.cross(np.dot(a, a) * b - np.dot(b, b) * a, np.cross(a, b)) / (
+        2 * np.dot(np.cross(a, b), np.cross(a, b)))
+    r = np.linalg.norm(c - p1)
+    # Sphere through p, p1, p2, p3: centre o solves 2 (pk - p) . o = |pk|^2 - |p|^2.
+    m = 2 * np.stack([p1 - p, p2 - p, p3 - p])
+    o = np.linalg.solve(m, np.array([q @ q - p @ p for q in (p1, p2, p3)]))
+    big_r = np.linalg.norm(o - p)
+    t = np.dot(p - p1, n)
+    return np.arctan2(r / big_r * np.sign(t),
+                      np.linalg.norm(c - o) / big_r * np.sign(np.dot(c - o, n)) * np.sign(t))
+
+
+def test_height_of_eq_4_10_gives_the_angle_by_its_definition():
+    rng = np.random.default_rng(0)
+    k = 300
+    tri = rng.normal(size=(k, 3, 3))
+    base = simplex_angles(jnp.asarray(np.concatenate([np.zeros((k, 1, 3)), tri], 1)
+                                      .reshape(-1, 3)),
+                          jnp.asarray(np.repeat(4 * np.arange(k)[:, None], 4, 0) + [1, 2, 3]))
+    c, r = np.asarray(base.circumcentre[::4]), np.asarray(base.r[::4])
+    n = np.asarray(base.normal[::4])
+    foot = np.einsum("kj,kjd->kd", rng.dirichlet([2, 2, 2], k), tri)  # inside: l < r
+    phi = rng.uniform(-3.1, 3.1, k)
+    t = np.asarray(height_from_angle(phi, r, np.linalg.norm(foot - c, axis=1)))
+    got = [numpy_angle(foot[i] + t[i] * n[i], *tri[i]) for i in range(k)]
+    assert np.abs(np.angle(np.exp(1j * (np.array(got) - phi)))).max() < 1e-9
+    assert float(height_from_angle(0.0, 1.0, 0.3)) == 0.0
+    assert float(height_from_angle(np.pi / 2, 1.0, 0.6)) == pytest.approx(0.8, rel=1e-12)
+    g = jax.grad(height_from_angle, argnums=(0, 1, 2))
+    assert all(np.isfinite(float(x)) for x in g(0.0, 1.0, 0.3) + g(np.pi - 1e-3, 1.0, 0.3))
+
+
+def ellipsoid(level):
+    """A bent ellipsoid on the dome's own parametrisation, with its angles and metric."""
+    d = simplex_mesh(level)
+    x = d.sphere * np.array([1.0, 0.7, 0.5])
+    x[:, 0] += 0.3 * x[:, 1] ** 2
+    node = simplex_angles(jnp.asarray(x), jnp.asarray(d.neighbours))
+    return x, node.phi, node.metric
+
+
+def test_thesis_iteration_recovers_a_shape_from_its_angles_and_metric():
+    x, phi, metric = ellipsoid(3)
+    sol = inverse_map(phi, 3, metric, method="thesis", max_steps=4000, tolerance=1e-6)
+    assert int(sol.result) == RESULTS.successful and 0 < int(sol.steps) < 4000
+    assert rms_percent(np.asarray(sol.positions), x) < 0.01
+    p = np.asarray(sol.positions)  # the gauge: centroid 0, the unit dome's mean edge
+    assert np.abs(p.mean(0)).max() < 1e-10
+    d = simplex_mesh(3)
+    edge = np.linalg.norm(p[:, None] - p[d.neighbours], axis=-1).mean()
+    assert edge == pytest.approx(dome_edge_length(3), rel=1e-10)
+
+
+LS = dict(method="least_squares", cg_steps=400)  # one compilation for the level-2 tests
+
+
+def test_least_squares_recovers_a_shape_from_its_angles_and_metric():
+    x, phi, metric = ellipsoid(2)
+    sol = inverse_map(phi, 2, metric, **LS)
+    assert int(sol.result) == RESULTS.successful
+    assert float(sol.phi_rms) < 1e-8 and float(sol.metric_rms) < 1e-8
+    assert rms_percent(np.asarray(sol.positions), x) < 1e-4
+
+
+def test_regular_mesh_is_recovered_from_angles_alone():
+    # The dome itself is (nearly) locally regular; its angles alone give it back.
+    d = simplex_mesh(2)
+    phi = simplex_angles(jnp.asarray(d.sphere), jnp.asarray(d.neighbours)).phi
+    regular = jnp.full((len(phi), 3), 1 / 3)
+    for opts in (dict(method="thesis"), LS):
+        sol = inverse_map(phi, 2, regular, **opts)
+        assert rms_percent(np.asarray(sol.positions), d.sphere) < 0.5, opts
+
+
+@pytest.mark.slow
+def test_least_squares_gradient_matches_finite_differences():
+    x, phi, metric = ellipsoid(1)
+    d = simplex_mesh(1)
+    basis = multilevel_basis(1)
+    w = jnp.asarray(np.random.default_rng(1).uniform(0.5, 1.5, len(x)))
+
+    @jax.jit
+    def loss(phi):
+        sol = inverse_least_squares(phi, jnp.asarray(d.neighbours), jnp.asarray(d.sphere),
+                                    basis, metric, cg_steps=300, tolerance=1e-12,
+                                    adjoint_cg_steps=600)
+        p = sol.positions - jnp.mean(sol.positions, axis=0)
+        return jnp.sum(w * jnp.sum(p * p, axis=1))  # invariant to the free rotation
+
+    v = jnp.asarray(np.random.default_rng(2).normal(size=len(x)))
+    g = jax.grad(loss)(phi)
+    assert np.isfinite(np.asarray(g)).all()
+    eps = 1e-5
+    fd = (loss(phi + eps * v) - loss(phi - eps * v)) / (2 * eps)
+    assert float(jnp.dot(g, v)) == pytest.approx(float(fd), rel=2e-3)
+
+
+def test_bad_input_and_nonfinite_angles():
+    with pytest.raises(ValueError, match="method"):
+        inverse_map(jnp.zeros(320), 2, method="newton")
+    with pytest.raises(ValueError, match="shape"):
+        inverse_map(jnp.zeros(321), 2)
+    phi = jnp.zeros(320).at[5].set(jnp.nan)
+    for opts in (dict(method="thesis"), LS):
+        sol = inverse_map(phi, 2, jnp.full((320, 3), 1 / 3), **opts)
+        assert int(sol.result) == RESULTS.degenerate_input, opts
+        np.testing.assert_array_equal(np.asarray(sol.positions), simplex_mesh(2).sphere)
+
+
+def test_thesis_iteration_vmaps_over_specimens():
+    d = simplex_mesh(2)
+    nb, sphere = jnp.asarray(d.neighbours), jnp.asarray(d.sphere)
+    _, phi, metric = ellipsoid(2)
+    flat = jnp.zeros_like(phi) + float(jnp.mean(phi))
+    both = jax.jit(jax.vmap(lambda p, m: inverse_thesis(p, nb, sphere, m, max_steps=500)))(
+        jnp.stack([phi, flat]), jnp.stack([metric, jnp.full_like(metric, 1 / 3)]))
+    one = jax.jit(lambda p, m: inverse_thesis(p, nb, sphere, m, max_steps=500))(phi, metric)
+    np.testing.assert_allclose(both.positions[0], one.positions, atol=1e-10)
+    assert int(both.steps[0]) == int(one.steps)
+
+
+# --- real meshes (slow): SAIs fitted at level 4, reconstructed from simplex angles alone ---
+
+@pytest.fixture(scope="module")
+def real_fits(data_dir):
+    from fowljax.io import load_mesh
+    from fowljax.phantom import load_cohort_spec, phantom_skull, sample_skulls
+    from fowljax.sai import fit_sais
+
+    spec = load_cohort_spec()
+    _, _, params, _, _ = next(iter(sample_skulls(spec)))
+    meshes = [("bunny", load_mesh(data_dir / "meshes" / "libigl_bunny.off")),
+              ("max", load_mesh(data_dir / "meshes" / "libigl_decimated-max.obj")),
+              ("skull", phantom_skull(params, spec.voxel_size_mm))]
+    return fit_sais(meshes, load_settings().sai)
+
+
+_ERRORS = {}
+
+
+def _real_errors(fits, method):
+    """RMS % per fit, computed once per method for this module."""
+    if method in _ERRORS:
+        return _ERRORS[method]
+    out = _ERRORS[method] = {}
+    for fit in fits:
+        sol = inverse_map(fit.phi, fit.level, method=method,
+                          max_steps=2000 if method == "thesis" else 100)
+        assert int(sol.result) in (RESULTS.successful, RESULTS.max_steps_reached)
+        out[fit.name] = rms_percent(np.asarray(sol.positions), fit.positions)
+    return out
+
+
+@pytest.mark.slow
+def test_least_squares_reconstruction_of_real_fits_from_angles_alone(real_fits):
+    # Measured at level 4 (RMS node distance after Umeyama, % of the diagonal): bunny 6.4,
+    # Max Planck 3.6, skulls 7.8-8.5. The fits are not locally regular (mean |e - 1/3|
+    # 0.06-0.16, 2-8 % of feet outside their triangle), which the angles alone cannot say.
+    errors = _real_errors(real_fits, "least_squares")
+    assert max(errors.values()) < 10.0, errors
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="issue 6 asks <= 1 % of the diagonal; measured 3.6-8.5 "
+                   "% (least squares) and 6.6-21 % (thesis) on the current level-4 fits")
+@pytest.mark.parametrize("method", ["thesis", "least_squares"])
+def test_reconstruction_of_real_fits_meets_one_percent(real_fits, method):
+    errors = _real_errors(real_fits, method)
+    assert max(errors.values()) <= 1.0, errors
+
+
+def test_settings_name_the_methods():
+    s = load_settings().inverse
+    assert s.method in ("thesis", "least_squares")
+    with pytest.raises(ValueError):
+        inverse_map(jnp.zeros(80), 1, method=dataclasses.replace(s, method="x").method)
