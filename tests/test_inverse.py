@@ -192,7 +192,7 @@ def _real_errors(fits, method):
     return out
 
 
-@pytest.mark.slow
+@pytest.mark.heavy
 def test_least_squares_reconstruction_of_real_fits_from_angles_alone(real_fits):
     # Measured at level 4 (RMS node distance after Umeyama, % of the diagonal): bunny 6.4,
     # Max Planck 3.6, skulls 7.8-8.5. The fits are not locally regular (mean |e - 1/3|
@@ -201,7 +201,7 @@ def test_least_squares_reconstruction_of_real_fits_from_angles_alone(real_fits):
     assert max(errors.values()) < 10.0, errors
 
 
-@pytest.mark.slow
+@pytest.mark.heavy
 @pytest.mark.xfail(strict=True, reason="issue 6 asks <= 1 % of the diagonal; measured 3.6-8.5 "
                    "% (least squares) and 6.6-21 % (thesis) on the current level-4 fits")
 @pytest.mark.parametrize("method", ["thesis", "least_squares"])
