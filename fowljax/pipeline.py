@@ -142,6 +142,7 @@ def run(settings: Settings, out_dir: str | os.PathLike = "results", *,
     ctx.record = {"fowljax": __version__, "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                   "command": sys.argv, "settings": dataclasses.asdict(settings),
                   "versions": _versions(), "platform": platform.platform()}
+    _keep_earlier_record(ctx, stages)
     t0 = time.perf_counter()
     _stage_cohort(ctx, specimens, groups_csv, group_by, seed, cohort_spec)
     ctx.timings["cohort"] = time.perf_counter() - t0
@@ -171,6 +172,22 @@ def _versions() -> dict:
         except PackageNotFoundError:
             out[name] = None
     return out
+
+
+def _keep_earlier_record(ctx: _Context, stages: tuple[str, ...]) -> None:
+    """Carry over from an earlier ``run.json`` in the same folder the timings, counts and
+    diagnostics of the stages this run does not run, so the record describes the folder."""
+    try:
+        earlier = json.loads((ctx.out / "run.json").read_text())
+    except (OSError, ValueError):
+        return
+    kept = [s for s in STAGES if s not in stages]
+    ctx.timings.update({k: v for k, v in earlier.get("timings_s", {}).items() if k in kept})
+    ctx.stages.update({k: v for k, v in earlier.get("stages", {}).items() if k in kept})
+    for name, info in earlier.get("specimens", {}).items():
+        ctx.diagnostics[name] = {k: v for k, v in info.items() if k in kept}
+    ctx.record.update({k: earlier[k] for k in ("section", "compare")
+                       if k in kept and k in earlier})
 
 
 def _write_record(ctx: _Context) -> None:

@@ -195,3 +195,26 @@ def test_main_job_end_to_end_writes_every_stage_and_a_report_that_loads(tmp_path
     view = render_in_chromium(out / "report.html", tmp_path)
     loaded, total = map(int, view["figures"].split("/"))
     assert view["errors"] == "0" and loaded == total and total >= 10 + 10 + 12
+
+
+def test_a_later_run_of_some_stages_keeps_the_record_of_the_others(data_dir, tmp_path):
+    import shutil
+
+    from fowljax.pipeline import run
+
+    folder = tmp_path / "meshes"
+    folder.mkdir()
+    for name in ("G.FortisA", "G.FortisB", "T.BicolorA"):
+        shutil.copy(data_dir / "finch-skulls" / f"{name}.stl", folder)
+    out = tmp_path / "out"
+    out.mkdir()
+    earlier = {"timings_s": {"sai": 12.5, "report": 0.1}, "stages": {"sai": {"done": 3}},
+               "specimens": {"G.FortisA": {"sai": {"steps": 7}, "report": {}}}}
+    (out / "run.json").write_text(json.dumps(earlier))
+    run(load_settings(), out, specimens=folder, group_by="species", stages=("report",),
+        progress="quiet", log=lambda *a: None)
+    record = json.loads((out / "run.json").read_text())
+    assert record["timings_s"]["sai"] == 12.5 and record["timings_s"]["report"] != 0.1
+    assert record["stages"]["sai"] == {"done": 3}
+    assert record["specimens"]["G.FortisA"]["sai"] == {"steps": 7}
+    assert (out / "report.html").is_file()
