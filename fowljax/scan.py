@@ -272,22 +272,6 @@ def _write_conf(out: pathlib.Path, done: dict, scan, cal: Calibration) -> None:
 def read_scan(out_dir: str | os.PathLike, conf: str | os.PathLike | None = None
               ) -> list[RangeImage]:
     """The views of a scan folder placed at the poses of ``conf`` (default: its
-    ``scan.conf``), each with the perspective ``viewpoint`` its ``obj_info viewpoint x y z``
-    line records (the range-grid PLY reader alone assumes the Cyberware's orthographic
-    model)."""
+    ``scan.conf``), each with the perspective ``viewpoint`` its file records."""
     out = pathlib.Path(out_dir)
-    views = read_conf_views(out / CONF_NAME if conf is None else conf, out)
-    placed = []
-    for v in views:
-        fact = dict(v.info).get("viewpoint")
-        if fact is not None and v.viewpoint is None:
-            try:
-                vp = np.array([float(x) for x in fact.split()])
-            except ValueError:
-                vp = None
-            if vp is None or vp.shape != (3,):
-                raise RangeFileError(out / v.name, f"obj_info viewpoint {fact!r} is not three "
-                                                   f"numbers")
-            v = dataclasses.replace(v, viewpoint=vp)
-        placed.append(v)
-    return placed
+    return read_conf_views(out / CONF_NAME if conf is None else conf, out)

@@ -242,3 +242,16 @@ def test_range_triangles_cut_edges_and_face_the_sensor():
     edges = np.linalg.norm(v[f] - v[f[:, [1, 2, 0]]], axis=2)
     assert edges.max() < 1.5
     assert len(range_triangles(image, max_edge=100.0)) == 2 * 6 * 5 - 1
+
+
+def test_a_viewpoint_line_gives_a_perspective_sensor(bunny, tmp_path):
+    text = (bunny / "bun000.ply").read_bytes()
+    good = text.replace(b"obj_info is_mesh 0\r\n",  # this file's lines end in CR LF
+                        b"obj_info is_mesh 0\r\nobj_info viewpoint 1 2.5 -3\r\n")
+    assert good != text
+    (tmp_path / "good.ply").write_bytes(good)
+    assert np.array_equal(read_range_ply(tmp_path / "good.ply").viewpoint, [1.0, 2.5, -3.0])
+    assert read_range_ply(bunny / "bun000.ply").viewpoint is None
+    (tmp_path / "bad.ply").write_bytes(good.replace(b"viewpoint 1 2.5 -3", b"viewpoint 1 x"))
+    with pytest.raises(RangeFileError, match="bad.ply.*viewpoint"):
+        read_range_ply(tmp_path / "bad.ply")

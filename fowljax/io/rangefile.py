@@ -371,10 +371,12 @@ def _binary_body(body: bytes, vertex: _Element, grid: _Element, order: str, path
 
 def read_range_ply(path: str | os.PathLike, *, pose=None) -> RangeImage:
     """Read a Stanford range-grid PLY (ASCII or binary) as a :class:`RangeImage` named
-    after the file (``bun000.ply``), with ``pose`` (default identity) and the orthographic
-    (-z) sensor model. Raises :class:`RangeFileError` (file named) for a missing, empty,
-    truncated or malformed file, a missing ``range_grid`` or grid size, grid indices out of
-    range, cells with more than one vertex, or non-finite coordinates."""
+    after the file (``bun000.ply``), with ``pose`` (default identity) and the perspective
+    ``viewpoint`` of an ``obj_info viewpoint x y z`` line (fowljax's scanner writes one), else
+    the Cyberware's orthographic (-z) sensor model. Raises :class:`RangeFileError` (file
+    named) for a missing, empty, truncated or malformed file, a missing ``range_grid`` or
+    grid size, grid indices out of range, cells with more than one vertex, non-finite
+    coordinates, or a viewpoint that is not three numbers."""
     p = pathlib.Path(path)
     data = _read_bytes(p, "range image")
     fmt, info, elements, offset = _parse_header(data, p)
@@ -419,9 +421,19 @@ def read_range_ply(path: str | os.PathLike, *, pose=None) -> RangeImage:
         intensity[cells] = verts[index, names.index("intensity")]
         intensity = intensity.reshape(rows, cols)
     keep = tuple((k, v) for k, v in info if k not in ("num_rows", "num_cols"))
+    viewpoint = None
+    fact = dict(keep).get("viewpoint")
+    if fact is not None:
+        try:
+            viewpoint = np.array([float(x) for x in fact.split()])
+        except ValueError:
+            viewpoint = None
+        if viewpoint is None or viewpoint.shape != (3,) or not np.isfinite(viewpoint).all():
+            raise RangeFileError(p, f"obj_info viewpoint {fact!r} is not three numbers")
     try:
         return RangeImage(points.reshape(rows, cols, 3), mask.reshape(rows, cols),
-                          np.eye(4) if pose is None else pose, intensity, p.name, None, keep)
+                          np.eye(4) if pose is None else pose, intensity, p.name, viewpoint,
+                          keep)
     except RangeImageError as e:
         raise RangeFileError(p, e.problem) from None
 
