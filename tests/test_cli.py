@@ -92,11 +92,15 @@ def test_run_on_a_folder_with_a_corrupt_mesh_names_it_and_exits_1(data_dir, tmp_
     for name in ("G.FortisA", "G.FortisB", "T.BicolorA"):
         shutil.copy(data_dir / "finch-skulls" / f"{name}.stl", folder)
     (folder / "T.BicolorB.stl").write_bytes(b"solid broken\nfacet normal 0 0 1\n")
+    config = tmp_path / "quick.toml"
+    config.write_text("[section]\nbootstrap_replicates = 20\n"
+                      "[sai]\ndome_level = 2\nmax_steps = 100\n[inverse]\nmax_steps = 200\n")
     code = main(["run", "--specimens", str(folder), "--group-by", "species",
-                 "-o", str(tmp_path / "out")])
+                 "-o", str(tmp_path / "out"), "--config", str(config)])
     captured = capsys.readouterr()
     assert code == 1
     assert "T.BicolorB.stl" in captured.out and "FAILED" in captured.out
     assert "3 specimens in 2 groups" in captured.out
     rows = list(csv.DictReader((tmp_path / "out" / "meshes.csv").open()))
     assert [r["name"] for r in rows] == ["G.FortisA", "G.FortisB", "T.BicolorA"]
+    assert (tmp_path / "out" / "report.html").is_file(), "the run went on to the end"
