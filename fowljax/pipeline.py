@@ -510,6 +510,7 @@ def _stage_compare(ctx: _Context) -> None:
         "sai", ctx.analysis_keys[n], ctx.settings.sai))["key"] for n in names],
         ctx.settings.section, ctx.settings.inverse)
     manifest = None if "compare" in ctx.redo else store.load("compare", key)
+    reused = manifest is not None
     if manifest is None:
         sais = [read_sai(sai_store.root / f"{n}.sai.npz") for n in names]
         level = int(sais[0]["level"])
@@ -557,7 +558,7 @@ def _stage_compare(ctx: _Context) -> None:
                 "medoid": names[medoid], "typical": typical}
         manifest = store.commit("compare", key, files, info)
     ctx.record["compare"] = manifest["info"]
-    ctx.stages["compare"] = {"done": int(manifest is not None), "reused": 0, "failed": 0}
+    ctx.stages["compare"] = {"done": int(not reused), "reused": int(reused), "failed": 0}
     for what, t in manifest["info"]["trees"].items():
         ctx.log(f"compare: SAI {what:<10} ARI {t['ari']:.3f}, leave-one-out accuracy "
                 f"{t['loo_accuracy']:.3f}")
