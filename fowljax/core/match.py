@@ -44,7 +44,7 @@ import optimistix as optx
 from jaxtyping import Array, Float, Int
 
 from ._results import RESULTS
-from ._safe import safe_norm
+from ._rotation import rotation_from_vector
 from .dome import geodesic_dome, simplex_mesh
 
 __all__ = ["DomeLocator", "dome_locator", "locate", "vertex_values", "sample_sai",
@@ -143,17 +143,6 @@ def smooth_sai(phi: Float[Array, " n"], neighbours: Int[Array, "n 3"], rounds: i
     def one(_, x):
         return (x + jnp.sum(x[neighbours], axis=1)) / 4.0
     return jax.lax.fori_loop(0, rounds, one, phi) if rounds else phi
-
-
-def rotation_from_vector(w: Float[Array, "3"]) -> Float[Array, "3 3"]:
-    """Rodrigues: exp of the skew matrix of the rotation vector ``w`` (finite gradient at 0)."""
-    theta = safe_norm(w)
-    small = theta < 1e-8
-    t = jnp.where(small, 1.0, theta)
-    a = jnp.where(small, 1.0 - theta**2 / 6.0, jnp.sin(t) / t)
-    b = jnp.where(small, 0.5 - theta**2 / 24.0, (1.0 - jnp.cos(t)) / t**2)
-    k = jnp.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-    return jnp.eye(3) + a * k + b * (k @ k)
 
 
 @functools.lru_cache(maxsize=8)
