@@ -19,7 +19,7 @@ import numpy as np
 
 from .config import SaiSettings
 from .core._results import RESULTS
-from .core.deform import DeformParams, deform, mesh_edges, stack_models
+from .core.deform import DeformParams, deform, stack_models
 from .core.dome import cell_triangles, simplex_mesh
 from .core.simplex import simplex_angles
 from .io import save_mesh
@@ -70,10 +70,10 @@ def _angles(positions, neighbours):
 
 @functools.lru_cache(maxsize=16)
 def _batched_deform(max_steps, search, full_search_every, closest_point):
-    fn = jax.vmap(lambda model, sphere, nb, edges, params: deform(
-        model, sphere, nb, edges, params, max_steps=max_steps, search=search,
+    fn = jax.vmap(lambda model, sphere, nb, params: deform(
+        model, sphere, nb, params, max_steps=max_steps, search=search,
         full_search_every=full_search_every, closest_point=closest_point),
-        in_axes=(0, None, None, None, None))
+        in_axes=(0, None, None, None))
     return jax.jit(fn)
 
 
@@ -126,7 +126,6 @@ def _not_run(name: str, level: int, record: dict) -> SaiFit:
 
 def _fit_batch(specimens, settings: SaiSettings, dome, search: str, spring: bool,
                record: dict) -> list[SaiFit]:
-    edges = mesh_edges(dome.neighbours)
     params = DeformParams.from_settings(settings, spring=spring)
     batch, overflow = stack_models([(m.vertices, m.triangles) for _, m in specimens],
                                    rings=settings.near_rings)
@@ -143,7 +142,7 @@ def _fit_batch(specimens, settings: SaiSettings, dome, search: str, spring: bool
     dtype = jnp.dtype(settings.precision) if jax.config.jax_enable_x64 else jnp.float32
     fit_batch = batch._replace(points=jnp.asarray(batch.points, dtype))
     args = (fit_batch, jnp.asarray(dome.sphere, dtype), jnp.asarray(dome.neighbours),
-            jnp.asarray(edges), params)
+            params)
     t0 = time.perf_counter()
     compiled = run.lower(*args).compile()
     t1 = time.perf_counter()

@@ -9,13 +9,12 @@ from helpers import numpy_reference, random_rotation, surface_distances
 
 from fowljax.config import load_settings
 from fowljax.core._results import RESULTS
-from fowljax.core.deform import DeformParams, deform, mesh_edges, surface_model
+from fowljax.core.deform import DeformParams, deform, surface_model
 from fowljax.core.dome import simplex_mesh
 from fowljax.io import load_mesh
 
 SAI = load_settings().sai
 DOME = simplex_mesh(4)
-EDGES = mesh_edges(DOME.neighbours)
 
 
 def _fit(vertices, triangles, *, spring=True, max_steps=1000, **kw):
@@ -24,8 +23,8 @@ def _fit(vertices, triangles, *, spring=True, max_steps=1000, **kw):
     params = DeformParams.from_settings(SAI, spring=spring)
     run = jax.jit(deform, static_argnames=("max_steps", "search", "full_search_every",
                                            "closest_point"))
-    return run(model, jnp.asarray(DOME.sphere), jnp.asarray(DOME.neighbours),
-               jnp.asarray(EDGES), params, max_steps=max_steps, **kw)
+    return run(model, jnp.asarray(DOME.sphere), jnp.asarray(DOME.neighbours), params,
+               max_steps=max_steps, **kw)
 
 
 @pytest.fixture(scope="module")
@@ -98,3 +97,18 @@ def test_one_ring_near_sets_hold_each_vertex_and_its_edge_neighbours(bunny):
     for i in range(0, m, 97):
         got = {int(j) for j in model.near[i] if j < m}
         assert got == {i, *ring[i]}, i
+
+
+def test_edge_statistics_are_those_of_the_undirected_edges(bunny):
+    # The first step records the enclosing sphere's edges: recompute them with numpy from the
+    # undirected edge list (each node's three neighbours, every edge once).
+    sol = _fit(bunny.vertices, bunny.triangles, max_steps=1)
+    v = bunny.vertices
+    scale = np.linalg.norm(np.ptp(v, axis=0))
+    radius = 1.02 * np.linalg.norm(v - v.mean(axis=0), axis=1).max() / scale
+    i = np.repeat(np.arange(len(DOME.neighbours)), 3)
+    j = DOME.neighbours.reshape(-1)
+    lengths = np.linalg.norm(DOME.sphere[i[i < j]] - DOME.sphere[j[i < j]], axis=1) * radius
+    assert len(lengths) == 3 * len(DOME.sphere) // 2
+    np.testing.assert_allclose(sol.edge_variance[0], lengths.var(), rtol=1e-9)
+    np.testing.assert_allclose(sol.edge_cv[0], lengths.std() / lengths.mean(), rtol=1e-9)

@@ -31,7 +31,8 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
 __all__ = ["NearSets", "VertexFaces", "near_sets", "vertex_faces", "nearest_vertex",
-           "nearest_vertex_local", "closest_point_on_triangle", "closest_point_on_faces",
+           "nearest_vertex_local", "nearest_in_near_sets", "with_sentinel",
+           "closest_point_on_triangle", "closest_point_on_faces",
            "DEFAULT_CHUNK"]
 
 DEFAULT_CHUNK = 512
@@ -263,15 +264,25 @@ def _search(q: Float[Array, "n 3"], p: Float[Array, "m 3"], mask: Bool[Array, " 
     return jax.lax.map(refine, (q, which), batch_size=max(1, _REFINE_PAIRS // chunk))
 
 
-def _local_one(q: Float[Array, "3"], points: Float[Array, "V 3"], near_idx: Int[Array, "V K"],
-               previous: Int[Array, ""]) -> tuple[Int[Array, ""], Float[Array, ""]]:
-    v = points.shape[0]
-    ok_prev = (previous >= 0) & (previous < v)
-    cand = near_idx[jnp.where(ok_prev, previous, 0)]
-    valid = ok_prev & (cand < v)
-    d = jnp.where(valid, _sqdist(q[None], points[jnp.where(valid, cand, 0)]), jnp.inf)
-    j, low = _first_min(d)
-    return jnp.where(valid[j], cand[j], v).astype(jnp.int32), low
+def nearest_in_near_sets(points_t: Float[Array, "3 V1"], near_idx: Int[Array, "V K"],
+                         queries_t: Float[Array, "3 n"], previous: Int[Array, " n"]
+                         ) -> Int[Array, " n"]:
+    """The fast search's kernel in structure-of-arrays form (coordinates first): the nearest
+    of ``near_idx[previous[i]]`` to query i. ``points_t`` (3, V + 1) ends with a far sentinel
+    point that every padding entry of ``near_idx`` (value V) names, so no masks are needed;
+    ``previous`` must lie in 0..V-1. Returns the indices, int32."""
+    cand = jnp.take(near_idx, previous, axis=0, mode="clip")  # (n, K)
+    d2 = sum((jnp.take(points_t[j], cand, mode="clip") - queries_t[j][:, None]) ** 2
+             for j in range(3))
+    best = jnp.argmin(d2, axis=1)
+    return jnp.take_along_axis(cand, best[:, None], axis=1)[:, 0].astype(jnp.int32)
+
+
+def with_sentinel(points: Float[Array, "V 3"]) -> Float[Array, "3 V1"]:
+    """``points`` as (3, V + 1), coordinates first, with the far sentinel of
+    :func:`nearest_in_near_sets` appended."""
+    far = jnp.full((3, 1), 1e10, points.dtype)
+    return jnp.concatenate([points.T, far], axis=1)
 
 
 def nearest_vertex_local(queries: Float[Array, "n 3"], points: Float[Array, "V 3"],
@@ -291,7 +302,13 @@ def nearest_vertex_local(queries: Float[Array, "n 3"], points: Float[Array, "V 3
         raise ValueError(f"near_idx must be ({points.shape[0]}, K), got {near_idx.shape}")
     if previous.shape != queries.shape[:1]:
         raise ValueError(f"previous must be ({queries.shape[0]},), got {previous.shape}")
-    return jax.vmap(_local_one, (0, None, None, 0))(queries, points, near_idx, previous)
+    v = points.shape[0]
+    ok = (previous >= 0) & (previous < v)
+    index = nearest_in_near_sets(with_sentinel(points), jnp.minimum(near_idx, v), queries.T,
+                                 jnp.where(ok, previous, 0))
+    index = jnp.where(ok, index, v)
+    sqdist = _sqdist(queries, points[jnp.where(ok, index, 0)])
+    return index, jnp.where(ok, sqdist, jnp.inf)
 
 
 # ----------------------------------------------------------------------------------------

@@ -19,6 +19,7 @@ is ``vmap``-able over a padded batch (:func:`stack_models`).
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -27,14 +28,15 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._results import RESULTS
-from .closest import (closest_point_on_faces, near_sets, nearest_vertex, nearest_vertex_local,
-                      vertex_faces)
+from .closest import (closest_point_on_faces, near_sets, nearest_in_near_sets, nearest_vertex,
+                      vertex_faces, with_sentinel)
 from ._safe import safe_div
+from ._vec import dot3, norm3
 from .forces import external_force, spring_force
 from .simplex import simplex_node
 
 __all__ = ["DeformParams", "SurfaceModel", "DeformSolution", "surface_model", "stack_models",
-           "mesh_edges", "deform"]
+           "deform"]
 
 
 class DeformParams(NamedTuple):
@@ -161,14 +163,6 @@ def stack_models(meshes: list[tuple[np.ndarray, np.ndarray]], *,
     return batch, np.array([o for _, o in built])
 
 
-def mesh_edges(neighbours: np.ndarray) -> np.ndarray:
-    """The undirected edges (e, 2), i < j, of a 2-simplex mesh with neighbours (n, 3)."""
-    i = np.repeat(np.arange(len(neighbours)), 3)
-    j = np.asarray(neighbours).reshape(-1)
-    keep = i < j
-    return np.stack([i[keep], j[keep]], axis=1).astype(np.int32)
-
-
 class _State(NamedTuple):
     p: Array
     p_prev: Array
@@ -183,51 +177,62 @@ class _State(NamedTuple):
 
 
 def _closest_points(model: SurfaceModel, p, nearest, closest_point: str):
+    """Closest model points (3, n) of nodes ``p`` (3, n) given their nearest vertices."""
     if closest_point == "triangle":
-        return closest_point_on_faces(p, model.points, model.triangles, model.faces[nearest])[0]
-    return model.points[nearest]
+        return closest_point_on_faces(p.T, model.points, model.triangles,
+                                      model.faces[nearest])[0].T
+    return jnp.take(model.points.T, nearest, axis=1, mode="clip")
 
 
 def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Array, "n 3"],
-           edges: Int[Array, "e 2"], params: DeformParams, *, max_steps: int = 1000,
-           search: str = "fast", full_search_every: int = 100,
-           closest_point: str = "vertex") -> DeformSolution:
-    """Fit the 2-simplex mesh (unit ``sphere`` positions, ``neighbours``, ``edges``) onto one
-    ``model`` by eq. 4.7 (see the module docstring). ``search`` is ``"exact"`` (a full
-    nearest-vertex search every step, the thesis's conventional method) or ``"fast"``
-    (4.7.2); ``closest_point`` is ``"vertex"`` (the thesis) or ``"triangle"``."""
+           params: DeformParams, *, max_steps: int = 1000, search: str = "fast",
+           full_search_every: int = 100, closest_point: str = "vertex") -> DeformSolution:
+    """Fit the 2-simplex mesh (unit ``sphere`` positions, ``neighbours``) onto one ``model``
+    by eq. 4.7 (see the module docstring). ``search`` is ``"exact"`` (a full nearest-vertex
+    search every step, the thesis's conventional method) or ``"fast"`` (4.7.2);
+    ``closest_point`` is ``"vertex"`` (the thesis) or ``"triangle"``.
+
+    Inside the loop positions are (3, n), coordinates first, and the per-node kernels are
+    lifted with ``vmap(..., in_axes=-1)``, so every update is one elementwise pass over the
+    nodes. The edge statistics come from the node-to-neighbour distances: each edge appears
+    twice among them, so their mean and variance are the edges'."""
     if search not in ("exact", "fast") or closest_point not in ("vertex", "triangle"):
         raise ValueError(f"unknown search {search!r} or closest_point {closest_point!r}")
     points, mask = model.points, model.mask
+    m_pad = points.shape[0]
+    points_t = with_sentinel(points)
+    near = jnp.minimum(model.near, m_pad)
     radius = 1.02 * jnp.sqrt(jnp.max(jnp.where(mask, jnp.sum(points**2, axis=1), 0.0)))
-    p0 = sphere * radius
+    p0 = (sphere * radius).T
     n_nodes = sphere.shape[0]
-    zeros = jnp.zeros(max_steps)
+    nb = [neighbours[:, j] for j in range(3)]
+    zeros = jnp.zeros(max_steps, points.dtype)
     init = _State(p0, p0, jnp.zeros(n_nodes, jnp.int32), jnp.asarray(0), jnp.asarray(False),
                   jnp.asarray(int(RESULTS.max_steps_reached)), zeros, zeros, zeros, zeros)
     a, b, c, k = params.alpha, params.beta, params.gamma, params.damping
+    soa = functools.partial(jax.vmap, in_axes=-1, out_axes=-1)
 
     def step(s: _State, nearest) -> _State:
         m = _closest_points(model, s.p, nearest, closest_point)
-        dist = jnp.linalg.norm(s.p - m, axis=1)
+        d = s.p - m
+        dist = jnp.sqrt(dot3(d, d))  # NaN stays NaN (norm3 would hide it)
         err_sum, err_mean = jnp.sum(dist), jnp.mean(dist)
-        ev = s.p[edges[:, 0]] - s.p[edges[:, 1]]
-        lengths = jnp.linalg.norm(ev, axis=1)
+        q = [jnp.take(s.p, j, axis=1, mode="clip") for j in nb]
+        lengths = jnp.stack([norm3(x - s.p) for x in q])
         rest = jnp.mean(lengths)
-        nb = s.p[neighbours]
-        node = jax.vmap(simplex_node)(s.p, nb[:, 0], nb[:, 1], nb[:, 2])
-        f_ext = jax.vmap(external_force, (0, 0, 0, None))(s.p, m, node.normal,
-                                                           params.distance_threshold)
+        node = soa(simplex_node)(s.p, *q)
+        f_ext = soa(external_force, in_axes=(-1, -1, -1, None))(s.p, m, node.normal,
+                                                                params.distance_threshold)
         f_int = node.barycentre - node.foot
-        f_spring = jax.vmap(spring_force, (0, 0, None, None))(s.p, nb, rest,
-                                                              params.spring_constant)
+        f_spring = soa(spring_force, in_axes=(-1, -1, -1, -1, None, None))(
+            s.p, *q, rest, params.spring_constant)
         # Beyond the thesis: keep only the tangential part (spring_normal = 0), so the spring
         # force evens the edges out along the surface without pulling against F_ext.
-        f_spring = f_spring - (1.0 - params.spring_normal) * jnp.sum(
-            f_spring * node.normal, axis=1, keepdims=True) * node.normal
+        normal_part = (1.0 - params.spring_normal) * dot3(f_spring, node.normal)
+        f_spring = f_spring - normal_part * node.normal
         p_new = s.p + (1.0 - k) * (s.p - s.p_prev) + a * f_ext + b * f_int + c * f_spring
-        converged = err_mean < params.stop_error
-        finite = jnp.all(jnp.isfinite(p_new))
+        finite = jnp.all(jnp.isfinite(p_new)) & jnp.isfinite(err_mean)
+        converged = finite & (err_mean < params.stop_error)
         i = jnp.minimum(s.step, max_steps - 1)
         moved = ~converged & finite
         new = _State(
@@ -243,7 +248,7 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
         return jax.tree.map(lambda x, y: jnp.where(active, x, y), new, s)
 
     def full_search(p):
-        return nearest_vertex(p, points, mask)[0]
+        return nearest_vertex(p.T, points, mask)[0]
 
     def epoch(s: _State) -> _State:
         nearest = full_search(s.p)
@@ -254,8 +259,8 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
                 nearest = full_search(s.p)
             s = step(s, nearest)
             if search == "fast":
-                nearest = nearest_vertex_local(s.p, points, model.near, s.nearest)[0]
-            return s, nearest.astype(jnp.int32)
+                nearest = nearest_in_near_sets(points_t, near, s.p, s.nearest)
+            return s, nearest
 
         s, _ = jax.lax.fori_loop(0, full_search_every, inner, (s, nearest))
         return s
@@ -264,6 +269,6 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
     scale, centre = model.scale, model.centre
     m = _closest_points(model, final.p, full_search(final.p), closest_point)
     return DeformSolution(
-        positions=final.p * scale + centre, closest=m * scale + centre, steps=final.step,
+        positions=final.p.T * scale + centre, closest=m.T * scale + centre, steps=final.step,
         result=final.result, error_mean=final.error_mean, error_sum=final.error_sum,
         edge_variance=final.edge_variance, edge_cv=final.edge_cv)
