@@ -238,6 +238,35 @@ def _cmd_interpolate(args) -> int:
     return 0
 
 
+def _cmd_compare(args) -> int:
+    from .compare import compare_folder
+    from .config import load_settings
+    from .progress import Progress
+
+    _enable_x64()
+    settings = load_settings(args.config)
+    result = compare_folder(args.directory, args.groups, args.output, section=settings.section,
+                            inverse=settings.inverse, mirror=args.mirror,
+                            typical=not args.no_typical,
+                            progress=lambda total: Progress("compare", total,
+                                                            mode=args.progress))
+    print(f"{len(result.names)} specimens in {len(set(result.groups))} groups, "
+          f"{result.n_pairs} pairs matched (dome level {result.level}, mirror "
+          f"{'on' if result.mirror else 'off'}); medoid {result.names[result.medoid]}")
+    for what, r in (("SAI distances", result.by_distance), ("matched SAIs", result.by_vector)):
+        print(f"{what:<14} {r.linkage} tree, k = {r.k}: adjusted Rand index {r.ari:.3f}, "
+              f"leave-one-out nearest-neighbour accuracy {r.loo_accuracy:.3f}")
+    unsolved = [g for g, t in result.typical.items() if t["result"] != "successful"]
+    if result.typical:
+        print(f"typical shapes of {len(result.typical)} groups"
+              + (f" ({len(unsolved)} not converged: {', '.join(unsolved)})" if unsolved else ""))
+    if result.skipped:
+        print(f"{len(result.skipped)} unreadable SAI file(s) skipped: "
+              + ", ".join(Path(f.path).name for f in result.skipped))
+    print(f"wrote {len(result.files)} files to {args.output}")
+    return 1 if result.skipped else 0
+
+
 def _cmd_run(args) -> int:
     from .config import load_settings
     from .pipeline import STAGES, run
@@ -416,6 +445,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--picture", action="store_true", help="also write a PNG beside it")
     _add_config(p)
     p.set_defaults(func=_cmd_interpolate)
+
+    p = sub.add_parser("compare", help="compare the SAIs of a folder: distances, PCA, trees",
+                       description="Match every pair of DIR/NAME.sai.npz (thesis 4.4, 4.8.2): "
+                                   "distances.csv (square, a name column) and its UPGMA tree in "
+                                   "distances/, the SAIs matched to the medoid through PCA and "
+                                   "clustering in vectors/ (tables, Newick, dendrograms, "
+                                   "agreement with the groups), and each group's typical shape "
+                                   "rebuilt from its mean SAI in typical/GROUP.ply and .png.")
+    p.add_argument("directory", type=Path, metavar="DIR")
+    p.add_argument("--groups", required=True, type=Path, metavar="CSV",
+                   help="table with name,group columns, one row per SAI in DIR")
+    p.add_argument("-o", "--output", required=True, type=Path, metavar="OUT")
+    p.add_argument("--mirror", action=argparse.BooleanOptionalAction, default=False,
+                   help="also try the mirror image in every match (default: no)")
+    p.add_argument("--no-typical", action="store_true",
+                   help="skip the typical shapes (inverse mapping of each group's mean SAI)")
+    p.add_argument("--progress", default="auto", choices=("auto", "bar", "lines", "quiet"),
+                   help="a progress bar on a terminal, one line at the end otherwise (auto)")
+    _add_config(p)
+    p.set_defaults(func=_cmd_compare)
 
     p = sub.add_parser("run", help="the main job (default: on the built-in cohort)",
                        description="Run the pipeline on the built-in cohort, or on a folder of "

@@ -493,9 +493,8 @@ def _stage_compare(ctx: _Context) -> None:
     """All-pairs matching of the fitted SAIs (one unit for the cohort): the distance matrix
     and its UPGMA tree, the SAIs matched to the medoid as vectors through PCA and the
     thesis's centroid clustering, and every group's typical SAI reconstructed as a mesh."""
-    from .cluster import cluster_features, cluster_options, write_cluster_outputs
-    from .core.match import resample_sai
-    from .reconstruct import match_all, read_sai, reconstruct, save_reconstruction
+    from .compare import compare_sais
+    from .reconstruct import read_sai
 
     sai_store, store = ctx.store("sai"), ctx.store("compare")
     specimens = _analysis_meshes(ctx)
@@ -512,51 +511,13 @@ def _stage_compare(ctx: _Context) -> None:
     manifest = None if "compare" in ctx.redo else store.load("compare", key)
     reused = manifest is not None
     if manifest is None:
-        sais = [read_sai(sai_store.root / f"{n}.sai.npz") for n in names]
-        level = int(sais[0]["level"])
-        phis = np.stack([s["phi"] for s in sais])
+        sais = [(n, read_sai(sai_store.root / f"{n}.sai.npz")) for n in names]
         groups = dict(zip(ctx.cohort.names, ctx.cohort.groups))
         group_of = [groups[n] for n in names]
         with ctx.progress_bar("compare", len(names) + len(set(group_of))) as bar:
-            dist, trans = match_all(phis, level)
-            bar.update("all pairs", n=len(names))
-            rows = [{"name": n, **{m: repr(float(d)) for m, d in zip(names, row)}}
-                    for n, row in zip(names, dist)]
-            files = [store.path("distances.csv")]
-            write_csv(files[0], rows, ["name", *names])
-            options = cluster_options(ctx.settings.section)
-            options["n_components"] = min(options["n_components"], len(names) - 1)
-            by_distance = cluster_features(names, distances=dist, groups=group_of,
-                                           **{**options, "linkage": "upgma",
-                                              "bootstrap_replicates": 0})
-            files += write_cluster_outputs(by_distance, store.root / "distances",
-                                           title="SAI distances (UPGMA)")
-            medoid = int(np.argmin(dist.sum(axis=1)))
-            matched = np.stack([np.asarray(resample_sai(phis[i], trans[medoid, i], level))
-                                for i in range(len(names))])
-            by_vector = cluster_features(names, matched, groups=group_of, **options)
-            files += write_cluster_outputs(by_vector, store.root / "vectors",
-                                           title=f"matched SAIs ({by_vector.linkage})")
-            typical = {}
-            for group in dict.fromkeys(group_of):
-                members = [i for i, g in enumerate(group_of) if g == group]
-                mean = matched[members].mean(axis=0)  # eq. 4.11 over the group
-                scale = float(np.mean([sais[i]["scale"] for i in members]))
-                rec = reconstruct(mean, level, settings=ctx.settings.inverse, scale=scale)
-                path = store.path("typical", f"{group}.ply")
-                save_reconstruction(rec.positions, level, path, phi=mean,
-                                    picture=path.with_suffix(".png"),
-                                    title=f"{group}: typical shape ({len(members)} SAIs)")
-                files += [path, path.with_suffix(".png")]
-                typical[group] = {"members": len(members), "result": rec.result.name,
-                                  "steps": rec.steps, "phi_rms": rec.phi_rms}
-                bar.update(group)
-        info = {"trees": {"distances": {"ari": by_distance.ari,
-                                        "loo_accuracy": by_distance.loo_accuracy},
-                          "vectors": {"ari": by_vector.ari,
-                                      "loo_accuracy": by_vector.loo_accuracy}},
-                "medoid": names[medoid], "typical": typical}
-        manifest = store.commit("compare", key, files, info)
+            result = compare_sais(sais, group_of, store.root, section=ctx.settings.section,
+                                  inverse=ctx.settings.inverse, progress=bar.update)
+        manifest = store.commit("compare", key, result.files, result.info())
     ctx.record["compare"] = manifest["info"]
     ctx.stages["compare"] = {"done": int(not reused), "reused": int(reused), "failed": 0}
     for what, t in manifest["info"]["trees"].items():

@@ -1,0 +1,243 @@
+"""The comparison of all specimens' SAIs (thesis 4.4, 4.5, 4.8.2; SPEC 3.6-3.8): one
+implementation for the main job's ``compare`` stage and for ``fowljax compare``.
+
+From the SAIs of n specimens on one dome (:func:`compare_sais`):
+
+- the all-pairs matching distance d_ij = min over the 3n candidate rotations (6n with the
+  mirror image) of mean_m |phi_i(s_m) - phi_j(T s_m)|, refined continuously
+  (:func:`~fowljax.reconstruct.match_all`), written as ``distances.csv`` and clustered by
+  UPGMA into ``distances/`` (tree, dendrogram, agreement);
+- every SAI matched to the medoid (least summed distance) and resampled in its node order,
+  the vectors through PCA and the thesis's centroid clustering into ``vectors/``
+  (:func:`~fowljax.cluster.cluster_features`, the cross-section work's code and tables);
+- each group's typical SAI, the mean of its members' matched SAIs (eq. 4.11 over the group),
+  rebuilt by inverse mapping at the members' mean scale into ``typical/GROUP.ply`` and
+  ``.png`` (Fig. 4.22-4.23).
+
+:func:`compare_folder` is ``fowljax compare DIR --groups G.csv -o OUT``: it reads a folder of
+``NAME.sai.npz`` (a corrupt file is skipped with a warning, the rest go on), takes the groups
+from a ``name,group`` table (:func:`~fowljax.cohort.read_groups_csv`) and adds
+``compare.json`` (the summary) to the outputs.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import functools
+import json
+import os
+import warnings
+from pathlib import Path
+from typing import Callable, Mapping, Sequence
+
+import jax
+import numpy as np
+
+from .cluster import ClusterResult, cluster_features, cluster_options, groups_for
+from .cluster import write_cluster_outputs
+from .cohort import LoadFailure, read_groups_csv
+from .config import InverseSettings, SectionSettings, load_settings
+from .core.match import resample_sai
+from .errors import CohortError, SkippedSpecimenWarning
+from .io import write_bytes_atomic, write_csv
+from .io.saifile import SaiFileError
+
+__all__ = ["SAI_SUFFIX", "CompareResult", "compare_sais", "read_sai_folder",
+           "groups_of_sais", "compare_folder"]
+
+SAI_SUFFIX = ".sai.npz"
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class CompareResult:
+    """What :func:`compare_sais` found: ``names``, ``groups``, the dome ``level``,
+    ``distances`` (n, n) and ``transforms`` (n, n, 3, 3; T[i, j] maps i's sphere to j's),
+    the ``medoid`` index, ``matched`` (n, nodes) SAIs in the medoid's node order, the two
+    clusterings ``by_distance`` (UPGMA of the distances) and ``by_vector`` (PCA and the
+    settings' linkage of ``matched``), ``typical`` (group -> members, result, steps, phi_rms;
+    empty when skipped), ``mirror``, the ``files`` written and the input files ``skipped``."""
+
+    names: tuple[str, ...]
+    groups: tuple[str, ...]
+    level: int
+    distances: np.ndarray
+    transforms: np.ndarray
+    medoid: int
+    matched: np.ndarray
+    by_distance: ClusterResult
+    by_vector: ClusterResult
+    typical: dict
+    mirror: bool
+    files: list[Path]
+    skipped: tuple[LoadFailure, ...] = ()
+
+    @property
+    def n_pairs(self) -> int:
+        return len(self.names) * (len(self.names) - 1) // 2
+
+    def info(self) -> dict:
+        """The JSON-ready summary the main job records (``run.json``'s ``compare``)."""
+        return {"trees": {"distances": {"ari": self.by_distance.ari,
+                                        "loo_accuracy": self.by_distance.loo_accuracy},
+                          "vectors": {"ari": self.by_vector.ari,
+                                      "loo_accuracy": self.by_vector.loo_accuracy}},
+                "medoid": self.names[self.medoid], "typical": self.typical}
+
+
+def compare_sais(sais: Sequence[tuple[str, Mapping]], groups: Sequence[str],
+                 out_dir: str | os.PathLike, *, section: SectionSettings | None = None,
+                 inverse: InverseSettings | None = None, mirror: bool = False,
+                 typical: bool = True, progress: Callable | None = None) -> CompareResult:
+    """Compare the SAIs ``sais`` (``(name, sai)``, ``sai`` as from
+    :func:`~fowljax.reconstruct.read_sai`: ``phi``, ``level``, ``scale``) of specimens in
+    ``groups`` (one per SAI) and write the outputs (module docstring) under ``out_dir``.
+
+    ``section``: the clustering settings (default the shipped config's; ``n_components``
+    capped at n - 1); ``inverse``: the inverse mapping's. ``mirror``: matching also tries
+    the mirror image. ``typical``: rebuild each group's typical shape (the slow part).
+    ``progress(label, n=1)`` (e.g. :meth:`fowljax.progress.Progress.update`) is called after
+    the all-pairs matching (``n`` = number of SAIs) and after each typical shape."""
+    from .reconstruct import match_all, reconstruct, save_reconstruction
+
+    names = [str(n) for n, _ in sais]
+    groups = [str(g) for g in groups]
+    if len(names) < 3:
+        raise ValueError(f"comparing needs at least 3 SAIs, got {len(names)}")
+    if len(groups) != len(names):
+        raise ValueError(f"{len(groups)} groups for {len(names)} SAIs")
+    if len(set(names)) != len(names):
+        raise ValueError("the SAIs' names must be distinct")
+    levels = {int(s["level"]) for _, s in sais}
+    if len(levels) != 1:
+        raise ValueError(f"the SAIs are on domes of levels {sorted(levels)}; need one")
+    section = load_settings().section if section is None else section
+    update = progress if progress is not None else (lambda *a, **k: None)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    level = levels.pop()
+    phis = np.stack([np.asarray(s["phi"], dtype=np.float64) for _, s in sais])
+
+    dist, trans = match_all(phis, level, mirror=mirror)
+    update("all pairs", n=len(names))
+    files = [out / "distances.csv"]
+    write_csv(files[0], [{"name": n, **{m: repr(float(d)) for m, d in zip(names, row)}}
+                         for n, row in zip(names, dist)], ["name", *names])
+    options = cluster_options(section)
+    options["n_components"] = min(options["n_components"], len(names) - 1)
+    by_distance = cluster_features(names, distances=dist, groups=groups,
+                                   **{**options, "linkage": "upgma",
+                                      "bootstrap_replicates": 0})
+    files += write_cluster_outputs(by_distance, out / "distances",
+                                   title="SAI distances (UPGMA)")
+    medoid = int(np.argmin(dist.sum(axis=1)))
+    matched = np.asarray(_resampled_sais(phis, trans[medoid], level))
+    by_vector = cluster_features(names, matched, groups=groups, **options)
+    files += write_cluster_outputs(by_vector, out / "vectors",
+                                   title=f"matched SAIs ({by_vector.linkage})")
+    shapes = {}
+    for group in dict.fromkeys(groups) if typical else ():
+        members = [i for i, g in enumerate(groups) if g == group]
+        mean = matched[members].mean(axis=0)  # eq. 4.11 over the group
+        scale = float(np.mean([float(sais[i][1]["scale"]) for i in members]))
+        rec = reconstruct(mean, level, settings=inverse, scale=scale)
+        path = out / "typical" / f"{group}.ply"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        save_reconstruction(rec.positions, level, path, phi=mean,
+                            picture=path.with_suffix(".png"),
+                            title=f"{group}: typical shape ({len(members)} SAIs)")
+        files += [path, path.with_suffix(".png")]
+        shapes[group] = {"members": len(members), "result": rec.result.name,
+                         "steps": rec.steps, "phi_rms": rec.phi_rms}
+        update(group)
+    return CompareResult(tuple(names), tuple(groups), level, dist, trans, medoid, matched,
+                         by_distance, by_vector, shapes, bool(mirror), files)
+
+
+@functools.partial(jax.jit, static_argnums=2)
+def _resampled_sais(phis, transforms, level: int):
+    """Every SAI ``phis[i]`` in the reference's node order, phi_i(T_i s_m) (one vmapped call
+    of :func:`~fowljax.core.match.resample_sai`)."""
+    return jax.vmap(resample_sai, (0, 0, None))(phis, transforms, level)
+
+
+def read_sai_folder(folder: str | os.PathLike) -> tuple[list[tuple[str, dict]],
+                                                        list[LoadFailure]]:
+    """Every ``NAME.sai.npz`` in ``folder`` (sorted by name) read and checked by
+    :func:`~fowljax.reconstruct.read_sai`: ``(name, sai)`` of the good ones and a
+    :class:`LoadFailure` for each unreadable one (skipped with a
+    :class:`SkippedSpecimenWarning`). A missing folder, a folder without SAI files, one where
+    no file is readable, or SAIs on different domes is a :class:`CohortError`."""
+    from .reconstruct import read_sai
+
+    root = Path(folder)
+    if not root.is_dir():
+        raise CohortError(f"{root}: SAI folder not found")
+    paths = sorted(p for p in root.iterdir() if p.name.endswith(SAI_SUFFIX) and p.is_file())
+    if not paths:
+        raise CohortError(f"{root}: no {SAI_SUFFIX} files (write them with `fowljax sai`)")
+    sais, failures = [], []
+    for path in paths:
+        try:
+            sais.append((path.name[:-len(SAI_SUFFIX)], read_sai(path)))
+        except SaiFileError as exc:
+            warnings.warn(f"skipped {exc}", SkippedSpecimenWarning, stacklevel=2)
+            failures.append(LoadFailure(str(path), str(exc)))
+    if not sais:
+        raise CohortError(f"{root}: none of the {len(paths)} SAI files is readable")
+    levels = [int(sai["level"]) for _, sai in sais]
+    common = max(sorted(set(levels)), key=levels.count)  # the most common (lowest on a tie)
+    for (name, _), level in zip(sais, levels):
+        if level != common:
+            raise CohortError(f"{root / (name + SAI_SUFFIX)}: dome level {level}, but "
+                              f"{levels.count(common)} other SAI(s) are level {common}; all "
+                              "SAIs must be fitted on one dome")
+    return sais, failures
+
+
+def groups_of_sais(names: Sequence[str], table: Mapping[str, str], where: str,
+                   known: Sequence[str] | None = None) -> list[str]:
+    """The group of each of ``names`` from the ``{name: group}`` ``table`` read from
+    ``where`` (:func:`~fowljax.cluster.groups_for`: a name without a group is a
+    :class:`~fowljax.cluster.TableError`); a table entry for a specimen not among ``known``
+    (default ``names``) is a :class:`CohortError`."""
+    known = set(names if known is None else known)
+    unknown = [n for n in table if n not in known]
+    if unknown:
+        shown = ", ".join(unknown[:10]) + (" ..." if len(unknown) > 10 else "")
+        raise CohortError(f"{where}: {len(unknown)} specimen(s) in the group table have no "
+                          f"SAI file: {shown}")
+    return groups_for(names, dict(table), where)
+
+
+def compare_folder(folder: str | os.PathLike, groups_csv: str | os.PathLike,
+                   out_dir: str | os.PathLike, *, section: SectionSettings | None = None,
+                   inverse: InverseSettings | None = None, mirror: bool = False,
+                   typical: bool = True, progress: Callable | None = None) -> CompareResult:
+    """``fowljax compare DIR --groups G.csv -o OUT``: :func:`read_sai_folder`, the groups of
+    the readable SAIs (:func:`groups_of_sais`; a skipped file's name may stay in the table),
+    :func:`compare_sais`, and ``OUT/compare.json`` (names, groups, level, mirror, the
+    agreement figures, the typical shapes' solves, the skipped files). ``progress(total)``:
+    a context manager whose ``update(label, n=1)`` follows the work (e.g.
+    ``lambda total: Progress("compare", total)``). Fewer than 3 readable SAIs is a
+    :class:`CohortError`."""
+    sais, skipped = read_sai_folder(folder)
+    names = [n for n, _ in sais]
+    all_names = names + [Path(f.path).name[:-len(SAI_SUFFIX)] for f in skipped]
+    groups = groups_of_sais(names, read_groups_csv(groups_csv), str(groups_csv), all_names)
+    if len(sais) < 3:
+        raise CohortError(f"{folder}: comparing needs at least 3 readable SAIs, found "
+                          f"{len(sais)} ({len(skipped)} skipped)")
+    total = len(names) + (len(set(groups)) if typical else 0)
+    with progress(total) if progress is not None else contextlib.nullcontext() as bar:
+        result = compare_sais(sais, groups, out_dir, section=section, inverse=inverse,
+                              mirror=mirror, typical=typical,
+                              progress=None if bar is None else bar.update)
+    result = dataclasses.replace(result, skipped=tuple(skipped))
+    summary = {"specimens": list(result.names), "groups": dict(zip(result.names, groups)),
+               "level": result.level, "pairs": result.n_pairs, "mirror": result.mirror,
+               **result.info(),
+               "skipped": [{"file": f.path, "reason": f.reason} for f in skipped]}
+    path = Path(out_dir) / "compare.json"
+    write_bytes_atomic(path, json.dumps(summary, indent=1).encode())
+    return dataclasses.replace(result, files=[*result.files, path])
