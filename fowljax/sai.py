@@ -128,7 +128,8 @@ def _fit_batch(specimens, settings: SaiSettings, dome, search: str, spring: bool
                record: dict) -> list[SaiFit]:
     params = DeformParams.from_settings(settings, spring=spring)
     batch, overflow = stack_models([(m.vertices, m.triangles) for _, m in specimens],
-                                   rings=settings.near_rings)
+                                   rings=settings.near_rings,
+                                   with_faces=settings.closest_point == "triangle")
     assert not overflow.any(), "capacities are taken from the models themselves"
     n = len(specimens)
     n_devices = len(jax.devices())

@@ -18,7 +18,7 @@ DOME = simplex_mesh(4)
 
 
 def _fit(vertices, triangles, *, spring=True, max_steps=1000, **kw):
-    model, overflow = surface_model(vertices, triangles)
+    model, overflow = surface_model(vertices, triangles, rings=SAI.near_rings)
     assert not overflow
     params = DeformParams.from_settings(SAI, spring=spring)
     run = jax.jit(deform, static_argnames=("max_steps", "search", "full_search_every",

@@ -28,8 +28,8 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._results import RESULTS
-from .closest import (closest_point_on_faces, near_sets, nearest_in_near_sets, nearest_vertex,
-                      vertex_faces, with_sentinel)
+from .closest import (VertexFaces, closest_point_on_faces, near_sets, nearest_in_near_sets,
+                      nearest_vertex, vertex_faces, with_sentinel)
 from ._safe import safe_div
 from ._vec import dot3, norm3
 from .forces import external_force, spring_force
@@ -100,11 +100,13 @@ class DeformSolution(NamedTuple):
 
 def surface_model(vertices: np.ndarray, triangles: np.ndarray, *, n_points: int | None = None,
                   n_triangles: int | None = None, near_capacity: int | None = None,
-                  face_capacity: int | None = None, rings: int = 2) -> tuple[SurfaceModel, bool]:
+                  face_capacity: int | None = None, rings: int = 2,
+                  with_faces: bool = True) -> tuple[SurfaceModel, bool]:
     """Prepare a model on the host: normalise, build the near sets (vertices up to ``rings``
-    edges away) and vertex-face lists,
-    pad to ``n_points`` / ``n_triangles`` / the capacities. Returns the model and an
-    overflow flag (True if a given capacity was too small; the caller reallocates)."""
+    edges away) and vertex-face lists, pad to ``n_points`` / ``n_triangles`` / the
+    capacities. Returns the model and an overflow flag (True if a given capacity was too
+    small; the caller reallocates). ``with_faces=False`` leaves the vertex-face lists empty
+    (one padding column): only ``closest_point="triangle"`` reads them."""
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(triangles, dtype=np.int64)
     centre = v.mean(axis=0)
@@ -112,11 +114,15 @@ def surface_model(vertices: np.ndarray, triangles: np.ndarray, *, n_points: int 
     # The sets never change during a fit, so the default capacity is their largest size
     # (no slack for growth, unlike a neighbour list that is rebuilt).
     near = near_sets(f, len(v), rings=rings, capacity=near_capacity)
-    faces = vertex_faces(f, len(v), capacity=face_capacity)
+    if with_faces:
+        faces = vertex_faces(f, len(v), capacity=face_capacity)
+    else:
+        faces = VertexFaces(np.full((len(v), 1), len(f), np.int32), np.zeros(len(v), np.int32),
+                            1, False)
     if near_capacity is None:
         near = near._replace(idx=near.idx[:, : near.count.max()])
     if face_capacity is None:
-        faces = faces._replace(idx=faces.idx[:, : faces.count.max()])
+        faces = faces._replace(idx=faces.idx[:, : max(1, faces.count.max())])
     model = SurfaceModel((v - centre) / scale, np.ones(len(v), bool), near.idx,
                          f.astype(np.int32), faces.idx, centre, np.float64(scale))
     return _padded(model, n_points, n_triangles), bool(near.overflow or faces.overflow)
@@ -149,11 +155,12 @@ def _padded(model: SurfaceModel, n_points: int | None, n_triangles: int | None,
                         model.centre, model.scale)
 
 
-def stack_models(meshes: list[tuple[np.ndarray, np.ndarray]], *,
-                 rings: int = 2) -> tuple[SurfaceModel, np.ndarray]:
+def stack_models(meshes: list[tuple[np.ndarray, np.ndarray]], *, rings: int = 2,
+                 with_faces: bool = True) -> tuple[SurfaceModel, np.ndarray]:
     """A batch of models (vertices, triangles) padded to common sizes and capacities, stacked
-    along a leading axis. Returns the batch and the per-model overflow flags."""
-    built = [surface_model(v, f, rings=rings) for v, f in meshes]
+    along a leading axis (``rings``, ``with_faces``: see :func:`surface_model`). Returns the
+    batch and the per-model overflow flags."""
+    built = [surface_model(v, f, rings=rings, with_faces=with_faces) for v, f in meshes]
     n_points = max(len(m.points) for m, _ in built)
     n_triangles = max(len(m.triangles) for m, _ in built)
     near_cap = max(m.near.shape[1] for m, _ in built)
