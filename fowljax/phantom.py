@@ -10,13 +10,16 @@ frame (x toward the beak, y to the left, z dorsal), mirror-symmetric about y = 0
 - upper bill: a tapered tube of elliptical section along a quadratic curve of length
   ``beak_length``, pitched down by ``stop_angle_deg`` at the stop and drooping at the tip by
   ``beak_curvature`` x its length, with a lateral through-hole (the naris);
-- stop: the concave junction of bill and forehead, deepened by ``stop_depth``;
+- stop: the junction of bill and forehead, a smooth concavity (a long flat cut, widely
+  blended: no crease) deepened by ``stop_depth``;
 - orbits: two large lateral concavities joined by a through-hole in the interorbital septum.
 
 So every phantom is one closed, manifold surface of genus 2 (naris and interorbital
 fenestra). Individuals of a breed differ in overall size (log-normal, ``size_sd``), in every
 shape parameter (relative ``shape_sd``), and in small symmetric bumps; each comes in a random
-pose. The breeds' parameters live in ``configs/cohort.toml``; see ``docs/COHORT.md``.
+pose. The marching-cubes grid scales with the individual's size, so every skull has about the
+same number of triangles. The breeds' parameters live in ``configs/cohort.toml``; see
+``docs/COHORT.md``.
 """
 
 from __future__ import annotations
@@ -237,12 +240,16 @@ def skull_sdf(points: np.ndarray, s: SkullParams) -> np.ndarray:
     # Elliptical section: flatter than wide, so scale the vertical coordinate up.
     squash = np.array([1.0, 1.0, 1.25])
     beak = _tube(p * squash, centre * squash, radius, cutoff=2.0 * blend)
-    d = _smin(d, beak, 0.5 * blend)
+    d = _smin(d, beak, 0.8 * blend)
 
-    stop_r = np.array([0.28 * a, 1.2 * b, 0.3 * c])
+    # The stop: a long, flat ellipsoid cut whose floor lies stop_depth below a level 0.2 c
+    # above the top of the bill's base, blended over 1.5 blend widths, so the junction is a
+    # smooth concavity (as on real skulls), not a crease: its turning-angle signature is then
+    # broad, and a shift of a few arc-length samples between individuals changes it little.
+    stop_r = np.array([0.45 * a, 1.2 * b, 0.45 * c])
     stop_top = centre[0, 2] + radius[0] / squash[2] + 0.2 * c
     stop_c = np.array([centre[0, 0] - 0.05 * a, 0.0, stop_top + stop_r[2] - s.stop_depth])
-    d = _smax(d, -_ellipsoid(p, stop_c, stop_r), 0.4 * blend)
+    d = _smax(d, -_ellipsoid(p, stop_c, stop_r), 1.5 * blend)
 
     o, ro = _orbit(s)
     for q in (p, mirrored):
@@ -278,9 +285,12 @@ def _bounds(s: SkullParams, margin: float) -> tuple[np.ndarray, np.ndarray]:
 
 def phantom_skull(s: SkullParams, voxel_size: float, *, chunk: int = 262_144) -> Mesh:
     """The skull's surface in the canonical frame: marching cubes (Lewiner) of
-    :func:`skull_sdf` on a grid of ``voxel_size`` mm, outward-oriented, largest
-    connected piece only. Grid values within 1e-3 voxel of zero are pushed off it, so
-    no vertex sits on a grid corner and no zero-area sliver appears."""
+    :func:`skull_sdf` on a grid of ``voxel_size x s.size`` mm (the grid scales with the
+    skull, as a scanner frames each specimen, so a bantam and a large game bird get about
+    the same number of triangles), outward-oriented, largest connected piece only. Grid
+    values within 1e-3 voxel of zero are pushed off it, so no vertex sits on a grid corner
+    and no zero-area sliver appears."""
+    voxel_size = float(voxel_size) * float(s.size)
     lo, hi = _bounds(s, margin=3.0 * voxel_size)
     axes = [np.arange(a, b + voxel_size, voxel_size) for a, b in zip(lo, hi)]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)

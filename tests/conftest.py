@@ -27,3 +27,13 @@ def builtin():
     from fowljax.phantom import builtin_cohort
 
     return builtin_cohort()
+
+
+@pytest.fixture(scope="session")
+def builtin_profiles(builtin):
+    """Cross-section results (fowljax.section.profile_specimens, thesis settings) of the
+    built-in cohort, each skull in its random pose; computed once per test session."""
+    from fowljax.config import load_settings
+    from fowljax.section import profile_specimens
+
+    return profile_specimens([(s.name, s.mesh) for s in builtin], load_settings().section)

@@ -1,15 +1,24 @@
-"""The built-in cohort of phantom skulls: closed, symmetric, deterministic, sizes overlap."""
+"""The built-in cohort of phantom skulls: closed, symmetric, deterministic; breeds of very
+different sizes (a bantam to a large game bird); a smooth stop."""
 
 import dataclasses
 
 import numpy as np
 import pytest
 import scipy.spatial
+import skimage.measure
 import trimesh
 
 from fowljax.cohort import write_cohort
 from fowljax.mesh import mesh_info
-from fowljax.phantom import builtin_cohort, load_cohort_spec, phantom_skull, sample_skulls
+from fowljax.phantom import (
+    _bounds,
+    builtin_cohort,
+    load_cohort_spec,
+    phantom_skull,
+    sample_skulls,
+    skull_sdf,
+)
 
 # The thesis's cohort (ch. 3.2): breed -> number of specimens.
 THESIS_BREEDS = {"gifu": 5, "syamo": 5, "satsuma": 5, "kosyamo": 4, "wl": 5}
@@ -44,17 +53,61 @@ def test_every_skull_is_one_closed_manifold_surface_of_genus_2(cohort, infos):
         assert 35.0 < info.diagonal < 110.0, f"{s.name}: not a fowl skull in millimetres"
 
 
-def test_breed_sizes_overlap(infos, cohort):
+def test_grid_scales_with_the_skull(infos):
+    # voxel_size_mm x size: a bantam and a large game bird get about as many triangles.
+    n = np.array([info.n_triangles for info in infos])
+    assert 40_000 <= n.min() and n.max() <= 85_000
+    assert n.max() / n.min() < 1.4
+
+
+def test_breeds_differ_in_size_as_the_real_breeds_do(infos, cohort):
     size = np.array([info.volume ** (1 / 3) for info in infos])
     groups = np.array(cohort.groups)
+    # The size factor of the sampling is the skull's overall size.
+    factor = np.array([s.metadata["size"] for s in cohort])
+    assert np.corrcoef(size, factor)[0, 1] > 0.97
+    # Ko-Syamo (a bantam) smallest, Syamo (a large game bird) largest, the others between.
+    mean = {g: size[groups == g].mean() for g in THESIS_BREEDS}
+    assert min(mean, key=mean.get) == "kosyamo" and max(mean, key=mean.get) == "syamo"
+    assert size.max() / size.min() > 1.5
+    # The mid-sized breeds overlap in size, so size alone is a poor classifier:
+    # leave-one-out nearest neighbour on size.
     ranges = {g: (size[groups == g].min(), size[groups == g].max()) for g in THESIS_BREEDS}
-    for g, (lo, hi) in ranges.items():
+    for g in ("gifu", "satsuma", "wl"):
         others = [(a, b) for h, (a, b) in ranges.items() if h != g]
+        lo, hi = ranges[g]
         assert any(a <= hi and lo <= b for a, b in others), f"{g} does not overlap in size"
-    # Size alone is a poor classifier: leave-one-out nearest neighbour on size.
     d = np.abs(size[:, None] - size[None, :]) + np.diag(np.full(len(size), np.inf))
     accuracy = np.mean(groups[d.argmin(axis=1)] == groups)
-    assert accuracy < 0.5
+    assert accuracy < 2 / 3
+
+
+def test_the_stop_is_a_smooth_concavity_not_a_crease():
+    """The mid-sagittal outline (zero contour of the implicit function at y = 0, skimage)
+    resampled every 1 mm x size: between the frontal region and the bill it turns by less
+    than 0.2 rad per step (radius of curvature above 5 mm x size)."""
+    spec = load_cohort_spec()
+    for name, _, p, _, _ in sample_skulls(spec):
+        if not name.endswith("01"):
+            continue
+        step = 0.08 * p.size
+        lo, hi = _bounds(p, 1.0)
+        lo[0], lo[2] = 0.1 * p.cranium_length, -0.2 * p.vault_height  # the stop's window
+        x, z = np.meshgrid(np.arange(lo[0], hi[0], step), np.arange(lo[2], hi[2], step),
+                           indexing="ij")
+        f = skull_sdf(np.stack([x.ravel(), 0 * x.ravel(), z.ravel()], 1), p).reshape(x.shape)
+        c = max(skimage.measure.find_contours(f, 0.0), key=len)
+        pts = lo[[0, 2]] + c * step
+        s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))]
+        t = np.arange(0.0, s[-1], 1.0 * p.size)
+        q = np.stack([np.interp(t, s, pts[:, i]) for i in range(2)], 1)
+        a, b = q[1:-1] - q[:-2], q[2:] - q[1:-1]
+        turn = np.abs(np.arctan2(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0], np.sum(a * b, 1)))
+        mid = q[1:-1]
+        stop = (mid[:, 0] > 0.2 * p.cranium_length) & (mid[:, 0] < 1.2 * p.cranium_length) & (
+            mid[:, 1] > 0.0)
+        assert stop.sum() > 10, name
+        assert turn[stop].max() < 0.2, f"{name}: the stop turns {turn[stop].max():.2f} rad/mm"
 
 
 def test_poses_are_random_and_recorded(cohort):
@@ -75,10 +128,11 @@ def test_poses_are_random_and_recorded(cohort):
 def test_canonical_skull_is_mirror_symmetric():
     spec = load_cohort_spec()
     params = sample_skulls(spec)[5][2]
+    voxel = spec.voxel_size_mm * params.size  # the grid scales with the skull
     v = phantom_skull(params, spec.voxel_size_mm).vertices
     dist, _ = scipy.spatial.cKDTree(v).query(v * [1.0, -1.0, 1.0])
-    assert dist.max() < spec.voxel_size_mm
-    assert dist.mean() < 0.25 * spec.voxel_size_mm
+    assert dist.max() < voxel
+    assert dist.mean() < 0.25 * voxel
 
 
 def test_same_seed_gives_byte_identical_files_and_another_seed_differs(cohort, tmp_path):
