@@ -31,7 +31,7 @@ from ._results import RESULTS
 from .closest import (VertexFaces, closest_point_on_faces, near_sets, nearest_in_near_sets,
                       nearest_vertex, vertex_faces, with_sentinel)
 from ._safe import safe_div
-from ._vec import dot3, norm3
+from ._vec import Vec3, norm3
 from .forces import external_force, spring_force
 from .simplex import simplex_node
 
@@ -222,10 +222,10 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
     def step(s: _State, nearest) -> _State:
         m = _closest_points(model, s.p, nearest, closest_point)
         d = s.p - m
-        dist = jnp.sqrt(dot3(d, d))  # NaN stays NaN (norm3 would hide it)
+        dist = jnp.sqrt(jnp.sum(d * d, axis=0))  # NaN stays NaN (norm3 would hide it)
         err_sum, err_mean = jnp.sum(dist), jnp.mean(dist)
         q = [jnp.take(s.p, j, axis=1, mode="clip") for j in nb]
-        lengths = jnp.stack([norm3(x - s.p) for x in q])
+        lengths = jnp.stack([norm3(Vec3.of(x - s.p)) for x in q])
         rest = jnp.mean(lengths)
         node = soa(simplex_node)(s.p, *q)
         f_ext = soa(external_force, in_axes=(-1, -1, -1, None))(s.p, m, node.normal,
@@ -235,7 +235,7 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
             s.p, *q, rest, params.spring_constant)
         # Beyond the thesis: keep only the tangential part (spring_normal = 0), so the spring
         # force evens the edges out along the surface without pulling against F_ext.
-        normal_part = (1.0 - params.spring_normal) * dot3(f_spring, node.normal)
+        normal_part = (1.0 - params.spring_normal) * jnp.sum(f_spring * node.normal, axis=0)
         f_spring = f_spring - normal_part * node.normal
         p_new = s.p + (1.0 - k) * (s.p - s.p_prev) + a * f_ext + b * f_int + c * f_spring
         finite = jnp.all(jnp.isfinite(p_new)) & jnp.isfinite(err_mean)

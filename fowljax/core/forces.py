@@ -7,8 +7,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._safe import safe_div
-from ._vec import dot3, norm3
+from ._safe import safe_div, safe_norm
 
 __all__ = ["g_weight", "external_force", "internal_force", "spring_force"]
 
@@ -23,7 +22,7 @@ def external_force(p: Float[Array, "3"], closest: Float[Array, "3"], normal: Flo
     """Eq. 4.3: F_ext = G(|M - P| / D) ((M - P) . N) N, with M the closest model point and D
     the distance threshold."""
     d = closest - p
-    return g_weight(norm3(d) / threshold) * dot3(d, normal) * normal
+    return g_weight(safe_norm(d) / threshold) * jnp.dot(d, normal) * normal
 
 
 def internal_force(foot: Float[Array, "3"], barycentre: Float[Array, "3"]) -> Float[Array, "3"]:
@@ -36,9 +35,6 @@ def spring_force(p: Float[Array, "3"], p1: Float[Array, "3"], p2: Float[Array, "
                  p3: Float[Array, "3"], rest_length: Array, stiffness: float) -> Float[Array, "3"]:
     """Eq. 4.12: F_spring = sum_j k_s (|P_j - P| - L) (P_j - P) / |P_j - P| over the three
     neighbours P_j, with L the mean edge length of the whole mesh."""
-    force = jnp.zeros_like(p)
-    for q in (p1, p2, p3):
-        d = q - p
-        length = norm3(d)
-        force = force + (length - rest_length) * safe_div(d, length)
-    return stiffness * force
+    d = jnp.stack([p1, p2, p3]) - p
+    length = safe_norm(d, axis=-1, keepdims=True)
+    return stiffness * jnp.sum((length - rest_length) * safe_div(d, length), axis=0)

@@ -45,7 +45,7 @@ from jaxtyping import Array, Float, Int
 
 from ._results import RESULTS
 from ._rotation import rotation_from_vector
-from ._vec import cross3, dot3
+from ._vec import Vec3, cross3, dot3
 from .dome import geodesic_dome, simplex_mesh
 
 __all__ = ["DomeLocator", "dome_locator", "locate", "vertex_values", "sample_sai",
@@ -105,7 +105,8 @@ def _rotate(points: Float[Array, "m 3"], t: Float[Array, "3 3"]) -> Float[Array,
 
 
 def _barycentric(q, faces, vertices, face):
-    a, b, c = vertices[faces[face]]
+    a, b, c = (Vec3.of(x) for x in vertices[faces[face]])
+    q = Vec3.of(q)
     lam = jnp.stack([dot3(q, cross3(b, c)), dot3(q, cross3(c, a)), dot3(q, cross3(a, b))])
     lam = jnp.maximum(lam, 0.0)
     return lam / jnp.maximum(jnp.sum(lam), 1e-300)

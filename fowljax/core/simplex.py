@@ -22,8 +22,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
-from ._safe import safe_div
-from ._vec import cross3, dot3, norm3
+from ._safe import safe_div, safe_norm
 
 __all__ = ["SimplexNode", "simplex_node", "simplex_angles"]
 
@@ -48,25 +47,25 @@ def simplex_node(p: Float[Array, "3"], p1: Float[Array, "3"], p2: Float[Array, "
                  p3: Float[Array, "3"]) -> SimplexNode:
     """Simplex angle (eq. 4.1, closed form) and metric parameters of one node."""
     u, v = p2 - p1, p3 - p1
-    w = cross3(u, v)
-    w2 = dot3(w, w)
-    area2 = norm3(w)  # twice the triangle's area
+    w = jnp.cross(u, v)
+    w2 = jnp.dot(w, w)
+    area2 = safe_norm(w)  # twice the triangle's area
     normal = w / jnp.where(area2 > 0.0, area2, 1.0)
     # Circumcentre: C = P1 + (|u|^2 (v x w) + |v|^2 (w x u)) / (2 |w|^2); the barycentre
     # stands in for a degenerate (collinear) triangle.
     barycentre = (p1 + p2 + p3) / 3.0
-    offset = dot3(u, u) * cross3(v, w) + dot3(v, v) * cross3(w, u)
+    offset = jnp.dot(u, u) * jnp.cross(v, w) + jnp.dot(v, v) * jnp.cross(w, u)
     ok = w2 > 1e-30
     circumcentre = jnp.where(ok, p1 + offset / (2.0 * jnp.where(ok, w2, 1.0)), barycentre)
-    r = norm3(circumcentre - p1)
-    t = dot3(p - p1, normal)
+    r = safe_norm(circumcentre - p1)
+    t = jnp.dot(p - p1, normal)
     foot = p - t * normal
-    l = norm3(foot - circumcentre)  # noqa: E741
+    l = safe_norm(foot - circumcentre)  # noqa: E741
     y, x = 2.0 * r * t, r * r - l * l - t * t
     flat = (x * x + y * y) > 0.0
     phi = jnp.where(flat, jnp.arctan2(jnp.where(flat, y, 0.0), jnp.where(flat, x, 1.0)), 0.0)
-    e1 = safe_div(dot3(cross3(p2 - foot, p3 - foot), normal), area2)
-    e2 = safe_div(dot3(cross3(p3 - foot, p1 - foot), normal), area2)
+    e1 = safe_div(jnp.dot(jnp.cross(p2 - foot, p3 - foot), normal), area2)
+    e2 = safe_div(jnp.dot(jnp.cross(p3 - foot, p1 - foot), normal), area2)
     metric = jnp.stack([e1, e2, 1.0 - e1 - e2])
     return SimplexNode(phi, metric, t, r, l, normal, foot, circumcentre, barycentre)
 
