@@ -12,6 +12,11 @@ and runs
    over the ordered pairs of views that overlap, point-to-plane, robust weights, the fixed
    view as the gauge.
 
+Correspondences (``association``): for pinhole grids (the virtual scanner's; intrinsics
+fitted from the points, :func:`fowljax.rangeimage.fit_pinhole`) by projective association
+(:mod:`fowljax.core.projective`: project into the target view, one gather per point, normal
+compatibility check), else by closest points (:func:`fowljax.core.icp.block_nearest`).
+
 Lengths in :class:`fowljax.config.AlignSettings` are millimetres; ``units_per_mm`` says what
 one millimetre is in the data (0.001 for the Stanford bunny, in metres; 1 for the finch
 skulls). :func:`align_directory` is the ``fowljax align DIR --conf IN.conf -o OUT.conf``
@@ -32,18 +37,30 @@ import numpy as np
 from .core._results import RESULTS
 from .core.icp import block_capacity, icp, point_blocks
 from .core.multiview import multiview_refine
+from .core.projective import multiview_projective, projective_icp
 from .errors import FowljaxError
 from .io.rangefile import read_conf, read_range_image, write_conf
-from .rangeimage import RangeImage, check_pose, grid_normals
+from .rangeimage import RangeImage, check_pose, fit_pinhole, grid_normals
 
 __all__ = ["AlignResult", "AlignError", "align_views", "align_directory", "pair_residuals",
-           "overlapping_pairs", "perturb_poses", "pose_differences", "DEFAULT_SCHEDULE"]
+           "overlapping_pairs", "perturb_poses", "pose_differences", "DEFAULT_SCHEDULE",
+           "PROJECTIVE_SCHEDULE", "ASSOCIATIONS", "view_intrinsics"]
 
 _log = logging.getLogger(__name__)
 
 DEFAULT_SCHEDULE = ((8.0, 4, 4), (3.0, 4, 2), (1.5, 2, 2))
 """Pairwise ICP stages: (max correspondence distance in mm, source grid step, target grid
 step); each stage starts from the previous one's pose."""
+
+PROJECTIVE_SCHEDULE = ((4.0, 2048), (1.5, 2048))
+"""Pairwise stages of the projective path: (max correspondence distance in mm, source points
+per view, evenly spaced); the targets are the full grids."""
+
+PROJECTIVE_MULTIVIEW = ((1.0, 4096),)
+"""Multi-view stages of the projective path: (max correspondence distance in mm, source
+points per view)."""
+
+ASSOCIATIONS = ("auto", "projective", "closest")
 
 
 class AlignError(FowljaxError, ValueError):
@@ -187,16 +204,7 @@ def _pairwise(prep: _Prepared, poses: np.ndarray, *, fixed, schedule, mm, method
     _, frac = overlapping_pairs(prep.views, poses, max_distance=d0 * mm, min_overlap=0.0,
                                 source_step=s0, target_step=t0, block=block, prep=prep)
     while len(placed) < k:
-        # the unplaced view that overlaps the placed ones most
-        score = frac[:, placed].sum(axis=1)
-        score[placed] = -1.0
-        best = int(np.argmax(score))
-        best_frac = float(frac[best, placed].max())
-        if best_frac < min_overlap:
-            raise AlignError(f"{prep.views[best].name or f'view {best}'}: no unplaced view "
-                             f"overlaps the placed ones (best overlap {best_frac:.1%} at "
-                             f"{d0:g} mm)")
-        i = best
+        i = _next_view(frac, placed, min_overlap, prep.views, d0)
         tick = time.perf_counter()
         for dist, s_step, t_step in schedule:
             tp, tn, tu = _union(prep, poses, placed, t_step)
@@ -229,6 +237,19 @@ def _pairwise(prep: _Prepared, poses: np.ndarray, *, fixed, schedule, mm, method
     return poses, iters, codes, placed
 
 
+def _next_view(frac: np.ndarray, placed: list, min_overlap: float, views, d0: float) -> int:
+    """The unplaced view that overlaps the placed ones most (``frac`` (k, k) overlap
+    fractions); an :class:`AlignError` if even its best overlap is below ``min_overlap``."""
+    score = frac[:, placed].sum(axis=1)
+    score[placed] = -1.0
+    i = int(np.argmax(score))
+    best_frac = float(frac[i, placed].max())
+    if best_frac < min_overlap:
+        raise AlignError(f"{views[i].name or f'view {i}'}: no unplaced view overlaps the "
+                         f"placed ones (best overlap {best_frac:.1%} at {d0:g} mm)")
+    return i
+
+
 def _block_shape(n, block):
     nb = 1 << max(0, int(np.round(np.log2(max(1.0, n / block)))))
     return dict(n_blocks=nb, block_size=16 * max(1, -(-n // (16 * nb))))
@@ -244,11 +265,174 @@ def _union(prep, poses, placed, step):
     return np.concatenate(pts), np.concatenate(nrm), np.concatenate(use)
 
 
+# ----------------------------------------------------------------------------------------
+# Projective association (pinhole grids; fowljax.core.projective).
+
+
+def view_intrinsics(views: list[RangeImage]) -> np.ndarray | None:
+    """``(f, cx, cy)`` (k, 3) of every view's grid (:func:`fowljax.rangeimage.fit_pinhole`),
+    or None when some view is not a pinhole grid (or the grids differ in shape)."""
+    if len({v.shape for v in views}) != 1:
+        return None
+    fits = [fit_pinhole(v) for v in views]
+    if any(f is None for f in fits):
+        return None
+    return np.stack([f.intrinsics for f in fits])
+
+
+class _Grids:
+    """Per view: the full grid (flat, sensor frame), its normals and usable pixels, and the
+    subsampled source points with their normals, padded to common sizes."""
+
+    def __init__(self, views: list[RangeImage], intrinsics: np.ndarray):
+        self.views = views
+        self.shape = views[0].shape
+        h, w = self.shape
+        nrm = [grid_normals(v) for v in views]
+        self.normals = nrm
+        dtype = jax.numpy.float64 if jax.config.jax_enable_x64 else jax.numpy.float32
+        # on the device once (the kernels would copy host arrays on every call)
+        self.grids = jax.numpy.asarray(np.stack([v.points.reshape(h * w, 3) for v in views]),
+                                       dtype)
+        self.grid_normals = jax.numpy.asarray(np.stack([n.reshape(h * w, 3) for n, _ in nrm]),
+                                              dtype)
+        self.usable = jax.numpy.asarray(np.stack([ok.reshape(h * w) for _, ok in nrm]))
+        self.intrinsics = np.asarray(intrinsics, dtype=np.float64)
+        self._cache = {}
+
+    def sources(self, n: int):
+        """(k, n, 3) points, (k, n, 3) normals, (k, n) mask: per view at most ``n`` of its
+        pixels with a normal, evenly spaced in row-major order, padded (a fixed ``n``:
+        the same shapes for every specimen, so the kernels compile once)."""
+        if n not in self._cache:
+            k = len(self.views)
+            pts, nrm, mask = np.zeros((k, n, 3)), np.zeros((k, n, 3)), np.zeros((k, n), bool)
+            for i, (v, (nv, ok)) in enumerate(zip(self.views, self.normals)):
+                p, q = v.points[ok], nv[ok]
+                idx = np.unique(np.round(np.linspace(0, len(p) - 1, min(n, len(p))))
+                                .astype(np.int64)) if len(p) else np.zeros(0, np.int64)
+                pts[i, :len(idx)], nrm[i, :len(idx)], mask[i, :len(idx)] = p[idx], q[idx], True
+            self._cache[n] = (pts, nrm, mask)
+        return self._cache[n]
+
+    def all_pairs(self):
+        k = len(self.views)
+        return np.array([(i, j) for i in range(k) for j in range(k) if i != j], np.int32)
+
+    def multiview(self, poses, pair_use=None, *, max_distance, n, fixed=0, iterations=0,
+                  tolerance=1.0, loss="none", scale=1.0, normal_cos=0.5, window=1,
+                  step_tolerance=0.0):
+        """:func:`multiview_projective` over every ordered pair (``pair_use`` the ones
+        used)."""
+        pts, nrm, mask = self.sources(n)
+        return multiview_projective(pts, nrm, mask, self.grids, self.grid_normals, self.usable,
+                                    self.intrinsics, poses, self.all_pairs(), self.shape,
+                                    max_distance=max_distance, fixed=fixed,
+                                    max_iterations=iterations, tolerance=tolerance,
+                                    robust_loss=loss, robust_scale=scale,
+                                    normal_cos=normal_cos, window=window, pair_use=pair_use,
+                                    step_tolerance=step_tolerance)
+
+    def overlaps(self, poses, *, max_distance, n, normal_cos=0.5, window=1):
+        """(k, k) fraction of view i's source points with a projective partner in view j."""
+        k = len(self.views)
+        allp = self.all_pairs()
+        sol = self.multiview(poses, max_distance=max_distance, n=n, normal_cos=normal_cos,
+                             window=window)
+        count = self.sources(n)[2].sum(axis=1)
+        frac = np.zeros((k, k))
+        frac[allp[:, 0], allp[:, 1]] = np.asarray(sol.pair_inliers) / np.maximum(
+            count[allp[:, 0]], 1)
+        return frac
+
+
+def _pairwise_projective(g: _Grids, poses, *, fixed, schedule, mm, max_iterations, tolerance,
+                         min_overlap, loss, scale, normal_cos, window, overlap_points,
+                         step_tolerance):
+    k = len(g.views)
+    poses = poses.copy()
+    placed = [fixed]
+    iters = np.zeros(k, np.int64)
+    codes = np.zeros(k, np.int64)
+    d0 = schedule[0][0]
+    frac = g.overlaps(poses, max_distance=d0 * mm, n=overlap_points, normal_cos=normal_cos,
+                      window=window)
+    while len(placed) < k:
+        i = _next_view(frac, placed, min_overlap, g.views, d0)
+        active = np.zeros(k, bool)
+        active[placed] = True
+        for dist, n in schedule:
+            pts, nrm, mask = g.sources(n)
+            world = _world(poses[i], pts[i])
+            wn = nrm[i] @ poses[i][:3, :3].T
+            sol = projective_icp(world, wn, mask[i], g.grids, g.grid_normals, g.usable,
+                                 g.intrinsics, poses, g.shape, max_distance=dist * mm,
+                                 active=active, max_iterations=max_iterations,
+                                 tolerance=tolerance, step_tolerance=step_tolerance,
+                                 robust_loss=loss, robust_scale=scale,
+                                 normal_cos=normal_cos, window=window)
+            if int(sol.result) in (RESULTS.nonfinite, RESULTS.degenerate_input):
+                raise AlignError(f"{g.views[i].name or f'view {i}'}: pairwise ICP failed "
+                                 f"at {dist:g} mm: {RESULTS(int(sol.result)).message}")
+            poses[i] = np.asarray(sol.transform) @ poses[i]
+            iters[i] += int(sol.iterations)
+            codes[i] = int(sol.result)
+        placed.append(i)
+    return poses, iters, codes, placed
+
+
+def _align_projective(views, poses, settings, intrinsics, *, fixed, mm, schedule,
+                      multiview_schedule, min_overlap, residual_distance_mm, normal_cos,
+                      window, step_tolerance_mm):
+    g = _Grids(views, intrinsics)
+    scale = settings.robust_scale_mm * mm
+    pw, iters, codes, order = _pairwise_projective(
+        g, poses, fixed=fixed, schedule=schedule, mm=mm,
+        max_iterations=settings.icp_max_iterations, tolerance=settings.icp_tolerance,
+        min_overlap=min_overlap, loss=settings.robust_loss, scale=scale, normal_cos=normal_cos,
+        window=window, overlap_points=multiview_schedule[0][1],
+        step_tolerance=step_tolerance_mm * mm)
+    d_mv, n_mv = multiview_schedule[0]
+    frac = g.overlaps(pw, max_distance=d_mv * mm, n=n_mv, normal_cos=normal_cos,
+                      window=window)
+    allp = g.all_pairs()
+    use = frac[allp[:, 0], allp[:, 1]] >= min_overlap
+    pairs = allp[use]
+    lonely = sorted(set(range(len(views))) - set(pairs.ravel().tolist()))
+    if lonely:
+        raise AlignError(f"views {[views[i].name or i for i in lonely]} overlap no other view")
+    refined, it_total, result = pw, 0, RESULTS.successful
+    for dist, n in multiview_schedule:
+        sol = g.multiview(refined, use, max_distance=dist * mm, n=n, fixed=fixed,
+                          iterations=settings.multiview_iterations,
+                          tolerance=settings.icp_tolerance, loss=settings.robust_loss,
+                          scale=scale, normal_cos=normal_cos, window=window,
+                          step_tolerance=step_tolerance_mm * mm)
+        if int(sol.result) in (RESULTS.nonfinite, RESULTS.degenerate_input):
+            raise AlignError(f"multi-view refinement failed: "
+                             f"{RESULTS(int(sol.result)).message}")
+        refined = np.asarray(sol.poses)
+        it_total += int(sol.iterations)
+        result = int(sol.result)
+
+    def view_rms(p):
+        s = g.multiview(p, use, max_distance=residual_distance_mm * mm,
+                        n=multiview_schedule[-1][1], normal_cos=normal_cos, window=window)
+        return np.asarray(s.residual)
+
+    return AlignResult(refined, pw, view_rms(refined), view_rms(pw), it_total, int(result),
+                       iters, codes, order, pairs)
+
+
+
 def align_views(views: list[RangeImage], poses, settings, *, fixed: int = 0,
                 units_per_mm: float = 1.0, schedule=DEFAULT_SCHEDULE,
                 min_overlap: float = 0.05, multiview_distance_mm: float = 1.5,
                 multiview_source_step: int = 2, multiview_target_step: int = 2,
-                residual_distance_mm: float = 1.0, block: int = 64) -> AlignResult:
+                residual_distance_mm: float = 1.0, block: int = 64,
+                association: str = "auto", projective_schedule=PROJECTIVE_SCHEDULE,
+                projective_multiview=PROJECTIVE_MULTIVIEW, normal_cos: float = 0.8,
+                window: int = 0, step_tolerance_mm: float = 1e-3) -> AlignResult:
     """Align range images: pairwise ICP, sequential, then multi-view refinement.
 
     ``views`` k range images (their own poses are ignored); ``poses`` (k, 4, 4) starting
@@ -262,7 +446,21 @@ def align_views(views: list[RangeImage], poses, settings, *, fixed: int = 0,
     refinement's correspondence distance and grid subsampling. ``residual_distance_mm``:
     correspondence distance of the reported residuals. Raises :class:`AlignError` when a
     view overlaps none of the others.
+
+    ``association``: how correspondences are found. ``"projective"``: by projecting into
+    the target view's pinhole grid (:mod:`fowljax.core.projective`; intrinsics fitted from
+    the grids, :func:`view_intrinsics`; AlignError if a view is not a pinhole grid), always
+    point-to-plane, pairwise stages ``projective_schedule`` (mm, source points; targets the
+    full grids), then the multi-view stages ``projective_multiview`` (mm, source points),
+    both with the robust loss (``robust_loss``, ``robust_scale_mm``); pairs whose normals
+    are less aligned than ``normal_cos`` are rejected, ``window`` the pixel neighbourhood
+    searched around each projection; a loop also stops when no point moves by more than
+    ``step_tolerance_mm`` in a step. ``"closest"``: closest points (the k-d block search;
+    ``schedule``, ``multiview_*``, ``block``). ``"auto"`` (default): projective when every
+    view is a pinhole grid (the virtual scanner's), else closest (the Stanford scans).
     """
+    if association not in ASSOCIATIONS:
+        raise ValueError(f"association must be one of {ASSOCIATIONS}, got {association!r}")
     k = len(views)
     if k < 2:
         raise ValueError(f"need at least 2 views, got {k}")
@@ -274,6 +472,19 @@ def align_views(views: list[RangeImage], poses, settings, *, fixed: int = 0,
     if not 0 <= fixed < k:
         raise ValueError(f"fixed must be in 0..{k - 1}, got {fixed}")
     mm = float(units_per_mm)
+    if association != "closest":
+        intrinsics = view_intrinsics(views)
+        if intrinsics is None and association == "projective":
+            raise AlignError("projective association needs pinhole grids of one shape; some "
+                             "view is not one (use association='closest')")
+        if intrinsics is not None:
+            return _align_projective(views, poses, settings, intrinsics, fixed=fixed, mm=mm,
+                                     schedule=projective_schedule,
+                                     multiview_schedule=projective_multiview,
+                                     min_overlap=min_overlap,
+                                     residual_distance_mm=residual_distance_mm,
+                                     normal_cos=normal_cos, window=window,
+                                     step_tolerance_mm=step_tolerance_mm)
     prep = _Prepared(views)
     pw, iters, codes, order = _pairwise(
         prep, poses, fixed=fixed, schedule=schedule, mm=mm, method=settings.icp_method,

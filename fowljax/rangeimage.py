@@ -20,6 +20,11 @@ perspective sensor (the virtual scanner); ``None`` means an orthographic sensor 
 orthographic sweep and only y is perspective, from z ~ +1.1 m, so -z is the viewing direction
 to within a few degrees).
 
+Pinhole grids. :func:`fit_pinhole` tells whether a grid is a pinhole camera's (each valid
+pixel's point on the ray ``((j - cx) / f, (cy - i) / f, -1)``, the virtual scanner's model,
+``fowljax.scanner.render.Camera``) and fits ``f, cx, cy`` from the points themselves, so the
+alignment can use projective association on any such file, old ones included.
+
 Vertex order. Everything that lists *valid* points (:meth:`RangeImage.sensor_points`,
 :meth:`RangeImage.world_points`, the indices of :func:`range_triangles`) uses row-major pixel
 order of the valid pixels, the order in which the Stanford range-grid PLY stores them.
@@ -35,7 +40,8 @@ import numpy as np
 from .errors import FowljaxError
 
 __all__ = ["RangeImage", "RangeImageError", "grid_normals", "range_triangles",
-           "sight_directions", "pixel_indices", "rigid_inverse", "check_pose"]
+           "sight_directions", "pixel_indices", "rigid_inverse", "check_pose", "Pinhole",
+           "fit_pinhole"]
 
 
 class RangeImageError(FowljaxError, ValueError):
@@ -281,3 +287,60 @@ def range_triangles(image: RangeImage, *, max_edge: float | None = None,
     flip = np.sum(normal * sight, axis=1) < 0
     f[flip] = f[flip][:, [0, 2, 1]]
     return f.astype(np.int64)
+
+
+@dataclasses.dataclass(frozen=True)
+class Pinhole:
+    """Pinhole intrinsics of a range grid, in pixels of that grid: ``focal_px``, principal
+    point ``cx`` (columns), ``cy`` (rows); ``residual_px`` the largest reprojection error of
+    the valid pixels under the fit."""
+
+    focal_px: float
+    cx: float
+    cy: float
+    residual_px: float
+
+    def subsampled(self, step: int) -> "Pinhole":
+        """Intrinsics of every ``step``-th row and column (:meth:`RangeImage.subsampled`):
+        pixel (i, j) there is (step i, step j) here, so f, cx, cy divide by ``step``."""
+        return Pinhole(self.focal_px / step, self.cx / step, self.cy / step,
+                       self.residual_px / step)
+
+    @property
+    def intrinsics(self) -> np.ndarray:
+        """``(f, cx, cy)`` float64."""
+        return np.array([self.focal_px, self.cx, self.cy])
+
+
+def fit_pinhole(image: RangeImage, *, tol_px: float = 0.05, min_points: int = 16
+                ) -> Pinhole | None:
+    """Pinhole intrinsics of the grid, or None when it is not a pinhole grid.
+
+    Each valid pixel (row i, column j) with point p (sensor frame) gives, for a pinhole
+    camera looking along -z, ``j = cx + f u`` and ``i = cy - f v`` with ``u = p_x / (-p_z)``,
+    ``v = p_y / (-p_z)``: a linear least-squares fit of ``(f, cx, cy)`` over all valid pixels
+    (noise along the ray leaves u and v exact). The grid is accepted when every valid point
+    lies in front (``p_z < 0``), f > 0, the points span at least two rows and two columns,
+    and the largest reprojection error is at most ``tol_px`` pixels (float32 files are
+    ~1e-4 px off; the Stanford Cyberware grids, orthographic in x, are pixels off).
+    """
+    if image.n_points < min_points:
+        return None
+    rows, cols = np.nonzero(image.mask)
+    p = image.points[rows, cols]
+    depth = -p[:, 2]
+    if not (depth > 0).all() or np.ptp(rows) < 1 or np.ptp(cols) < 1:
+        return None
+    u, v = p[:, 0] / depth, p[:, 1] / depth
+    n = len(u)
+    a = np.zeros((2 * n, 3))
+    a[:n, 0], a[:n, 1] = u, 1.0
+    a[n:, 0], a[n:, 2] = -v, 1.0
+    b = np.concatenate([cols, rows]).astype(np.float64)
+    x, *_ = np.linalg.lstsq(a, b, rcond=None)
+    if not np.isfinite(x).all() or x[0] <= 0:
+        return None
+    err = float(np.abs(a @ x - b).max())
+    if err > tol_px:
+        return None
+    return Pinhole(float(x[0]), float(x[1]), float(x[2]), err)

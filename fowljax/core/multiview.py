@@ -98,15 +98,59 @@ def _pair_terms(sources, targets, tpoints, tnormals, tusable, poses, pair, centr
     p_world = transform_points(ti, src.points.reshape(-1, 3))
     q_world = transform_points(tj, tpoints[j][safe])
     n_world = tnormals[j][safe] @ tj[:3, :3].T
-    r = jnp.sum((p_world - q_world) * n_world, axis=1)
-    w = jnp.where(inlier, robust_weights(r, params.loss, scale), 0.0)
-    a = jnp.concatenate([jnp.cross(p_world - centre, n_world), n_world], axis=1)
+    s, g, stats = plane_terms(p_world, q_world, n_world, inlier, centre,
+                              lambda r: robust_weights(r, params.loss, scale))
+    return s, g, stats, overflow
+
+
+def plane_terms(p, q, n, inlier, centre, weights):
+    """One pair's point-to-plane normal equations about ``centre``: residuals r = (p - q) . n
+    of the ``inlier`` pairs, weights ``weights(r)``, rows [(p - centre) x n, n]; returns
+    (S, g, (weighted sum r^2, sum r^2, sum |r|, count))."""
+    r = jnp.sum((p - q) * n, axis=1)
+    w = jnp.where(inlier, weights(r), 0.0)
+    a = jnp.concatenate([jnp.cross(p - centre, n), n], axis=1)
     s = (w[:, None] * a).T @ a
     g = (w * r) @ a
     count = jnp.sum(inlier)
     stats = (jnp.sum(w * r * r), jnp.sum(jnp.where(inlier, r * r, 0.0)),
              jnp.sum(jnp.where(inlier, jnp.abs(r), 0.0)), count)
-    return s, g, stats, overflow
+    return s, g, stats
+
+
+def _pose_step(s, g, stats, poses, pairs, centre, col, fixed: int):
+    """One Gauss-Newton step of all poses from the per-pair 6 x 6 terms ``s``, ``g`` (P, ...)
+    (rotation columns scaled by ``col`` for conditioning; view ``fixed`` held):
+    ``(new poses, weighted mean squared error, finite, no_data)``."""
+    k = poses.shape[0]
+    dtype = poses.dtype
+    s = s * col[None, :, None] * col[None, None, :]
+    g = g * col[None, :]
+    h = jnp.zeros((k, k, 6, 6), dtype)
+    i, j = pairs[:, 0], pairs[:, 1]
+    h = h.at[i, i].add(s).at[j, j].add(s).at[i, j].add(-s).at[j, i].add(-s)
+    b = jnp.zeros((k, 6), dtype).at[i].add(-g).at[j].add(g)
+    eye = jnp.eye(k, dtype=bool)[:, :, None, None] * jnp.eye(6, dtype=dtype)
+    diag = jnp.einsum("iijj->ij", h)
+    damping = 1e-9 * jnp.maximum(jnp.max(diag), 1e-300)
+    is_fixed = jnp.arange(k) == fixed
+    # gauge: the fixed view's rows and columns become the identity
+    keep = ~is_fixed
+    h = jnp.where(keep[:, None, None, None] & keep[None, :, None, None], h, 0.0)
+    h = h + eye * jnp.where(is_fixed, 1.0, damping)[:, None, None, None]
+    b = jnp.where(keep[:, None], b, 0.0)
+    hmat = h.transpose(0, 2, 1, 3).reshape(6 * k, 6 * k)
+    x = jnp.linalg.solve(hmat, b.reshape(-1)).reshape(k, 6) * col[None, :]
+    x = jnp.where(keep[:, None], x, 0.0)
+    rot = jax.vmap(rotation_from_vector)(x[:, :3])
+    t = centre + x[:, 3:] - jnp.einsum("kij,j->ki", rot, centre)
+    step = jnp.zeros((k, 4, 4), dtype).at[:, :3, :3].set(rot).at[:, :3, 3].set(t)
+    step = step.at[:, 3, 3].set(1.0)
+    new = step @ poses
+    werr = jnp.sum(stats[0]) / jnp.maximum(jnp.sum(stats[3]), 1).astype(dtype)
+    finite = jnp.all(jnp.isfinite(new)) & jnp.isfinite(werr)
+    no_data = jnp.sum(stats[3]) == 0
+    return new, werr, finite, no_data
 
 
 @functools.partial(jax.jit, static_argnames=("params",))
@@ -125,33 +169,9 @@ def _refine(sources, targets, tpoints, tnormals, tusable, poses, pairs, centre, 
     def body(state):
         poses, it, err_prev, result, overflow = state
         s, g, stats, over = terms(poses)
-        s = s * col[None, :, None] * col[None, None, :]
-        g = g * col[None, :]
-        h = jnp.zeros((k, k, 6, 6), dtype)
-        i, j = pairs[:, 0], pairs[:, 1]
-        h = h.at[i, i].add(s).at[j, j].add(s).at[i, j].add(-s).at[j, i].add(-s)
-        b = jnp.zeros((k, 6), dtype).at[i].add(-g).at[j].add(g)
-        eye = jnp.eye(k, dtype=bool)[:, :, None, None] * jnp.eye(6, dtype=dtype)
-        diag = jnp.einsum("iijj->ij", h)
-        damping = 1e-9 * jnp.maximum(jnp.max(diag), 1e-300)
-        fixed = jnp.arange(k) == params.fixed
-        # gauge: the fixed view's rows and columns become the identity
-        keep = ~fixed
-        h = jnp.where(keep[:, None, None, None] & keep[None, :, None, None], h, 0.0)
-        h = h + eye * jnp.where(fixed, 1.0, damping)[:, None, None, None]
-        b = jnp.where(keep[:, None], b, 0.0)
-        hmat = h.transpose(0, 2, 1, 3).reshape(6 * k, 6 * k)
-        x = jnp.linalg.solve(hmat, b.reshape(-1)).reshape(k, 6) * col[None, :]
-        x = jnp.where(keep[:, None], x, 0.0)
-        rot = jax.vmap(rotation_from_vector)(x[:, :3])
-        t = centre + x[:, 3:] - jnp.einsum("kij,j->ki", rot, centre)
-        step = jnp.zeros((k, 4, 4), dtype).at[:, :3, :3].set(rot).at[:, :3, 3].set(t)
-        step = step.at[:, 3, 3].set(1.0)
-        new = step @ poses
-        werr = jnp.sum(stats[0]) / jnp.maximum(jnp.sum(stats[3]), 1).astype(dtype)
-        finite = jnp.all(jnp.isfinite(new)) & jnp.isfinite(werr)
+        new, werr, finite, no_data = _pose_step(s, g, stats, poses, pairs, centre, col,
+                                                params.fixed)
         converged = jnp.abs(err_prev - werr) <= tolerance * werr
-        no_data = jnp.sum(stats[3]) == 0
         result = jnp.where(~finite, RESULTS.nonfinite,
                            jnp.where(no_data, RESULTS.degenerate_input,
                                      jnp.where(converged, RESULTS.successful, result)))
@@ -169,14 +189,22 @@ def _refine(sources, targets, tpoints, tnormals, tusable, poses, pairs, centre, 
     else:
         poses, it, _, result, overflow = init
     _, _, stats, over = terms(poses)
+    return multiview_solution(poses, stats, pairs, k, it, result, overflow | jnp.any(over))
+
+
+def multiview_solution(poses, stats, pairs, k: int, steps, result, overflow
+                       ) -> "MultiviewSolution":
+    """The :class:`MultiviewSolution` from the final per-pair statistics ``stats`` =
+    (_, squared residual sum, mean |residual|, pair count) of ``pairs`` over ``k`` views:
+    per-view RMS residuals over the pairs a view is the source of."""
     _, sq, ab, count = stats
-    n = count.astype(dtype)
+    dtype = poses.dtype
     src = pairs[:, 0]
     view_sq = jnp.zeros(k, dtype).at[src].add(sq)
     view_n = jnp.zeros(k, jnp.int32).at[src].add(count.astype(jnp.int32))
     residual = jnp.sqrt(safe_div(view_sq, view_n.astype(dtype)))
-    return MultiviewSolution(poses, residual, view_n, safe_div(ab, n), count, it, result,
-                             overflow | jnp.any(over))
+    return MultiviewSolution(poses, residual, view_n, safe_div(ab, count.astype(dtype)), count,
+                             steps, result, overflow)
 
 
 @jax.jit
