@@ -430,7 +430,7 @@ def align_views(views: list[RangeImage], poses, settings, *, fixed: int = 0,
                 min_overlap: float = 0.05, multiview_distance_mm: float = 1.5,
                 multiview_source_step: int = 2, multiview_target_step: int = 2,
                 residual_distance_mm: float = 1.0, block: int = 64,
-                association: str = "auto", projective_schedule=PROJECTIVE_SCHEDULE,
+                association: str | None = None, projective_schedule=PROJECTIVE_SCHEDULE,
                 projective_multiview=PROJECTIVE_MULTIVIEW, normal_cos: float = 0.8,
                 window: int = 0, step_tolerance_mm: float = 1e-3) -> AlignResult:
     """Align range images: pairwise ICP, sequential, then multi-view refinement.
@@ -457,8 +457,10 @@ def align_views(views: list[RangeImage], poses, settings, *, fixed: int = 0,
     searched around each projection; a loop also stops when no point moves by more than
     ``step_tolerance_mm`` in a step. ``"closest"``: closest points (the k-d block search;
     ``schedule``, ``multiview_*``, ``block``). ``"auto"`` (default): projective when every
-    view is a pinhole grid (the virtual scanner's), else closest (the Stanford scans).
+    view is a pinhole grid (the virtual scanner's), else closest (the Stanford scans);
+    ``None`` takes ``settings.association``.
     """
+    association = settings.association if association is None else association
     if association not in ASSOCIATIONS:
         raise ValueError(f"association must be one of {ASSOCIATIONS}, got {association!r}")
     k = len(views)

@@ -71,6 +71,7 @@ class AlignSettings:
     multiview_iterations: int = setting(lo=0, hi=10_000)
     robust_loss: str = setting(choices=("none", "huber", "lorentzian", "tukey"))
     robust_scale_mm: float = setting(lo=0.0, lo_open=True)
+    association: str = setting(choices=("auto", "projective", "closest"))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -14,7 +14,7 @@ MM = 1e-3  # the bunny is in metres
 
 SETTINGS = AlignSettings(icp_method="point_to_point", icp_max_iterations=50,
                          icp_tolerance=1e-6, multiview_iterations=30, robust_loss="lorentzian",
-                         robust_scale_mm=0.5)
+                         robust_scale_mm=0.5, association="auto")
 SETTINGS_P2PLANE = AlignSettings(**{**SETTINGS.__dict__, "icp_method": "point_to_plane"})
 
 

@@ -18,7 +18,7 @@ from fowljax.scanner.render import Camera, render_range, turntable_pose
 
 SETTINGS = AlignSettings(icp_method="point_to_plane", icp_max_iterations=50,
                          icp_tolerance=1e-6, multiview_iterations=30, robust_loss="lorentzian",
-                         robust_scale_mm=0.5)
+                         robust_scale_mm=0.5, association="auto")
 CAMERA = Camera.from_fov(160, 120, 12.0)
 
 
