@@ -39,6 +39,22 @@ def random_rotation(rng):
     return q * np.sign(np.linalg.det(q))
 
 
+def adjusted_rand_index(a, b):
+    """Hubert & Arabie's adjusted Rand index from the contingency table (numpy; independent
+    of the project's own ARI)."""
+    from math import comb
+
+    a = np.unique(a, return_inverse=True)[1]
+    b = np.unique(b, return_inverse=True)[1]
+    table = np.zeros((a.max() + 1, b.max() + 1), int)
+    np.add.at(table, (a, b), 1)
+    pairs = sum(comb(int(x), 2) for x in table.ravel())
+    pa = sum(comb(int(x), 2) for x in table.sum(1))
+    pb = sum(comb(int(x), 2) for x in table.sum(0))
+    expected = pa * pb / comb(len(a), 2)
+    return (pairs - expected) / (0.5 * (pa + pb) - expected)
+
+
 CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
                   "--no-first-run", "--disable-background-networking",
                   "--disable-component-update", "--disable-sync")

@@ -5,29 +5,17 @@ The reference is independent of the code under test: the known breed of every ph
 size factor from the phantom sampling (``metadata["size"]``), and the thesis's PCA and
 centroid clustering redone with numpy and scipy."""
 
-from math import comb
 
 import numpy as np
 import pytest
 import scipy.cluster.hierarchy
+from helpers import adjusted_rand_index
+
 
 from fowljax.cluster import cluster_features, cluster_options
 from fowljax.config import load_settings
 
 SETTINGS = load_settings().section
-
-
-def adjusted_rand_index(a, b):
-    """Hubert & Arabie's ARI from the contingency table."""
-    a = np.unique(a, return_inverse=True)[1]
-    b = np.unique(b, return_inverse=True)[1]
-    table = np.zeros((a.max() + 1, b.max() + 1), int)
-    np.add.at(table, (a, b), 1)
-    pairs = sum(comb(int(x), 2) for x in table.ravel())
-    pa = sum(comb(int(x), 2) for x in table.sum(1))
-    pb = sum(comb(int(x), 2) for x in table.sum(0))
-    expected = pa * pb / comb(len(a), 2)
-    return (pairs - expected) / (0.5 * (pa + pb) - expected)
 
 
 def thesis_pca(x, n_pcs=5):

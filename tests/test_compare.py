@@ -14,7 +14,8 @@ import pytest
 import trimesh
 from scipy.cluster import hierarchy
 from scipy.spatial.distance import squareform
-from scipy.special import comb
+from helpers import adjusted_rand_index
+
 
 from fowljax.cli import main
 from fowljax.cluster import TableError
@@ -57,18 +58,6 @@ def _read_square(path):
 def _agreement(path):
     with path.open() as fh:
         return {r["measure"]: r["value"] for r in csv.DictReader(fh)}
-
-
-def _ari(a, b):
-    """Hubert & Arabie's adjusted Rand index from the contingency table."""
-    _, ia = np.unique(a, return_inverse=True)
-    _, ib = np.unique(b, return_inverse=True)
-    table = np.zeros((ia.max() + 1, ib.max() + 1))
-    np.add.at(table, (ia, ib), 1)
-    index = comb(table, 2).sum()
-    sa, sb = comb(table.sum(1), 2).sum(), comb(table.sum(0), 2).sum()
-    expected = sa * sb / comb(len(a), 2)
-    return (index - expected) / ((sa + sb) / 2 - expected)
 
 
 def _loo(groups, d):
@@ -149,7 +138,8 @@ def test_trees_and_agreement_match_scipy_and_direct_formulas(compared):
     cut = hierarchy.cut_tree(z, n_clusters=2).ravel()
     got = _agreement(out / "distances" / "agreement.csv")
     assert got["linkage"] == "upgma" and got["k"] == "2"
-    np.testing.assert_allclose(float(got["adjusted_rand_index"]), _ari(groups, cut), atol=1e-12)
+    np.testing.assert_allclose(float(got["adjusted_rand_index"]),
+                               adjusted_rand_index(groups, cut), atol=1e-12)
     np.testing.assert_allclose(float(got["loo_nearest_neighbour_accuracy"]), _loo(groups, d))
     ari = float(got["adjusted_rand_index"])
     assert f"adjusted Rand index {ari:.3f}" in stdout
@@ -163,7 +153,8 @@ def test_trees_and_agreement_match_scipy_and_direct_formulas(compared):
     got = _agreement(out / "vectors" / "agreement.csv")
     assert got["linkage"] == "centroid"
     np.testing.assert_allclose(float(got["adjusted_rand_index"]),
-                               _ari(groups, hierarchy.cut_tree(z, n_clusters=2).ravel()),
+                               adjusted_rand_index(groups,
+                                                   hierarchy.cut_tree(z, n_clusters=2).ravel()),
                                atol=1e-12)
     dw = np.sqrt(((w[:, None] - w[None]) ** 2).sum(-1))
     np.testing.assert_allclose(float(got["loo_nearest_neighbour_accuracy"]), _loo(groups, dw))

@@ -1,12 +1,13 @@
 """The cross-section stage (SPEC 2.1-2.2, 2.4): plane, section, profile, orientation, outputs."""
 
 import csv
-from math import comb
 
 import numpy as np
 import pytest
 import scipy.cluster.hierarchy
 import trimesh
+from helpers import adjusted_rand_index, random_rotation
+
 
 from fowljax.config import load_settings
 from fowljax.io import load_mesh
@@ -23,24 +24,6 @@ from fowljax.section import (
 
 SETTINGS = load_settings().section
 FINCH_SPECIES = ["C.flaveola", "E.campestris", "G.Fortis", "L.violacea", "T.Bicolor"]
-
-
-def random_rotation(rng):
-    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
-    return q * np.sign(np.linalg.det(q))
-
-
-def adjusted_rand_index(a, b):
-    """Hubert & Arabie's ARI from the contingency table (independent of the project)."""
-    a = np.unique(a, return_inverse=True)[1]
-    b = np.unique(b, return_inverse=True)[1]
-    table = np.zeros((a.max() + 1, b.max() + 1), int)
-    np.add.at(table, (a, b), 1)
-    pairs = sum(comb(int(x), 2) for x in table.ravel())
-    pa = sum(comb(int(x), 2) for x in table.sum(1))
-    pb = sum(comb(int(x), 2) for x in table.sum(0))
-    expected = pa * pb / comb(len(a), 2)
-    return (pairs - expected) / (0.5 * (pa + pb) - expected)
 
 
 def weighted_score_clusters(x, k, n_pcs=5):
