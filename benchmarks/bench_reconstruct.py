@@ -27,6 +27,7 @@
 Timings on a shared machine are noisy: compare the ratios, rerun on a quiet one.
 """
 
+import dataclasses
 import argparse
 import json
 import os
@@ -64,10 +65,9 @@ def _memory_mb(field: str) -> float:
 
 def _settings(voxel_mm: float) -> MergeSettings:
     try:
-        base = load_settings().merge
-        return MergeSettings(voxel_mm, base.truncation_voxels, base.min_fragment_fraction)
+        return dataclasses.replace(load_settings().merge, voxel_size_mm=voxel_mm)
     except Exception:  # a configuration being edited elsewhere must not stop the benchmark
-        return MergeSettings(voxel_mm, 4.0, 0.01)
+        return MergeSettings(voxel_mm, 4.0, 1.0, 0.01)
 
 
 def _exact_distances(vertices, triangles, points):

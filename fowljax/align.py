@@ -52,13 +52,16 @@ DEFAULT_SCHEDULE = ((8.0, 4, 4), (3.0, 4, 2), (1.5, 2, 2))
 """Pairwise ICP stages: (max correspondence distance in mm, source grid step, target grid
 step); each stage starts from the previous one's pose."""
 
-PROJECTIVE_SCHEDULE = ((4.0, 2048), (1.5, 2048))
-"""Pairwise stages of the projective path: (max correspondence distance in mm, source points
-per view, evenly spaced); the targets are the full grids."""
+PROJECTIVE_SCHEDULE = ((0.05, 2048), (0.02, 2048))
+"""Pairwise stages of the projective path: (max correspondence distance as a fraction of the
+scan's bounding-box diagonal, source points per view, evenly spaced); the targets are the
+full grids. Relative, because the rig frames every specimen to fill the view, so a turntable
+error moves a 30 mm finch skull's points a third as far as a 90 mm fowl skull's (fixed
+4 / 1.5 mm windows let finch views slide 30-100 degrees off)."""
 
-PROJECTIVE_MULTIVIEW = ((1.0, 4096),)
-"""Multi-view stages of the projective path: (max correspondence distance in mm, source
-points per view)."""
+PROJECTIVE_MULTIVIEW = ((0.013, 4096),)
+"""Multi-view stages of the projective path: (max correspondence distance as a fraction of
+the scan's diagonal, source points per view)."""
 
 ASSOCIATIONS = ("auto", "projective", "closest")
 
@@ -346,7 +349,7 @@ class _Grids:
         return frac
 
 
-def _pairwise_projective(g: _Grids, poses, *, fixed, schedule, mm, max_iterations, tolerance,
+def _pairwise_projective(g: _Grids, poses, *, fixed, schedule, unit, max_iterations, tolerance,
                          min_overlap, loss, scale, normal_cos, window, overlap_points,
                          step_tolerance):
     k = len(g.views)
@@ -355,7 +358,7 @@ def _pairwise_projective(g: _Grids, poses, *, fixed, schedule, mm, max_iteration
     iters = np.zeros(k, np.int64)
     codes = np.zeros(k, np.int64)
     d0 = schedule[0][0]
-    frac = g.overlaps(poses, max_distance=d0 * mm, n=overlap_points, normal_cos=normal_cos,
+    frac = g.overlaps(poses, max_distance=d0 * unit, n=overlap_points, normal_cos=normal_cos,
                       window=window)
     while len(placed) < k:
         i = _next_view(frac, placed, min_overlap, g.views, d0)
@@ -366,7 +369,7 @@ def _pairwise_projective(g: _Grids, poses, *, fixed, schedule, mm, max_iteration
             world = _world(poses[i], pts[i])
             wn = nrm[i] @ poses[i][:3, :3].T
             sol = projective_icp(world, wn, mask[i], g.grids, g.grid_normals, g.usable,
-                                 g.intrinsics, poses, g.shape, max_distance=dist * mm,
+                                 g.intrinsics, poses, g.shape, max_distance=dist * unit,
                                  active=active, max_iterations=max_iterations,
                                  tolerance=tolerance, step_tolerance=step_tolerance,
                                  robust_loss=loss, robust_scale=scale,
@@ -381,19 +384,38 @@ def _pairwise_projective(g: _Grids, poses, *, fixed, schedule, mm, max_iteration
     return poses, iters, codes, placed
 
 
+def _rigid(poses) -> np.ndarray:
+    """``poses`` (k, 4, 4) in float64 with each rotation block replaced by its nearest
+    rotation (SVD polar factor): the kernels may run in float32, whose products drift from
+    orthonormal by ~1e-6, more than :func:`check_pose` accepts downstream."""
+    p = np.array(poses, dtype=np.float64)
+    u, _, vt = np.linalg.svd(p[:, :3, :3])
+    p[:, :3, :3] = u @ vt
+    p[:, 3] = (0.0, 0.0, 0.0, 1.0)
+    return p
+
+
+def _scan_diagonal(views, poses) -> float:
+    """Bounding-box diagonal of the views' valid points (every 16th) at ``poses``."""
+    pts = np.concatenate([v.sensor_points()[::16] @ p[:3, :3].T + p[:3, 3]
+                          for v, p in zip(views, poses)])
+    return float(np.linalg.norm(np.ptp(pts, axis=0))) if len(pts) else 1.0
+
+
 def _align_projective(views, poses, settings, intrinsics, *, fixed, mm, schedule,
                       multiview_schedule, min_overlap, residual_distance_mm, normal_cos,
                       window, step_tolerance_mm):
     g = _Grids(views, intrinsics)
     scale = settings.robust_scale_mm * mm
+    unit = _scan_diagonal(views, poses)  # the schedules' distances are fractions of it
     pw, iters, codes, order = _pairwise_projective(
-        g, poses, fixed=fixed, schedule=schedule, mm=mm,
+        g, poses, fixed=fixed, schedule=schedule, unit=unit,
         max_iterations=settings.icp_max_iterations, tolerance=settings.icp_tolerance,
         min_overlap=min_overlap, loss=settings.robust_loss, scale=scale, normal_cos=normal_cos,
         window=window, overlap_points=multiview_schedule[0][1],
         step_tolerance=step_tolerance_mm * mm)
     d_mv, n_mv = multiview_schedule[0]
-    frac = g.overlaps(pw, max_distance=d_mv * mm, n=n_mv, normal_cos=normal_cos,
+    frac = g.overlaps(pw, max_distance=d_mv * unit, n=n_mv, normal_cos=normal_cos,
                       window=window)
     allp = g.all_pairs()
     use = frac[allp[:, 0], allp[:, 1]] >= min_overlap
@@ -403,7 +425,7 @@ def _align_projective(views, poses, settings, intrinsics, *, fixed, mm, schedule
         raise AlignError(f"views {[views[i].name or i for i in lonely]} overlap no other view")
     refined, it_total, result = pw, 0, RESULTS.successful
     for dist, n in multiview_schedule:
-        sol = g.multiview(refined, use, max_distance=dist * mm, n=n, fixed=fixed,
+        sol = g.multiview(refined, use, max_distance=dist * unit, n=n, fixed=fixed,
                           iterations=settings.multiview_iterations,
                           tolerance=settings.icp_tolerance, loss=settings.robust_loss,
                           scale=scale, normal_cos=normal_cos, window=window,
@@ -420,6 +442,7 @@ def _align_projective(views, poses, settings, intrinsics, *, fixed, mm, schedule
                         n=multiview_schedule[-1][1], normal_cos=normal_cos, window=window)
         return np.asarray(s.residual)
 
+    refined, pw = _rigid(refined), _rigid(pw)
     return AlignResult(refined, pw, view_rms(refined), view_rms(pw), it_total, int(result),
                        iters, codes, order, pairs)
 
@@ -450,8 +473,9 @@ def align_views(views: list[RangeImage], poses, settings, *, fixed: int = 0,
     ``association``: how correspondences are found. ``"projective"``: by projecting into
     the target view's pinhole grid (:mod:`fowljax.core.projective`; intrinsics fitted from
     the grids, :func:`view_intrinsics`; AlignError if a view is not a pinhole grid), always
-    point-to-plane, pairwise stages ``projective_schedule`` (mm, source points; targets the
-    full grids), then the multi-view stages ``projective_multiview`` (mm, source points),
+    point-to-plane, pairwise stages ``projective_schedule`` (distance as a fraction of the
+    scan's bounding-box diagonal at the start poses, source points; targets the full grids),
+    then the multi-view stages ``projective_multiview`` (the same units, source points),
     both with the robust loss (``robust_loss``, ``robust_scale_mm``); pairs whose normals
     are less aligned than ``normal_cos`` are rejected, ``window`` the pixel neighbourhood
     searched around each projection; a loop also stops when no point moves by more than
@@ -514,6 +538,7 @@ def align_views(views: list[RangeImage], poses, settings, *, fixed: int = 0,
                        scale=1.0, block=block)
         return np.asarray(s.residual)
 
+    refined, pw = _rigid(refined), _rigid(pw)
     return AlignResult(refined, pw, view_rms(refined), view_rms(pw), int(sol.iterations),
                        int(sol.result), iters, codes, order, pairs)
 

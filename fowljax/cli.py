@@ -481,9 +481,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help="'species' (name minus a trailing specimen letter), 'breed' "
                              "(name minus trailing digits) or a regex with (?P<group>...)")
     p.add_argument("--seed", type=int, default=None, help="seed of the built-in cohort")
-    p.add_argument("--scan", action="store_true",
+    p.add_argument("--scan", action=argparse.BooleanOptionalAction, default=None,
                    help="scan, align and merge each mesh through the virtual rig first and "
-                        "analyse the merged meshes (thesis ch. 2; minutes per specimen)")
+                        "analyse the merged meshes (thesis ch. 2; about 6 s a specimen). "
+                        "Default: on for the built-in cohort, off for --specimens")
     p.add_argument("--cohort-spec", type=Path, default=None, metavar="TOML",
                    help="spec of the built-in cohort (default: the shipped configs/cohort.toml)")
     p.add_argument("--stages", default=None, metavar="LIST",

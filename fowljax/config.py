@@ -80,6 +80,7 @@ class MergeSettings:
 
     voxel_size_mm: float = setting(lo=0.0, lo_open=True)
     truncation_voxels: float = setting(lo=1.0)
+    behind_voxels: float = setting(lo=0.0)
     min_fragment_fraction: float = setting(lo=0.0, hi=1.0)
 
 

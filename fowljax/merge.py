@@ -24,6 +24,7 @@ gives the size directly in data units.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import pathlib
 import time
@@ -82,8 +83,11 @@ class MergeResult:
     stats: MergeStats
 
 
-def _round_up(n: int, m: int) -> int:
-    return max(m, -(-int(n) // m) * m)
+def _size_bucket(n: float, m: int) -> int:
+    """The smallest ``m * 2^k`` >= ``n``: the jitted kernels' static shapes then repeat
+    across specimens of similar size, so one or two compilations serve a cohort (the
+    arrays so padded are small beside the fused field)."""
+    return int(m * 2 ** max(0, math.ceil(math.log2(max(float(n), 1.0) / m) - 1e-12)))
 
 
 def _sight_frame(image: RangeImage) -> tuple[np.ndarray, np.ndarray, float]:
@@ -128,7 +132,7 @@ def _prepare(views: list[RangeImage], poses: np.ndarray):
             to_sight[i], centre[i], focal[i] = _sight_frame(view)
     normals, ok, q, step_c, step_r = (np.asarray(a) for a in tsdf.grid_geometry(
         grid, gmask, to_sight, centre, focal))
-    n_max = max(1, max(v.n_points for v in views))
+    n_max = _size_bucket(max(v.n_points for v in views), 1024)
     pts = np.zeros((k, n_max, 3), np.float32)
     nrm = np.zeros((k, n_max, 3), np.float32)
     valid = np.zeros((k, n_max), bool)
@@ -149,7 +153,8 @@ def _prepare(views: list[RangeImage], poses: np.ndarray):
         lo, hi = qv.min(axis=0) - cell[i], qv.max(axis=0) + cell[i]
         lat_origin[i] = lo
         dims[i] = np.ceil((hi - lo) / cell[i]).astype(np.int64) + 1
-    lateral_dims = (_round_up(dims[:, 0].max(), 16), _round_up(dims[:, 1].max(), 16))
+    side = _size_bucket(dims.max(), 16)  # square, so a view's orientation does not matter
+    lateral_dims = (side, side)
     fv = tsdf.FusionViews(pts, nrm, valid, poses.astype(np.float32), to_sight, centre, focal,
                           lat_origin, cell)
     return fv, lateral_dims
@@ -193,6 +198,8 @@ def merge_views(views: list[RangeImage], poses=None, settings: MergeSettings | N
     if not np.isfinite(voxel) or voxel <= 0:
         raise MergeError(f"voxel size must be positive, got {voxel}")
     truncation = settings.truncation_voxels * voxel
+    behind = (jnp.float32(settings.behind_voxels * voxel) if settings.behind_voxels > 0
+              else None)
     if sum(v.n_points for v in views) == 0:
         names = ", ".join(v.name or "?" for v in views)
         raise MergeError(f"no valid points in any of the {len(views)} views ({names})")
@@ -217,8 +224,8 @@ def merge_views(views: list[RangeImage], poses=None, settings: MergeSettings | N
     block_size = voxel * _E
     margin = truncation + block_size
     origin = np.floor((lo - margin) / block_size) * block_size
-    coarse = tuple(_round_up(int(np.ceil((hi + margin - origin)[i] / block_size)) + 1, 4)
-                   for i in range(3))
+    # A cube of blocks, so the specimen's pose does not change the kernels' shapes.
+    coarse = (_size_bucket(int(np.ceil(np.max(hi + margin - origin) / block_size)) + 1, 4),) * 3
     timings["prepare"] = time.perf_counter() - t_start
 
     reallocations, overflow = 0, False
@@ -232,9 +239,9 @@ def merge_views(views: list[RangeImage], poses=None, settings: MergeSettings | N
     if block_capacity is None:
         # Twice the scanned area (summed over the views) in block faces: a first guess.
         area = float(np.sum(fv.valid.sum(axis=1) * fv.cell.astype(np.float64) ** 2))
-        block_capacity = _round_up(2 * area / block_size**2, 256)
+        block_capacity = _size_bucket(2 * area / block_size**2, 256)
     corners = tsdf.block_corners(settings.truncation_voxels)
-    pair_capacity = _round_up(max(block_capacity * 4, 1024), chunk * 8)
+    pair_capacity = _size_bucket(max(block_capacity * 4, 1024), chunk * 8)
     for _ in range(max_reallocations + 1):
         alloc = tsdf.allocate_blocks(images, jnp.asarray(origin, jnp.float32),
                                      jnp.float32(voxel), jnp.float32(truncation), coarse,
@@ -243,8 +250,8 @@ def merge_views(views: list[RangeImage], poses=None, settings: MergeSettings | N
         if not (bool(alloc.block_overflow) or bool(alloc.pair_overflow)):
             break
         overflow, reallocations = True, reallocations + 1
-        block_capacity = max(block_capacity, _round_up(1.25 * n_blocks, 256))
-        pair_capacity = max(pair_capacity, _round_up(1.25 * n_pairs, chunk * 8))
+        block_capacity = max(block_capacity, _size_bucket(1.25 * n_blocks, 256))
+        pair_capacity = max(pair_capacity, _size_bucket(1.25 * n_pairs, chunk * 8))
     else:
         raise MergeError(f"block allocation still overflows ({n_blocks} blocks, "
                          f"{n_pairs} pairs)")
@@ -253,9 +260,10 @@ def merge_views(views: list[RangeImage], poses=None, settings: MergeSettings | N
     t = time.perf_counter()
     sol = tsdf.fuse_blocks(images, planes, alloc, jnp.asarray(origin, jnp.float32),
                            jnp.float32(voxel), jnp.float32(truncation), lateral_dims,
-                           chunk=chunk)
-    sdf = np.asarray(sol.sdf)[:n_blocks]
-    weight = np.asarray(sol.weight)[:n_blocks]
+                           chunk=chunk, behind=behind)
+    # Full capacity (padding blocks have W = 0), so block_tiles compiles once per bucket.
+    sdf = np.asarray(sol.sdf)
+    weight = np.asarray(sol.weight)
     timings["fuse"] = time.perf_counter() - t
     result = int(sol.result)
     if result != 0:
@@ -263,7 +271,7 @@ def merge_views(views: list[RangeImage], poses=None, settings: MergeSettings | N
         raise MergeError(f"fusion failed: {RESULTS(result).message}")
 
     t = time.perf_counter()
-    coords = np.asarray(alloc.coords)[:n_blocks]
+    coords = np.asarray(alloc.coords)
     lookup = np.asarray(alloc.lookup)
     vertices, faces = extract_surface(sdf, weight, coords, lookup, coarse, voxel, truncation)
     if len(faces) == 0:

@@ -4,8 +4,8 @@ report, resumable and failure-tolerant.
 Stages, in order (``STAGES``): ``cohort`` (always); ``scan`` (11 range images through the
 virtual scanner, with a simulated turntable error), ``align`` (pairwise ICP and multi-view
 refinement from the rig's nominal poses) and ``merge`` (signed-distance fusion; thesis
-ch. 2), run with ``scan=True`` (``fowljax run --scan``; minutes per specimen, so not by
-default), after which the analysis stages work on the merged meshes;
+ch. 2), run by default on the built-in cohort and with ``scan=True`` (``fowljax run
+--scan``) on a folder of meshes, after which the analysis stages work on the merged meshes;
 ``section`` (cross-section profiles,
 their features, PCA and clustering; thesis ch. 3), ``sai`` (fit the 2-simplex mesh, write
 each SAI), ``compare`` (all-pairs SAI matching, PCA and trees of the matched SAIs, each
@@ -116,15 +116,17 @@ class _Context:
 def run(settings: Settings, out_dir: str | os.PathLike = "results", *,
         specimens: str | os.PathLike | None = None, groups_csv: str | os.PathLike | None = None,
         group_by: str | None = None, seed: int | None = None,
-        cohort_spec: str | os.PathLike | None = None, scan: bool = False,
+        cohort_spec: str | os.PathLike | None = None, scan: bool | None = None,
         stages: tuple[str, ...] = STAGES,
         redo: tuple[str, ...] = (), progress: str = "auto", log=print) -> RunSummary:
     """Run ``stages`` (default all) on the built-in cohort or on the folder ``specimens``.
 
     ``cohort_spec``: the built-in cohort's spec (default ``configs/cohort.toml``).
-    ``scan``: run the scan, align and merge stages and analyse the merged meshes (default
-    False). Stages not selected are not run; the stages a selected one needs must have
-    finished in an earlier run into the same ``out_dir`` (else :class:`StageError`).
+    ``scan``: run the scan, align and merge stages and analyse the merged meshes; None
+    (default): on the built-in cohort (the thesis's whole pipeline), not on a folder of
+    meshes (they are already models). Stages not selected are not run; the stages a
+    selected one needs must have finished in an earlier run into the same ``out_dir``
+    (else :class:`StageError`).
     ``redo``: stages whose finished work is recomputed anyway. ``progress``: see
     :class:`Progress`.
     """
@@ -136,6 +138,8 @@ def run(settings: Settings, out_dir: str | os.PathLike = "results", *,
     jax.config.update("jax_enable_x64", True)  # Jacobi, NURBS, ICP; SAI fits keep float32
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    if scan is None:
+        scan = specimens is None
     if not scan:
         stages = tuple(s for s in stages if s not in SCAN_STAGES)
     ctx = _Context(settings, out, log, progress, frozenset(redo), scan)

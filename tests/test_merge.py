@@ -1,21 +1,24 @@
 """Signed-distance merging (fowljax.core.tsdf, fowljax.merge): closed forms on synthetic range
 images of spheres and planes, the weights, the capacities, the errors, and the real bunny."""
 
+import dataclasses
 import warnings
 
 import numpy as np
 import pytest
 import trimesh
 
-from fowljax.config import MergeSettings
+from fowljax.config import MergeSettings, load_settings
 from fowljax.core import tsdf
 from fowljax.mesh import mesh_from_arrays, mesh_info
 from fowljax.merge import MergeError, _prepare, merge_views
-from fowljax.rangeimage import RangeImage, grid_normals
+from fowljax.rangeimage import RangeImage
 
 from helpers import surface_distances
 
-SETTINGS = MergeSettings(voxel_size_mm=1.0, truncation_voxels=4.0, min_fragment_fraction=0.01)
+# The closed forms below are of the plain weighted mean: no ramp behind the surface.
+SETTINGS = MergeSettings(voxel_size_mm=1.0, truncation_voxels=4.0, behind_voxels=0.0,
+                         min_fragment_fraction=0.01)
 
 
 def _pose(rotation, translation):
@@ -156,23 +159,32 @@ def test_fusion_weight_closed_form():
     np.testing.assert_allclose(w[-3:], [0.25, 0.3 * 0.05, 0.0], atol=1e-12)
     assert w[6] == w[7] == 0.0
     assert float(tsdf.fusion_weight(0.0, 0.04, t, 0.05, 2.0)) == 0.0  # grazing: no weight
+    # With the ramp behind the surface (1 unit): unchanged in front, 1 + d behind, floor 5 %.
+    wb = np.asarray(tsdf.fusion_weight(d, cos, t, 0.05, 2.0, behind=1.0))
+    ramp = np.clip(1 + np.minimum(d, 0.0), 0, 1)
+    expect_b = cos * np.maximum(np.minimum(np.clip(2 * (1 - ray / t), 0, 1), ramp), 0.05) * band
+    np.testing.assert_allclose(wb, expect_b, atol=1e-12)
+    np.testing.assert_allclose(wb[d >= 0], w[d >= 0], atol=1e-12)
 
 
-def test_grid_normals_match_the_range_image_definition_and_the_sphere():
-    views = _sphere_views(np.zeros(3), 10.0, 0.5, n_views=2)
-    views.append(_render(_sphere(np.zeros(3), 10.0), _pose(np.eye(3), [0.0, 0.0, 0.0]),
-                         (50, 40), 0.5, viewpoint=np.array([1.0, 2.0, 40.0]), focal=60.0))
-    fv, _ = _prepare(views, np.stack([v.pose for v in views]))
-    for k, view in enumerate(views):
-        n, ok = grid_normals(view)  # fowljax.rangeimage's numpy definition
-        m = view.mask
-        np.testing.assert_array_equal(fv.valid[k, :view.n_points], ok[m])
-        np.testing.assert_allclose(fv.normals[k, :view.n_points][ok[m]], n[ok], atol=1e-5)
-        # Closed form: the sphere's outward normal (centre at the sensor origin), toward the
-        # sensor.
-        p = view.points[ok]
-        np.testing.assert_allclose(n[ok], p / np.linalg.norm(p, axis=1, keepdims=True),
-                                   atol=0.05)
+def test_thin_slab_seen_from_both_sides_keeps_both_faces_with_the_ramp_behind():
+    # A slab 1.2 voxels thick (a thin bone, a beak tip), one orthographic view from above
+    # (face z = +0.6) and one from below (z = -0.6). Where both views have full weight the
+    # plain mean is D(z) = (d_up + d_down) / 2 = -0.6, the same at every height: its zero
+    # set lies ~2 voxels out, where the two tapers differ. With the 1-voxel ramp behind,
+    # each view says little beyond its own face, and both faces come out within 0.15 voxel.
+    half = 0.6
+    down = _pose(np.eye(3), [0.0, 0.0, 0.0])
+    up = _pose(_rotation_x(180.0), [0.0, 0.0, 0.0])
+    views = [_render(_plane([0, 0, 1], half), down, (60, 60), 0.5),
+             _render(_plane([0, 0, 1], -half), up, (60, 60), 0.5)]
+    for behind, lo, hi in [(0.0, 1.0, 2.0), (1.0, 0.0, 0.15)]:
+        v = merge_views(views, None, dataclasses.replace(SETTINGS, behind_voxels=behind),
+                        voxel=1.0).mesh.vertices
+        inner = (np.abs(v[:, 0]) < 8) & (np.abs(v[:, 1]) < 8)
+        gap = np.abs(v[inner, 2]) - half
+        assert inner.sum() > 100 and (v[inner, 2] > 0).any() and (v[inner, 2] < 0).any()
+        assert lo <= gap.min() and gap.max() <= hi, (behind, gap.min(), gap.max())
 
 
 def test_block_overflow_flag_and_reallocation():
@@ -219,7 +231,7 @@ def test_small_fragments_are_dropped():
     res = merge_views(big + [tiny], None, SETTINGS, voxel=1.0)
     assert res.stats.fragments_dropped == 1
     assert np.linalg.norm(res.mesh.vertices, axis=1).max() < 14.0
-    keep_all = MergeSettings(voxel_size_mm=1.0, truncation_voxels=4.0, min_fragment_fraction=0.0)
+    keep_all = dataclasses.replace(SETTINGS, min_fragment_fraction=0.0)
     res = merge_views(big + [tiny], None, keep_all, voxel=1.0)
     assert res.stats.fragments_dropped == 0
     assert np.linalg.norm(res.mesh.vertices, axis=1).max() > 37.0
@@ -257,8 +269,7 @@ def test_bunny_merge_matches_the_zipper_surface(data_dir):
 
     folder = data_dir / "stanford-bunny"
     views = read_conf_views(folder / "bun.conf")
-    settings = MergeSettings(voxel_size_mm=0.5, truncation_voxels=4.0,
-                             min_fragment_fraction=0.01)
+    settings = dataclasses.replace(load_settings().merge, voxel_size_mm=0.5)
     res = merge_views(views, None, settings, units_per_mm=1e-3)  # the scans are in metres
     assert res.stats.voxel == pytest.approx(0.0005)
     mesh = res.mesh

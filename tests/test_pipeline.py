@@ -105,13 +105,15 @@ def test_report_is_self_contained_and_every_figure_loads_in_chromium(tmp_path):
 
 
 def _mini_configs(tmp_path):
-    """A 10-specimen cohort (2 a breed) at a coarse voxel, and quick SAI settings."""
+    """A 10-specimen cohort (2 a breed) at a coarse voxel, small range images, quick SAI
+    settings."""
     import re
 
     spec = re.sub(r"(?m)^count = \d+", "count = 2", config_path("cohort.toml").read_text())
     spec = spec.replace("voxel_size_mm = 0.45", "voxel_size_mm = 0.9")
     (tmp_path / "cohort.toml").write_text(spec)
     (tmp_path / "mini.toml").write_text(
+        "[scan]\nimage_width = 320\nimage_height = 240\n"
         "[section]\nbootstrap_replicates = 50\n"
         "[sai]\ndome_level = 2\nmax_steps = 150\n[run]\nsai_batch_size = 2\n")
     return tmp_path / "cohort.toml", tmp_path / "mini.toml"
@@ -139,14 +141,15 @@ def test_killed_run_resumes_without_redoing_finished_specimens(tmp_path, float32
 
     spec, config = _mini_configs(tmp_path)
     settings = load_settings(config)
-    reference = run(settings, tmp_path / "whole", cohort_spec=spec, progress="quiet",
-                    log=lambda *a: None)
+    reference = run(settings, tmp_path / "whole", cohort_spec=spec, scan=False,
+                    progress="quiet", log=lambda *a: None)
     assert not reference.failures
 
     out = tmp_path / "killed"
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     proc = subprocess.Popen([sys.executable, "-m", "fowljax", "run", "-o", str(out),
-                             "--config", str(config), "--cohort-spec", str(spec)],
+                             "--config", str(config), "--cohort-spec", str(spec),
+                             "--no-scan"],
                             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     done = out / "sai" / ".done"
     deadline = time.monotonic() + 300
@@ -160,7 +163,8 @@ def test_killed_run_resumes_without_redoing_finished_specimens(tmp_path, float32
 
     logged = []
     t0 = time.perf_counter()
-    resumed = run(settings, out, cohort_spec=spec, progress="quiet", log=logged.append)
+    resumed = run(settings, out, cohort_spec=spec, scan=False, progress="quiet",
+                  log=logged.append)
     seconds = time.perf_counter() - t0
     assert not resumed.failures
     line = next(s for s in logged if s.startswith("sai:"))
@@ -184,12 +188,15 @@ def test_main_job_end_to_end_writes_every_stage_and_a_report_that_loads(tmp_path
     assert main(["run", "-o", str(out), "--config", str(config), "--cohort-spec", str(spec),
                  "--progress", "lines"]) == 0
     assert len(list((out / "cohort").glob("*.ply"))) == 10
+    # The built-in cohort runs the whole thesis pipeline: virtual scans, alignment, merging.
+    assert len(list((out / "scan" / "gifu01").glob("view*.ply"))) == 11
+    assert len(list((out / "merge").glob("*.ply"))) == 10
     for feature in ("heights", "curvatures"):
         for name in ("pca.csv", "variance.csv", "tree.nwk", "dendrogram.png"):
             assert (out / "section" / feature / name).is_file(), (feature, name)
     assert len(list((out / "sai").glob("*.sai.npz"))) == 10
     record = json.loads((out / "run.json").read_text())
-    assert set(record["timings_s"]) >= {"cohort", "section", "sai"}
+    assert set(record["timings_s"]) >= {"cohort", "scan", "align", "merge", "section", "sai"}
     assert record["seeds"]["cohort"] == 2004 and record["versions"]["jax"]
     assert record["specimens"]["gifu01"]["sai"]["result"] in ("successful", "max_steps_reached")
     view = render_in_chromium(out / "report.html", tmp_path)

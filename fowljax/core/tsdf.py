@@ -11,7 +11,8 @@ the weighted mean of the truncated distances (Curless & Levoy 1996; Wheeler, Sat
 1998, whose consensus surfaces also use the distance to each view's surface):
 
     D(x) = sum_k w_k d_k / sum_k w_k    over the views with |d_k| < max(T cos(theta_k), 2 voxels),
-    w_k  = cos(theta_k) * max(0.05, min(1, 2 (1 - r_k / T))),    r_k = |d_k| / cos(theta_k),
+    w_k  = cos(theta_k) * max(0.05, min(1, 2 (1 - r_k / T), 1 + min(d_k, 0) / B)),
+    r_k  = |d_k| / cos(theta_k),
 
 theta the angle between the line of sight and n, so grazing views count little (views with
 cos theta below ``cos_min`` not at all). The band is cut on r, the distance *along the line
@@ -22,7 +23,13 @@ itself stays at least 2 voxels thick along the normal (every cube that the surfa
 has its corners within sqrt(3) voxels of it, so a region seen only at grazing angles still
 closes), but beyond T along the ray a view keeps only 5 % of its weight: it fills in where
 no other view looks and is outvoted where one does. The taper brings each view's weight down
-over the outer half of its band, so a band edge makes almost no step in D. The zero set
+over the outer half of its band, so a band edge makes almost no step in D. Behind the
+surface the weight also ramps down over B (``behind``; Curless & Levoy's weight ramp, 1
+voxel by default): a view knows little about what lies beyond the surface it saw, so in a
+structure thinner than the band (a beak tip, a thin bone seen from both sides) each face is
+set by the views that see it; with the symmetric band the far view's "behind" outvotes the
+near view's "in front" and a 1.2-voxel slab comes out 1-2 voxels too thick, or vanishes
+(tests/test_merge.py). The zero set
 of D is the merged surface; ``W = sum_k w_k`` > 0 marks the voxels some view saw.
 
 Why a plane image, not the pixel grid. Projective fusion projects x_k into the view's pixel
@@ -263,16 +270,22 @@ def allocate_blocks(views: FusionViews, origin: Float[Array, "3"], voxel: Float[
 
 
 def fusion_weight(d: Float[Array, "*b"], cos: Float[Array, "*b"], truncation, cos_min,
-                  min_band, floor: float = 0.05) -> Float[Array, "*b"]:
+                  min_band, floor: float = 0.05, behind=None) -> Float[Array, "*b"]:
     """A view's weight for a voxel at signed distance d (to the plane, along its normal):
-    ``cos theta * max(floor, min(1, 2 (1 - r / T)))`` with ``r = |d| / cos theta`` the
-    distance along the line of sight, inside the band ``|d| < max(T cos theta, min_band)``
-    (at least ``min_band`` thick along the normal), 0 outside it or where
-    ``cos theta < cos_min``."""
+    ``cos theta * max(floor, min(1, 2 (1 - r / T), 1 + d / behind))`` with
+    ``r = |d| / cos theta`` the distance along the line of sight, inside the band
+    ``|d| < max(T cos theta, min_band)`` (at least ``min_band`` thick along the normal), 0
+    outside it or where ``cos theta < cos_min``. The last term (only with ``behind``, and
+    only behind the surface, d < 0) is Curless & Levoy's short ramp behind the surface: a
+    view says little about space more than ``behind`` beyond what it saw, so the far side
+    of a structure thinner than the band (a beak tip) is decided by the views that see it."""
     ok = cos >= cos_min
     c = jnp.where(ok, cos, 1.0)
     r = jnp.abs(d) / c
-    taper = jnp.maximum(jnp.clip(2.0 * (1.0 - r / truncation), 0.0, 1.0), floor)
+    taper = jnp.clip(2.0 * (1.0 - r / truncation), 0.0, 1.0)
+    if behind is not None:
+        taper = jnp.minimum(taper, jnp.clip(1.0 + jnp.minimum(d, 0.0) / behind, 0.0, 1.0))
+    taper = jnp.maximum(taper, floor)
     band = jnp.abs(d) < jnp.maximum(truncation * c, min_band)
     return jnp.where(ok & band, cos * taper, 0.0)
 
@@ -281,7 +294,7 @@ def fusion_weight(d: Float[Array, "*b"], cos: Float[Array, "*b"], truncation, co
 def fuse_blocks(views: FusionViews, images: PlaneImages, blocks: BlockAllocation,
                 origin: Float[Array, "3"], voxel: Float[Array, ""],
                 truncation: Float[Array, ""], lateral_dims: tuple[int, int], *,
-                chunk: int = 128, cos_min: float = 0.05) -> FusionSolution:
+                chunk: int = 128, cos_min: float = 0.05, behind=None) -> FusionSolution:
     """The weighted truncated signed-distance mean D and weight W on every allocated block,
     by a bounded loop over chunks of ``chunk`` (view, block) pairs (see the module
     docstring). Voxel (i, j, k) of the global grid has centre ``origin + (i+.5, j+.5, k+.5)
@@ -337,7 +350,7 @@ def fuse_blocks(views: FusionViews, images: PlaneImages, blocks: BlockAllocation
              + plane[..., 1] * (corner[:, None, 1] + local[None, :, 1])
              + plane[..., 2] * (corner[:, None, 2] + local[None, :, 2]) - plane[..., 3])
         w = jnp.where(inside, fusion_weight(d, plane[..., 4], truncation, cos_min,
-                                            2 * half * 2), 0.0)
+                                            2 * half * 2, behind=behind), 0.0)
         s_sum = s_sum.at[pb].add(w * d, mode="drop")
         w_sum = w_sum.at[pb].add(w, mode="drop")
         return s_sum, w_sum
