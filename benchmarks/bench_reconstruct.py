@@ -7,8 +7,10 @@
     seed): :func:`fowljax.core.icp.icp` against ``open3d.pipelines.registration.
     registration_icp`` with ``TransformationEstimationPointToPlane``, the same target normals
     (the range grid's, :func:`fowljax.rangeimage.grid_normals`) and the same correspondence
-    distance. Time per iteration (both forced to run a fixed number of iterations, best of
-    ``--repeat``) and, run to convergence, the inlier RMSE and the pose error against
+    distance. fowljax twice: an exact search every iteration, and the thesis's fast search
+    (4.7.2; ``target_near`` = each target point's 16 nearest, an exact search every 10
+    iterations). Time per iteration (all forced to run a fixed number of iterations, best
+    of ``--repeat``) and, run to convergence, the inlier RMSE and the pose error against
     bun.conf's relative pose.
 (b) Signed-distance merging of the 10 scans at bun.conf's poses at ``--voxel-mm``:
     :func:`fowljax.merge.merge_views` against Open3D's ``t.geometry.VoxelBlockGrid`` (8^3
@@ -214,14 +216,17 @@ def bench_icp(views, repeat: int, iterations: int = 20, max_distance: float = 0.
           f"{pose_error(init, truth)[0]:.2f} deg / {pose_error(init, truth)[1]:.2f} mm from "
           f"bun.conf, max correspondence distance {max_distance * 1e3:.0f} mm")
     rows = {}
-    try:
-        from fowljax.core.icp import icp
-    except ImportError as e:  # pragma: no cover - h4-align's module not there yet
-        print(f"    fowljax ICP: NOT AVAILABLE ({e})")
-        icp = None
-    if icp is not None:
-        kw = dict(max_distance=max_distance, target_normals=np.where(usable[:, None], tn, 0.0),
-                  target_usable=usable, init=init, method="point_to_plane")
+    import scipy.spatial
+
+    from fowljax.core.icp import icp
+
+    t = time.perf_counter()
+    near = scipy.spatial.cKDTree(tgt).query(tgt, k=16)[1]  # the fast search's near sets
+    print(f"    near sets of the target (16 nearest, cKDTree): {time.perf_counter() - t:.3f} s")
+    base = dict(max_distance=max_distance, target_normals=np.where(usable[:, None], tn, 0.0),
+                target_usable=usable, init=init, method="point_to_plane")
+    for name, kw in (("fowljax", base),
+                     ("fowljax-fs", {**base, "target_near": near, "full_search_every": 10})):
         icp(src, tgt, max_iterations=iterations, tolerance=0.0, **kw)  # compile
         best = np.inf
         for _ in range(repeat):
@@ -232,8 +237,8 @@ def bench_icp(views, repeat: int, iterations: int = 20, max_distance: float = 0.
         it = int(sol.iterations)
         conv = icp(src, tgt, max_iterations=100, tolerance=1e-7, **kw)
         tf = np.asarray(conv.transform)
-        rows["fowljax"] = (best / max(it, 1), *_evaluate(tf, src, tgt, tn, usable, max_distance),
-                           *pose_error(tf, truth), int(conv.iterations))
+        rows[name] = (best / max(it, 1), *_evaluate(tf, src, tgt, tn, usable, max_distance),
+                      *pose_error(tf, truth), int(conv.iterations))
     import open3d as o3d
 
     reg = o3d.pipelines.registration
@@ -259,9 +264,11 @@ def bench_icp(views, repeat: int, iterations: int = 20, max_distance: float = 0.
         extra = f"  {it} iterations to converge" if it >= 0 else ""
         print(f"    {name:10s} {per * 1e3:8.2f} {rmse * 1e3:8.4f} {prmse * 1e3:8.4f} {frac:8.3f} "
               f"{rot:8.4f} {trans:9.4f}{extra}")
-    if "fowljax" in rows:
-        print(f"    time per iteration fowljax / open3d: "
-              f"{rows['fowljax'][0] / rows['open3d'][0]:.2f}")
+    for name in ("fowljax", "fowljax-fs"):
+        print(f"    time per iteration {name} / open3d: "
+              f"{rows[name][0] / rows['open3d'][0]:.2f}")
+    print("    (fowljax-fs: the thesis's fast search, 4.7.2, over 16-nearest near sets, an "
+          "exact search every 10 iterations)")
 
 
 # ----------------------------------------------------------------------------------------

@@ -4,6 +4,7 @@ closest-point search against scipy's k-d tree, and recovery of known motions of 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.spatial
 import pytest
 from helpers import random_rotation
 from scipy.spatial import cKDTree
@@ -157,6 +158,27 @@ def test_icp_recovers_a_known_motion_of_a_real_scan(scan, method):
     assert int(sol.result) == RESULTS.successful and float(sol.rmse) < 1e-8
     assert float(sol.fitness) > 0.97 and not bool(sol.overflow)
     assert 1 < int(sol.iterations) < 200
+
+
+def test_fast_search_icp_recovers_the_motion_as_the_exact_search_does(scan):
+    # The thesis's fast search (4.7.2) in ICP: near sets = each target point's 16 nearest
+    # (scipy's k-d tree), exact search every 5 iterations; the same known motion comes back
+    # to the same precision as with an exact search every iteration.
+    pts, normals, ok = scan
+    motion = _motion(3.0, 2.0, pts.mean(axis=0), seed=3)
+    source = pts[::2] @ motion[:3, :3].T + motion[:3, 3]
+    near = scipy.spatial.cKDTree(pts).query(pts, k=16)[1]
+    near[:5, -1] = len(pts)  # padding entries are allowed
+    kw = dict(target_normals=normals, target_usable=ok, max_distance=0.01,
+              method="point_to_plane", max_iterations=200, tolerance=1e-10)
+    fast = icp(source, pts, target_near=near, full_search_every=5, **kw)
+    err = np.asarray(fast.transform) @ motion
+    assert _angle_deg(err[:3, :3]) < 1e-5 and np.linalg.norm(err[:3, 3]) < 1e-8
+    assert int(fast.result) == RESULTS.successful and float(fast.fitness) > 0.97
+    with pytest.raises(ValueError, match="target_near"):
+        icp(source, pts, target_near=near[:10], **kw)
+    with pytest.raises(ValueError, match="full_search_every"):
+        icp(source, pts, target_near=near, full_search_every=0, **kw)
 
 
 def test_icp_degenerate_input_gives_result_codes_not_nan(scan):

@@ -25,6 +25,13 @@ source (which moves rigidly, so its blocks stay compact). Each source block is c
 the target blocks whose bounding boxes lie within ``max_distance`` of its own, by one dense
 distance matrix (a matmul: what the CPU and the GPU do fastest), so the nearest target point
 within ``max_distance`` is found exactly; memory O(B^2 x capacity) per block.
+
+The thesis's fast search (4.7.2), as an option: with ``target_near`` (each target point's K
+nearest target points, the point-cloud analogue of a mesh vertex's near set), iterations
+between exact searches (every ``full_search_every``) pair each source point with the
+nearest of the near set of its previous partner, two hops deep: ICP moves the source a
+little per iteration, so the partner moves to a neighbour. The final quality figures always
+come from an exact search.
 """
 
 from __future__ import annotations
@@ -41,7 +48,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 from ._results import RESULTS
 from ._rotation import rotation_from_vector
 from ._safe import safe_div
-from .closest import _first_min, _sqdist
+from .closest import _first_min, _sqdist, nearest_in_near_sets, with_sentinel
 
 __all__ = ["PointBlocks", "point_blocks", "block_capacity", "block_nearest", "kabsch",
            "point_to_plane_step", "rotation_from_vector", "robust_weights", "ICPSolution",
@@ -335,17 +342,35 @@ class _Params(NamedTuple):
     trim: float
     loss: str
     capacity: int
+    full_search_every: int  # 0: every iteration exact (no near sets)
 
 
-def _correspond(source: PointBlocks, target: PointBlocks, usable, transform, max_distance,
-                trim, capacity):
-    """Moved source points (flat, block order), their closest target indices (clamped),
-    squared distances, inlier mask and the overflow flag."""
-    moved = transform_points(transform, source.points.reshape(-1, 3)).reshape(
-        source.points.shape)
-    idx, d2, overflow = block_nearest(moved, source.mask, target, max_distance, capacity)
-    idx, d2 = idx.reshape(-1), d2.reshape(-1)
-    found = idx < target.size
+def _moved(source: PointBlocks, transform):
+    return transform_points(transform, source.points.reshape(-1, 3))
+
+
+def _exact_nearest(source: PointBlocks, target: PointBlocks, moved, max_distance, capacity):
+    """Flat (block order) nearest target indices (``target.size`` where none is in reach),
+    squared distances and the overflow flag, by :func:`block_nearest`."""
+    idx, d2, overflow = block_nearest(moved.reshape(source.points.shape), source.mask, target,
+                                      max_distance, capacity)
+    return idx.reshape(-1), d2.reshape(-1), overflow
+
+
+def _local_nearest(moved, targets_t, near, previous, size):
+    """Two hops of the near-set search from ``previous`` (indices into the target, ``size``
+    = none): indices and squared distances."""
+    q = moved.T
+    idx = jnp.where(previous < size, previous, 0)
+    for _ in range(2):
+        idx = nearest_in_near_sets(targets_t, near, q, idx)
+    d2 = sum((jnp.take(targets_t[j], idx) - q[j]) ** 2 for j in range(3))
+    return idx, d2
+
+
+def _inliers(source: PointBlocks, usable, idx, d2, size, max_distance, trim):
+    """Clamped indices and the inlier mask of the correspondences."""
+    found = idx < size
     safe = jnp.where(found, idx, 0)
     inlier = source.mask.reshape(-1) & found & (d2 <= max_distance**2) & usable[safe]
     if trim < 1.0:
@@ -353,18 +378,35 @@ def _correspond(source: PointBlocks, target: PointBlocks, usable, transform, max
         k = jnp.floor(trim * jnp.sum(inlier)).astype(jnp.int32)
         cut = jnp.sort(dd)[jnp.clip(k - 1, 0, dd.shape[0] - 1)]
         inlier = inlier & (dd <= cut) & (k > 0)
-    return moved.reshape(-1, 3), safe, d2, inlier, overflow
+    return safe, inlier
 
 
 @functools.partial(jax.jit, static_argnames=("params",))
-def _icp_run(source: PointBlocks, target: PointBlocks, target_points, normals, usable, init,
-             max_distance, tolerance, scale, params: _Params):
+def _icp_run(source: PointBlocks, target: PointBlocks, target_points, normals, usable, near,
+             init, max_distance, tolerance, scale, params: _Params):
     point_plane = params.method == "point_to_plane"
+    size = target.size
+    targets_t = with_sentinel(target_points)  # sentinel at index len(target_points)
+    every = params.full_search_every
+
+    def nearest(transform, it, previous):
+        moved = _moved(source, transform)
+        if every == 0:
+            return moved, *_exact_nearest(source, target, moved, max_distance, params.capacity)
+
+        def exact(_):
+            return _exact_nearest(source, target, moved, max_distance, params.capacity)
+
+        def local(_):
+            idx, d2 = _local_nearest(moved, targets_t, near, previous, size)
+            return idx, d2, jnp.asarray(False)
+
+        return moved, *jax.lax.cond(it % every == 0, exact, local, None)
 
     def body(state):
-        transform, it, mse_prev, result, overflow = state
-        moved, safe, d2, inlier, over = _correspond(source, target, usable, transform,
-                                                    max_distance, params.trim, params.capacity)
+        transform, it, mse_prev, result, overflow, previous = state
+        moved, idx, d2, over = nearest(transform, it, previous)
+        safe, inlier = _inliers(source, usable, idx, d2, size, max_distance, params.trim)
         q, nq = target_points[safe], normals[safe]
         res = jnp.sum((moved - q) * nq, axis=1)
         count = jnp.sum(inlier)
@@ -387,21 +429,23 @@ def _icp_run(source: PointBlocks, target: PointBlocks, target_points, normals, u
                            jnp.where(~ok, RESULTS.degenerate_input,
                                      jnp.where(converged, RESULTS.successful, result)))
         new = jnp.where(finite & ok, new, transform)
-        return new, it + 1, mse, result.astype(jnp.int32), overflow | over
+        return new, it + 1, mse, result.astype(jnp.int32), overflow | over, idx
 
     def cond(state):
-        _, it, _, result, _ = state
+        _, it, _, result, _, _ = state
         return (result == RESULTS.max_steps_reached) & (it < params.max_iterations)
 
     finite_in = jnp.all(jnp.isfinite(jnp.where(source.mask[..., None], source.points, 0.0)))
     start = jnp.where(finite_in, RESULTS.max_steps_reached, RESULTS.degenerate_input)
+    previous = jnp.full(source.mask.size, size, jnp.int32)
     init_state = (init, jnp.int32(0), jnp.asarray(jnp.inf, init.dtype), start.astype(jnp.int32),
-                  jnp.asarray(False))
-    transform, it, _, result, overflow = jax.lax.while_loop(cond, body, init_state)
+                  jnp.asarray(False), previous)
+    transform, it, _, result, overflow, _ = jax.lax.while_loop(cond, body, init_state)
 
-    # quality at the final transform, all inliers
-    moved, safe, d2, inlier, over = _correspond(source, target, usable, transform,
-                                                max_distance, 1.0, params.capacity)
+    # quality at the final transform, all inliers, by an exact search
+    moved = _moved(source, transform)
+    idx, d2, over = _exact_nearest(source, target, moved, max_distance, params.capacity)
+    safe, inlier = _inliers(source, usable, idx, d2, size, max_distance, 1.0)
     count = jnp.sum(inlier)
     res = jnp.sum((moved - target_points[safe]) * normals[safe], axis=1)
     n = count.astype(d2.dtype)
@@ -418,7 +462,8 @@ def icp(source: ArrayLike, target: ArrayLike, *, max_distance: float,
         trim: float = 1.0, robust_loss: str = "none", robust_scale: float = 1.0,
         block: int = 64, capacity: int | None = None,
         source_blocks: PointBlocks | None = None, target_blocks: PointBlocks | None = None,
-        pad_to: int | None = None, throw: bool = False) -> ICPSolution:
+        pad_to: int | None = None, target_near: ArrayLike | None = None,
+        full_search_every: int = 5, throw: bool = False) -> ICPSolution:
     """Align ``source`` (n, 3) to ``target`` (m, 3) by ICP; returns :class:`ICPSolution`.
 
     ``max_distance``: correspondences farther apart are rejected. ``target_normals`` (m, 3)
@@ -434,7 +479,10 @@ def icp(source: ArrayLike, target: ArrayLike, *, max_distance: float,
     the solve is rerun once with the capacity doubled). ``source_blocks`` /
     ``target_blocks``: prebuilt :func:`point_blocks` (to reuse across calls, or padded to
     common sizes); ``pad_to``: pad the per-point target arrays to this length (with the
-    blocks' sizes, calls on different data then share one compilation). ``throw``:
+    blocks' sizes, calls on different data then share one compilation). ``target_near``
+    (m, K) int: the fast search (module docstring), each target point's K nearest target
+    points (entries >= m are padding), with an exact search every ``full_search_every``
+    iterations (and at the first); None: an exact search every iteration. ``throw``:
     raise RuntimeError unless the result is ``successful``. A non-finite real source point
     or ``init`` gives ``degenerate_input`` without running (mask such points out instead).
 
@@ -450,6 +498,8 @@ def icp(source: ArrayLike, target: ArrayLike, *, max_distance: float,
         raise ValueError(f"max_iterations must be >= 1, got {max_iterations}")
     if not max_distance > 0:
         raise ValueError(f"max_distance must be > 0, got {max_distance}")
+    if target_near is not None and full_search_every < 1:
+        raise ValueError(f"full_search_every must be >= 1, got {full_search_every}")
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
     src, tgt = np.asarray(source, dtype=np.float64), np.asarray(target, dtype=np.float64)
     if src.ndim != 2 or src.shape[1] != 3 or tgt.ndim != 2 or tgt.shape[1] != 3:
@@ -492,11 +542,21 @@ def icp(source: ArrayLike, target: ArrayLike, *, max_distance: float,
     tgt_p = np.pad(np.where(np.isfinite(tgt), tgt, 0.0), ((0, pad), (0, 0)))
     nrm_p = np.pad(np.where(usable[:, None], normals, 0.0), ((0, pad), (0, 0)))
     use_p = np.pad(usable, (0, pad))
+    if target_near is None:
+        near, every = np.full((1, 1), size, np.int32), 0
+    else:
+        near = np.asarray(target_near)
+        if near.ndim != 2 or near.shape[0] != len(tgt) or near.dtype.kind not in "iu":
+            raise ValueError(f"target_near must be an integer ({len(tgt)}, K) array, got "
+                             f"{near.dtype} {near.shape}")
+        near = np.where((near >= 0) & (near < len(tgt)), near, size).astype(np.int32)
+        every = int(full_search_every)
     args = (jnp.asarray(tgt_p, dtype), jnp.asarray(nrm_p, dtype), jnp.asarray(use_p),
-            jnp.asarray(init, dtype), jnp.asarray(max_distance, dtype),
+            jnp.asarray(near), jnp.asarray(init, dtype), jnp.asarray(max_distance, dtype),
             jnp.asarray(tolerance, dtype), jnp.asarray(robust_scale, dtype))
     for attempt in range(2):
-        params = _Params(method, int(max_iterations), float(trim), robust_loss, int(capacity))
+        params = _Params(method, int(max_iterations), float(trim), robust_loss, int(capacity),
+                         every)
         sol = _icp_run(sblocks, tblocks, *args, params=params)
         if not bool(sol.overflow) or capacity >= tblocks.n_blocks:
             break
