@@ -164,13 +164,13 @@ def test_rig_frames_meshes_of_any_unit_and_points_lie_on_them(name, data_dir):
     assert rig.noise == pytest.approx(SCAN.depth_noise_mm / rig.mm_per_unit)
     assert rig.stand_off * rig.mm_per_unit == pytest.approx(600.0)
     rows = []
-    for k in (0, 2, 9):
+    for k in range(len(settings.view_azimuths_deg)):
         pose = view_poses(settings, rig.centre, rig.stand_off)[k]
         view = render_view(mesh.vertices, mesh.triangles, rig, pose, noise=False)
         assert view.mask.sum() > 300
         r, c = np.nonzero(view.mask)
         rows.append(max(np.ptp(r), np.ptp(c) * 72 / 96))
-        world = view.points[view.mask][::7] @ pose[:3, :3].T + pose[:3, 3]
+        world = view.points[view.mask][::29] @ pose[:3, :3].T + pose[:3, 3]
         assert surface_distances(mesh.vertices, mesh.triangles, world).max() < 1e-9 * diag
         depth_mm = -view.points[view.mask][:, 2] * rig.mm_per_unit
         assert depth_mm.min() >= SCAN.working_distance_mm[0]
