@@ -4,6 +4,16 @@ simplex angles, and write each specimen's SAI file, meshes and picture (thesis 4
 Methods (thesis 4.8.1, Fig. 4.17-4.20): ``thesis`` the conventional method (exact closest
 points every step, no spring force), ``spring`` (+ spring force), ``fast`` (+ the fast
 neighbourhood search), ``both`` (spring force and fast search; the thesis's proposal).
+
+Beyond the thesis, every method can end with a regularisation phase
+(:func:`~fowljax.core.deform.regularise`: ``regularise_steps`` steps, internal force
+``regularise_beta``, no spring force) that makes the fitted mesh locally regular while it stays
+on the surface, so that the SAI's simplex angles alone give the shape back (inverse mapping,
+issue 6); ``regularise_steps = 0`` keeps the thesis's plain fit. Also beyond the thesis, the
+external force can have a reverse, model -> mesh part (settings ``reverse_samples``,
+``reverse_weight``, ``reverse_outward``, ``reverse_threshold``;
+:func:`~fowljax.core.deform.reverse_force`), in both phases, so the fit reaches thin
+protrusions (beak tips) that F_ext alone leaves out; :func:`fit_coverage` measures that.
 """
 
 from __future__ import annotations
@@ -19,15 +29,15 @@ import numpy as np
 
 from .config import SaiSettings
 from .core._results import RESULTS
-from .core.deform import DeformParams, deform, stack_models
+from .core.deform import DeformParams, deform, regularise, stack_models
 from .core.dome import cell_triangles, simplex_mesh
 from .core.simplex import simplex_angles
 from .io import save_mesh
 from .io.saifile import save_sai
 from .mesh import Mesh
 
-__all__ = ["METHODS", "SaiFit", "settings_method", "fit_sais", "write_sai_outputs",
-           "angle_colors"]
+__all__ = ["METHODS", "SaiFit", "FitCoverage", "settings_method", "fit_sais", "fit_coverage",
+           "surface_samples", "write_sai_outputs", "angle_colors"]
 
 # method -> (search, spring force on)
 METHODS = {"thesis": ("exact", False), "spring": ("exact", True), "fast": ("fast", False),
@@ -68,11 +78,24 @@ def _angles(positions, neighbours):
     return node.phi, node.metric
 
 
+
 @functools.lru_cache(maxsize=16)
-def _batched_deform(max_steps, search, full_search_every, closest_point):
+def _batched_regularise(steps, beta, search, full_search_every, closest_point,
+                        reverse_samples=0):
+    fn = jax.vmap(lambda model, positions, nb, params: regularise(
+        model, positions, nb, params, steps=steps, beta=beta, search=search,
+        full_search_every=full_search_every, closest_point=closest_point,
+        reverse_samples=reverse_samples),
+        in_axes=(0, 0, None, None))
+    return jax.jit(fn)
+
+
+@functools.lru_cache(maxsize=16)
+def _batched_deform(max_steps, search, full_search_every, closest_point, reverse_samples=0):
     fn = jax.vmap(lambda model, sphere, nb, params: deform(
         model, sphere, nb, params, max_steps=max_steps, search=search,
-        full_search_every=full_search_every, closest_point=closest_point),
+        full_search_every=full_search_every, closest_point=closest_point,
+        reverse_samples=reverse_samples),
         in_axes=(0, None, None, None))
     return jax.jit(fn)
 
@@ -90,7 +113,8 @@ def settings_method(settings: SaiSettings) -> str:
 
 
 def fit_sais(specimens: list[tuple[str, Mesh]], settings: SaiSettings, *,
-             method: str | None = None) -> list[SaiFit]:
+             method: str | None = None, regularise_steps: int | None = None,
+             regularise_beta: float | None = None) -> list[SaiFit]:
     """Fit every ``(name, mesh)`` in one jitted, vmapped call (models padded to one size),
     the specimen axis sharded across devices when there are several. A model with no extent
     or non-finite points is not run (``RESULTS.degenerate_input``); a fit that fails (NaN)
@@ -102,12 +126,16 @@ def fit_sais(specimens: list[tuple[str, Mesh]], settings: SaiSettings, *,
     search, spring = METHODS[method]
     dome = simplex_mesh(settings.dome_level)
     record = {**dataclasses.asdict(settings), "method": method}
+    reg = (settings.regularise_steps if regularise_steps is None else int(regularise_steps),
+           settings.regularise_beta if regularise_beta is None else float(regularise_beta))
+    if reg[0] < 0 or reg[1] < 0:
+        raise ValueError(f"regularise_steps and regularise_beta must be >= 0, got {reg}")
     usable = [i for i, (_, m) in enumerate(specimens) if _usable(m)]
     fits = {i: _not_run(specimens[i][0], settings.dome_level, record)
             for i in range(len(specimens)) if i not in usable}
     if usable:
         fits.update(zip(usable, _fit_batch([specimens[i] for i in usable], settings, dome,
-                                           search, spring, record)))
+                                           search, spring, record, reg)))
     return [fits[i] for i in range(len(specimens))]
 
 
@@ -124,8 +152,16 @@ def _not_run(name: str, level: int, record: dict) -> SaiFit:
                   edge_cv=empty, seconds=0.0, params=record)
 
 
+def _reverse_samples(settings: SaiSettings, params: DeformParams) -> int:
+    """Model vertices the reverse external force samples (0: off, also at zero weight)."""
+    n = settings.reverse_samples
+    if n < 0:
+        raise ValueError(f"reverse_samples must be >= 0, got {n}")
+    return n if params.reverse_weight > 0 else 0
+
+
 def _fit_batch(specimens, settings: SaiSettings, dome, search: str, spring: bool,
-               record: dict) -> list[SaiFit]:
+               record: dict, reg: tuple[int, float]) -> list[SaiFit]:
     params = DeformParams.from_settings(settings, spring=spring)
     batch, overflow = stack_models([(m.vertices, m.triangles) for _, m in specimens],
                                    rings=settings.near_rings,
@@ -138,8 +174,10 @@ def _fit_batch(specimens, settings: SaiSettings, dome, search: str, spring: bool
         batch = jax.tree.map(lambda x: np.concatenate([x, np.repeat(x[-1:], pad, axis=0)]),
                              batch)
         batch = _shard(batch, n_devices)
+    # Beyond the thesis: the reverse (model -> mesh) external force, off with 0 samples.
+    reverse = _reverse_samples(settings, params)
     run = _batched_deform(settings.max_steps, search, settings.full_search_every,
-                          settings.closest_point)
+                          settings.closest_point, reverse)
     dtype = jnp.dtype(settings.precision) if jax.config.jax_enable_x64 else jnp.float32
     fit_batch = batch._replace(points=jnp.asarray(batch.points, dtype))
     args = (fit_batch, jnp.asarray(dome.sphere, dtype), jnp.asarray(dome.neighbours),
@@ -148,8 +186,26 @@ def _fit_batch(specimens, settings: SaiSettings, dome, search: str, spring: bool
     compiled = run.lower(*args).compile()
     t1 = time.perf_counter()
     sol = jax.block_until_ready(compiled(*args))
-    seconds = (time.perf_counter() - t1) / n
-    record = {**record, "compile_seconds": t1 - t0, "batch_size": n, "devices": n_devices}
+    steps_reg, beta_reg = reg
+    reg_compile = 0.0
+    if steps_reg > 0:
+        run_reg = _batched_regularise(steps_reg, beta_reg, search, settings.full_search_every,
+                                      settings.closest_point, reverse)
+        reg_args = (fit_batch, sol.positions, args[2], params)
+        t2 = time.perf_counter()
+        reg_compiled = run_reg.lower(*reg_args).compile()
+        reg_compile = time.perf_counter() - t2
+        after = jax.block_until_ready(reg_compiled(*reg_args))
+        # The fit's result and histories are kept; a phase that fails leaves its NaN code.
+        bad = after.result == int(RESULTS.nonfinite)
+        sol = sol._replace(positions=after.positions, closest=after.closest,
+                           result=jnp.where(bad, after.result, sol.result))
+    seconds = (time.perf_counter() - t1 - reg_compile) / n
+    record = {**record, "compile_seconds": t1 - t0 + reg_compile, "batch_size": n,
+              "devices": n_devices, "regularise_steps": steps_reg,
+              "regularise_beta": beta_reg, "reverse_samples": reverse,
+              "reverse_weight": params.reverse_weight,
+              "reverse_outward": bool(params.reverse_outward)}
     centred = (sol.positions - batch.centre[:, None]) / batch.scale[:, None, None]
     phi, metric = _angles(centred, jnp.asarray(dome.neighbours))
     fits = []
@@ -166,6 +222,78 @@ def _fit_batch(specimens, settings: SaiSettings, dome, search: str, spring: bool
             edge_variance=np.asarray(sol.edge_variance[i][:steps]),
             edge_cv=np.asarray(sol.edge_cv[i][:steps]), seconds=seconds, params=record))
     return fits
+
+
+@dataclasses.dataclass(frozen=True)
+class FitCoverage:
+    """Both directions of a fit's distance to its model, as fractions of the model's
+    bounding-box diagonal ``scale`` (:func:`fit_coverage`).
+
+    ``forward_mean``: mean distance of the fitted nodes to the model surface (what the fit
+    minimises, eq. 4.8 up to vertices vs triangles); ``coverage_mean``, ``coverage_p95``,
+    ``coverage_max``: mean, 95th percentile and maximum distance of points sampled uniformly
+    by area on the model surface to the fitted surface (large where the fit misses a
+    protrusion, e.g. a beak tip); ``fit_extent`` and ``model_extent`` (3,): the bounding
+    boxes' extents, model units."""
+
+    forward_mean: float
+    coverage_mean: float
+    coverage_p95: float
+    coverage_max: float
+    fit_extent: np.ndarray
+    model_extent: np.ndarray
+    scale: float
+
+
+def surface_samples(vertices: np.ndarray, triangles: np.ndarray, n_samples: int, *,
+                    seed: int = 0) -> np.ndarray:
+    """``n_samples`` points (n, 3) uniform by area on a triangle mesh: a face drawn with
+    probability proportional to its area, then uniform barycentric coordinates
+    (u, v) -> (1 - sqrt(u), sqrt(u) (1 - v), sqrt(u) v). Deterministic for a ``seed``."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(triangles, np.int64)
+    if n_samples < 1 or len(f) == 0:
+        raise ValueError(f"need n_samples >= 1 and a non-empty mesh, got {n_samples}, "
+                         f"{len(f)} triangles")
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    if not area.sum() > 0:
+        raise ValueError("the mesh has no area")
+    rng = np.random.default_rng(seed)
+    face = rng.choice(len(f), size=n_samples, p=area / area.sum())
+    su, w = np.sqrt(rng.random(n_samples)), rng.random(n_samples)
+    return ((1 - su)[:, None] * a[face] + (su * (1 - w))[:, None] * b[face]
+            + (su * w)[:, None] * c[face])
+
+
+def fit_coverage(fit_positions: np.ndarray, fit_triangles: np.ndarray,
+                 model_vertices: np.ndarray, model_triangles: np.ndarray, *,
+                 n_samples: int = 20000, seed: int = 0) -> FitCoverage:
+    """How well a fitted mesh (``fit_positions`` (n, 3), ``fit_triangles``, e.g. the dome's
+    cells fanned by :func:`~fowljax.core.dome.cell_triangles`, as in ``NAME.fit.ply``)
+    covers its model, both ways, by exact point-to-triangle distances (trimesh): nodes ->
+    model surface, and ``n_samples`` model-surface points (:func:`surface_samples`) ->
+    fitted surface. See :class:`FitCoverage`."""
+    import trimesh
+
+    fit_positions = np.asarray(fit_positions, np.float64)
+    model_vertices = np.asarray(model_vertices, np.float64)
+    if not np.isfinite(fit_positions).all():
+        raise ValueError("fit_positions has non-finite values")
+    scale = float(np.linalg.norm(np.ptp(model_vertices, axis=0))) if len(model_vertices) else 0
+    if not scale > 0:
+        raise ValueError("the model has no extent (an empty or one-point mesh)")
+    model = trimesh.Trimesh(model_vertices, model_triangles, process=False)
+    fitted = trimesh.Trimesh(fit_positions, fit_triangles, process=False)
+    forward = trimesh.proximity.closest_point(model, fit_positions)[1]
+    samples = surface_samples(model_vertices, model_triangles, n_samples, seed=seed)
+    back = trimesh.proximity.closest_point(fitted, samples)[1]
+    return FitCoverage(forward_mean=float(forward.mean()) / scale,
+                       coverage_mean=float(back.mean()) / scale,
+                       coverage_p95=float(np.percentile(back, 95)) / scale,
+                       coverage_max=float(back.max()) / scale,
+                       fit_extent=np.ptp(fit_positions, axis=0),
+                       model_extent=np.ptp(model_vertices, axis=0), scale=scale)
 
 
 def angle_colors(phi: np.ndarray, limit: float | None = None) -> np.ndarray:

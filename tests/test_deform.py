@@ -112,3 +112,125 @@ def test_edge_statistics_are_those_of_the_undirected_edges(bunny):
     assert len(lengths) == 3 * len(DOME.sphere) // 2
     np.testing.assert_allclose(sol.edge_variance[0], lengths.var(), rtol=1e-9)
     np.testing.assert_allclose(sol.edge_cv[0], lengths.std() / lengths.mean(), rtol=1e-9)
+
+
+def numpy_metric_deviation(p, neighbours):
+    """Mean |e - 1/3| of the metric parameters (barycentric coordinates of each node's
+    projection onto its neighbours' plane), by least squares in numpy."""
+    q = p[neighbours]  # (n, 3 neighbours, 3)
+    a = np.stack([q[:, 0] - q[:, 2], q[:, 1] - q[:, 2]], axis=2)  # (n, 3, 2)
+    ata = np.einsum("nki,nkj->nij", a, a)
+    atb = np.einsum("nki,nk->ni", a, p - q[:, 2])
+    e = np.linalg.solve(ata, atb[..., None])[..., 0]
+    metric = np.concatenate([e, 1 - e.sum(1, keepdims=True)], axis=1)
+    return np.abs(metric - 1 / 3).mean()
+
+
+def test_regularisation_phase_makes_the_fit_locally_regular_on_the_surface(max_head):
+    # Beyond the thesis (issue 6): after the fit, steps with the spring force off and a
+    # stronger internal force slide the nodes along the surface toward metric 1/3.
+    from fowljax.core.deform import regularise
+
+    dome = simplex_mesh(3)
+    model, _ = surface_model(max_head.vertices, max_head.triangles, rings=SAI.near_rings)
+    params = DeformParams.from_settings(SAI)
+    fit = jax.jit(deform, static_argnames=("max_steps",))(
+        model, jnp.asarray(dome.sphere), jnp.asarray(dome.neighbours), params, max_steps=400)
+    reg = jax.jit(regularise, static_argnames=("steps",))(
+        model, fit.positions, jnp.asarray(dome.neighbours), params, steps=300)
+    assert int(reg.steps) == 300 and int(reg.result) == RESULTS.max_steps_reached
+    before = numpy_metric_deviation(np.asarray(fit.positions), dome.neighbours)
+    after = numpy_metric_deviation(np.asarray(reg.positions), dome.neighbours)
+    assert after < 0.2 * before, (before, after)
+    err_fit, err_reg = _surface_error(max_head, fit), _surface_error(max_head, reg)
+    assert err_reg <= 1.1 * err_fit and err_reg <= 0.002, (err_fit, err_reg)
+
+
+def test_reverse_force_matches_a_numpy_loop():
+    from fowljax.core.deform import reverse_force
+
+    rng = np.random.default_rng(5)
+    n, s, threshold = 40, 300, 0.3
+    p = rng.normal(size=(3, n))
+    normal = rng.normal(size=(3, n))
+    normal /= np.linalg.norm(normal, axis=0)
+    samples = rng.normal(size=(3, s))
+    owner = rng.integers(0, n - 5, s)  # the last five nodes own no sample: no force
+    for outward in (0.0, 1.0):
+        got = np.asarray(jax.jit(reverse_force)(p, normal, samples, owner, threshold, outward))
+        ref = np.zeros((3, n))
+        for j in range(n):
+            total, count = np.zeros(3), 0
+            for k in np.flatnonzero(owner == j):
+                d = samples[:, k] - p[:, j]
+                dist = np.linalg.norm(d)
+                g = 1.0 if dist <= threshold else (threshold / dist) ** 2  # eq. 4.4
+                if d @ normal[:, j] > 0 or outward == 0:
+                    total += g * d
+                count += 1
+            ref[:, j] = total / max(count, 1)
+        np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-14)
+        assert not got[:, -5:].any()
+
+
+def test_reverse_force_has_finite_derivatives():
+    from fowljax.core.deform import reverse_force
+
+    # Reverse mode through the force, with a sample exactly on its node (|V - P| = 0).
+    rng = np.random.default_rng(2)
+    p = rng.normal(size=(3, 6))
+    normal = np.tile([[0.0], [0.0], [1.0]], (1, 6))
+    samples = np.concatenate([p[:, :1], rng.normal(size=(3, 9))], axis=1)
+    owner = np.array([0, 0, 1, 1, 2, 3, 3, 4, 5, 5])
+    grad = jax.grad(lambda x, y: jnp.sum(reverse_force(x, normal, y, owner, 0.3, 1.0) ** 2),
+                    argnums=(0, 1))(p, samples)
+    assert all(np.isfinite(np.asarray(g)).all() for g in grad)
+    # Forward mode through a whole fit (the loop's step count is dynamic: no reverse mode).
+    dome = simplex_mesh(2)
+    v, f = _sphere_with_spike()
+    model, _ = surface_model(v, f, rings=1)
+    params = DeformParams.from_settings(SAI)._replace(reverse_weight=1.0)
+
+    def positions(points):
+        return deform(model._replace(points=points), jnp.asarray(dome.sphere),
+                      jnp.asarray(dome.neighbours), params, max_steps=20, full_search_every=10,
+                      reverse_samples=256).positions
+
+    points = jnp.asarray(model.points)
+    value, tangent = jax.jit(lambda x, t: jax.jvp(positions, (x,), (t,)))(
+        points, jnp.asarray(rng.normal(size=points.shape)))
+    assert np.isfinite(np.asarray(value)).all() and np.isfinite(np.asarray(tangent)).all()
+    assert np.abs(np.asarray(tangent)).max() > 0
+
+
+def _sphere_with_spike():
+    import trimesh
+
+    s = trimesh.creation.icosphere(subdivisions=4, radius=1.0)
+    cone = trimesh.creation.cone(radius=0.25, height=1.6, sections=24,
+                                 transform=trimesh.transformations.rotation_matrix(
+                                     np.pi / 2, [0, 1, 0], [0, 0, 0]))
+    cone.apply_translation([0.6, 0, 0])
+    m = trimesh.util.concatenate([s, cone])
+    return np.asarray(m.vertices), np.asarray(m.faces)
+
+
+def test_reverse_force_reaches_the_bunny_s_ears(bunny):
+    # Beyond the thesis: the thesis's F_ext pulls each node to its closest model point, so
+    # the ears, closest to no node, are left out; model -> mesh pairs pull nodes onto them.
+    from fowljax.core.dome import cell_triangles
+    from fowljax.sai import fit_coverage
+
+    plain = _fit(bunny.vertices, bunny.triangles)
+    model, _ = surface_model(bunny.vertices, bunny.triangles, rings=SAI.near_rings)
+    params = DeformParams.from_settings(SAI)._replace(reverse_weight=1.0)
+    run = jax.jit(deform, static_argnames=("max_steps", "reverse_samples"))
+    rev = run(model, jnp.asarray(DOME.sphere), jnp.asarray(DOME.neighbours), params,
+              max_steps=1000, reverse_samples=8192)
+    tri = cell_triangles(DOME.cells)
+    c0, c1 = (fit_coverage(np.asarray(s.positions), tri, bunny.vertices, bunny.triangles,
+                           n_samples=20000) for s in (plain, rev))
+    assert np.isfinite(np.asarray(rev.positions)).all()
+    assert c1.forward_mean <= 0.002, c1.forward_mean  # still on the surface: 0.2 %
+    assert c1.coverage_p95 < 0.25 * c0.coverage_p95, (c0.coverage_p95, c1.coverage_p95)
+    assert c1.coverage_max < 0.75 * c0.coverage_max, (c0.coverage_max, c1.coverage_max)

@@ -17,15 +17,14 @@ from fowljax.core.simplex import simplex_angles
 
 
 def umeyama_aligned(x, y):
-    """x moved onto y by the least-squares similarity (Umeyama 1991), numpy."""
-    mx, my = x.mean(0), y.mean(0)
-    xc, yc = x - mx, y - my
-    u, s, vt = np.linalg.svd(yc.T @ xc / len(x))
-    d = np.ones(3)
-    d[-1] = np.sign(np.linalg.det(u @ vt))
-    r = u @ np.diag(d) @ vt
-    c = (s * d).sum() / (xc**2).sum(1).mean()
-    return c * xc @ r.T + my
+    """x moved onto y by the least-squares similarity (scipy's orthogonal Procrustes plus the
+    optimal scale); a mirror-image reconstruction is an error, not something to align away."""
+    from scipy.linalg import orthogonal_procrustes
+
+    xc, yc = x - x.mean(0), y - y.mean(0)
+    r, trace = orthogonal_procrustes(xc, yc)  # min |xc r - yc|, trace = sum of sing. values
+    assert np.linalg.det(r) > 0, "the reconstruction is mirrored"
+    return trace / np.sum(xc**2) * xc @ r + y.mean(0)
 
 
 def rms_percent(x, y):
@@ -194,16 +193,18 @@ def _real_errors(fits, method):
 
 @pytest.mark.heavy
 def test_least_squares_reconstruction_of_real_fits_from_angles_alone(real_fits):
-    # Measured at level 4 (RMS node distance after Umeyama, % of the diagonal): bunny 6.4,
-    # Max Planck 3.6, skulls 7.8-8.5. The fits are not locally regular (mean |e - 1/3|
-    # 0.06-0.16, 2-8 % of feet outside their triangle), which the angles alone cannot say.
+    # Measured at level 4 (RMS node distance after Umeyama, % of the diagonal). Plain fits
+    # (not locally regular: mean |e - 1/3| 0.06-0.12): bunny 8.2, Max Planck 3.5, skulls
+    # 8.6-8.8. With the regularisation phase (500 steps, mean |e - 1/3| 0.001-0.02): bunny
+    # 6.0, Max Planck 1.4, skulls 7.0-7.5 (experiments/reconstruction.py).
     errors = _real_errors(real_fits, "least_squares")
     assert max(errors.values()) < 10.0, errors
 
 
 @pytest.mark.heavy
-@pytest.mark.xfail(strict=True, reason="issue 6 asks <= 1 % of the diagonal; measured 3.6-8.5 "
-                   "% (least squares) and 6.6-21 % (thesis) on the current level-4 fits")
+@pytest.mark.xfail(strict=True, reason="issue 6 asks <= 1 % of the diagonal; measured on the "
+                   "regularised level-4 fits 1.4-7.5 % (least squares) and 1.5-6.2 % (thesis, "
+                   "4000 steps); met at level 3 (test_regularised_fit_...)")
 @pytest.mark.parametrize("method", ["thesis", "least_squares"])
 def test_reconstruction_of_real_fits_meets_one_percent(real_fits, method):
     errors = _real_errors(real_fits, method)
@@ -215,3 +216,56 @@ def test_settings_name_the_methods():
     assert s.method in ("thesis", "least_squares")
     with pytest.raises(ValueError):
         inverse_map(jnp.zeros(80), 1, method=dataclasses.replace(s, method="x").method)
+
+
+# --- a real mesh at level 3 (CI): the regularised forward fit comes back from its angles ---
+
+@pytest.fixture(scope="module")
+def max_planck_fits(data_dir):
+    """The Max Planck head fitted at level 3, plain and with the regularisation phase."""
+    from fowljax.io import load_mesh
+    from fowljax.sai import fit_sais
+
+    mesh = load_mesh(data_dir / "meshes" / "libigl_decimated-max.obj")
+    s = dataclasses.replace(load_settings().sai, dome_level=3, max_steps=400,
+                            precision="float64")
+    return {reg: fit_sais([("max", mesh)], s, regularise_steps=reg)[0] for reg in (0, 300)}
+
+
+def surface_rms_percent(x, fitted, level):
+    """RMS distance of x (aligned onto the fitted nodes) to the fitted simplex mesh's
+    surface (cells fanned into triangles; trimesh's exact point-to-triangle), % of the
+    fitted mesh's diagonal."""
+    import trimesh
+
+    from fowljax.core.dome import cell_triangles
+
+    a = umeyama_aligned(x, fitted)
+    mesh = trimesh.Trimesh(fitted, cell_triangles(simplex_mesh(level).cells), process=False)
+    d = trimesh.proximity.closest_point(mesh, a)[1]
+    return 100 * np.sqrt((d**2).mean()) / np.linalg.norm(np.ptp(fitted, axis=0))
+
+
+def test_regularised_fit_of_a_real_mesh_is_rebuilt_from_angles_alone(max_planck_fits):
+    # Issue 6: <= 1 % of the diagonal. Measured: plain fit 6.2 % (node) / 3.3 % (surface),
+    # regularised 0.56 % / 0.29 % (thesis iteration, 4000 steps).
+    errors = {}
+    for reg, fit in max_planck_fits.items():
+        sol = inverse_map(fit.phi, 3, method="thesis", max_steps=4000)
+        p = np.asarray(sol.positions)
+        errors[reg] = (rms_percent(p, fit.positions), surface_rms_percent(p, fit.positions, 3))
+    assert max(errors[300]) <= 1.0, errors
+    assert errors[0][0] > 3 * errors[300][0], errors  # the regularisation is what does it
+    dev = {reg: np.abs(fit.metric - 1 / 3).mean() for reg, fit in max_planck_fits.items()}
+    assert dev[300] < 0.05 * dev[0], dev
+
+
+@pytest.mark.slow
+def test_least_squares_rebuilds_the_regularised_real_fit(max_planck_fits):
+    # Measured 0.34 % (node) / 0.18 % (surface) of the diagonal.
+    fit = max_planck_fits[300]
+    sol = inverse_map(fit.phi, 3, method="least_squares", max_steps=100)
+    p = np.asarray(sol.positions)
+    assert int(sol.result) in (RESULTS.successful, RESULTS.max_steps_reached)
+    assert rms_percent(p, fit.positions) <= 1.0
+    assert surface_rms_percent(p, fit.positions, 3) <= 1.0

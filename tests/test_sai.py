@@ -173,3 +173,99 @@ def test_the_method_follows_the_settings_unless_given():
     assert settings_method(dataclasses.replace(sai, search="exact", gamma=0.0)) == "thesis"
     assert settings_method(dataclasses.replace(sai, search="fast", gamma=0.0)) == "fast"
     assert settings_method(dataclasses.replace(sai, search="exact")) == "spring"
+
+
+def _icosphere(subdivisions, radius):
+    s = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
+    return np.asarray(s.vertices), np.asarray(s.faces)
+
+
+def test_fit_coverage_of_a_sphere_inside_a_sphere_is_the_gap():
+    from fowljax.sai import fit_coverage
+
+    # Model: a sphere of radius 2; fit: a sphere of radius 1 inside it. Every model point x
+    # (|x| between the model's face-plane inradius and 2) is |x| - 1 or a little more from
+    # the fit (a polyhedron between its own inradius and 1): closed-form bounds.
+    mv, mf = _icosphere(5, 2.0)
+    fv, ff = _icosphere(3, 1.0)
+
+    def inradius(v, f):
+        n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+        return np.abs((n * v[f[:, 0]]).sum(1) / np.linalg.norm(n, axis=1)).min()
+
+    low, high = inradius(mv, mf) - 1.0, 2.0 - inradius(fv, ff)
+    cov = fit_coverage(fv, ff, mv, mf, n_samples=4000)
+    diag = np.linalg.norm(np.ptp(mv, axis=0))
+    assert cov.scale == pytest.approx(diag)
+    for x in (cov.coverage_mean, cov.coverage_p95, cov.coverage_max, cov.forward_mean):
+        assert low / diag <= x <= high / diag
+    assert high - low < 0.02  # the bounds are tight: the measure is the gap, 1, to 2 %
+    np.testing.assert_allclose(cov.fit_extent, np.ptp(fv, axis=0))
+    np.testing.assert_allclose(cov.model_extent, np.ptp(mv, axis=0))
+    # A fit equal to the model covers it exactly.
+    same = fit_coverage(mv, mf, mv, mf, n_samples=2000)
+    assert same.coverage_max < 1e-9 and same.forward_mean < 1e-9
+    with pytest.raises(ValueError, match="no extent"):
+        fit_coverage(fv, ff, np.zeros_like(mv), mf)
+    with pytest.raises(ValueError, match="non-finite"):
+        fit_coverage(np.full_like(fv, np.nan), ff, mv, mf)
+
+
+def test_fit_coverage_finds_a_missed_protrusion():
+    from fowljax.sai import fit_coverage
+
+    # A unit sphere with a spike to (3, 0, 0): a fit of the sphere alone misses the spike,
+    # whose tip is 2 from the fit; the forward measure (fit -> model) does not see it.
+    sv, sf = _icosphere(3, 1.0)
+    spike = trimesh.creation.cone(radius=0.2, height=2.5,
+                                  transform=trimesh.transformations.rotation_matrix(
+                                      np.pi / 2, [0, 1, 0], [0, 0, 0]))
+    spike.apply_translation([0.5, 0, 0])
+    model = trimesh.util.concatenate([trimesh.Trimesh(sv, sf), spike])
+    cov = fit_coverage(sv, sf, model.vertices, model.faces, n_samples=20000)
+    diag = np.linalg.norm(np.ptp(model.vertices, axis=0))
+    assert cov.forward_mean < 1e-9
+    assert cov.coverage_max * diag == pytest.approx(2.0, abs=0.15)  # samples near the tip
+    assert cov.coverage_p95 < 0.5 * cov.coverage_max
+    assert cov.model_extent[0] == pytest.approx(4.0, abs=0.02)
+    assert cov.fit_extent[0] == pytest.approx(2.0, abs=0.02)
+
+
+def test_surface_samples_are_uniform_by_area_and_on_the_faces():
+    from fowljax.sai import surface_samples
+
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [3, 0, 1], [0, 1, 1.0]])
+    f = np.array([[0, 1, 2], [3, 4, 5]])  # areas 1/2 and 3/2, in the planes z = 0 and z = 1
+    p = surface_samples(v, f, 20000, seed=3)
+    upper = p[:, 2] > 0.5
+    assert upper.mean() == pytest.approx(0.75, abs=4 * np.sqrt(0.75 * 0.25 / 20000))
+    lo, hi = p[~upper], p[upper]
+    assert (lo[:, :2] >= 0).all() and (lo[:, 0] + lo[:, 1] <= 1 + 1e-12).all()
+    assert (hi[:, :2] >= 0).all() and (hi[:, 0] / 3 + hi[:, 1] <= 1 + 1e-12).all()
+    np.testing.assert_array_equal(p, surface_samples(v, f, 20000, seed=3))
+    with pytest.raises(ValueError, match="n_samples"):
+        surface_samples(v, f, 0)
+
+
+def test_reverse_force_batch_equals_one_at_a_time_and_covers_better(finches):
+    from fowljax.core.dome import cell_triangles
+    from fowljax.sai import fit_coverage
+
+    # The fit phase only: the regularisation phase amplifies round-off (padding changes XLA's
+    # order of evaluation) to visibly different, equally good meshes.
+    plain = dataclasses.replace(FAST, regularise_steps=0)
+    rev = dataclasses.replace(plain, reverse_samples=2048, reverse_weight=1.0)
+    batch = fit_sais(finches, rev)
+    alone = fit_sais(finches[1:2], rev)[0]
+    assert batch[0].params["reverse_samples"] == 2048
+    np.testing.assert_allclose(batch[1].positions, alone.positions, rtol=0,
+                               atol=1e-4 * alone.scale)
+    tri = cell_triangles(simplex_mesh(3).cells)
+    for (name, mesh), fit, ref in zip(finches, batch, fit_sais(finches, plain)):
+        assert fit.ok and np.isfinite(fit.positions).all(), name
+        c = fit_coverage(fit.positions, tri, mesh.vertices, mesh.triangles, n_samples=5000)
+        c0 = fit_coverage(ref.positions, tri, mesh.vertices, mesh.triangles, n_samples=5000)
+        assert c.forward_mean < 0.005, name
+        # Measured: mean 0.47-0.51x, 95th percentile 0.20-0.61x the thesis force's.
+        assert c.coverage_mean < 0.7 * c0.coverage_mean, (name, c.coverage_mean, c0.coverage_mean)
+        assert c.coverage_p95 < 0.8 * c0.coverage_p95, (name, c.coverage_p95, c0.coverage_p95)

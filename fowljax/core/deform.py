@@ -11,6 +11,11 @@ the thesis's fast neighbourhood search (4.7.2) with an exact search every
 ``full_search_every`` steps; beyond the thesis they can be the closest points on the
 model's triangles rather than its vertices.
 
+Beyond the thesis, F_ext can also have a reverse, model -> mesh part (:func:`reverse_force`):
+F_ext pulls each node to its closest model point, so a thin protrusion that no node is
+closest to (a beak tip) is never reached; with ``reverse_samples`` model vertices each pulling
+its nearest node, it is.
+
 Everything runs in units of the model's bounding-box diagonal, centred on its barycentre, so
 one set of coefficients fits a 20 mm finch skull and a 200 mm bunny; positions are returned
 in the model's units, errors as fractions of the diagonal. :func:`deform` fits one model and
@@ -32,17 +37,20 @@ from .closest import (VertexFaces, closest_point_on_faces, near_sets, nearest_in
                       nearest_vertex, vertex_faces, with_sentinel)
 from ._safe import safe_div
 from ._vec import Vec3, norm3
-from .forces import external_force, spring_force
+from .forces import external_force, reverse_pull, spring_force
 from .simplex import simplex_node
 
 __all__ = ["DeformParams", "SurfaceModel", "DeformSolution", "surface_model", "stack_models",
-           "deform"]
+           "deform", "regularise", "reverse_force", "reverse_samples_of", "node_near_sets"]
 
 
 class DeformParams(NamedTuple):
     """Coefficients of eq. 4.7 / 4.13 (lengths in units of the model's diagonal).
     ``spring_normal``: 1 applies eq. 4.12 as it stands; 0 keeps only the spring force's
-    component tangent to the surface (beyond the thesis)."""
+    component tangent to the surface (beyond the thesis). ``reverse_weight``: weight of the
+    reverse external force (beyond the thesis; :func:`deform`'s ``reverse_samples``), 0
+    off; ``reverse_outward``: 1 lets only model points outside the mesh pull, 0 all;
+    ``reverse_threshold``: its D in G (1: no decay within the unit diagonal)."""
 
     alpha: float
     beta: float
@@ -52,6 +60,9 @@ class DeformParams(NamedTuple):
     distance_threshold: float
     stop_error: float
     spring_normal: float
+    reverse_weight: float = 0.0
+    reverse_outward: float = 1.0
+    reverse_threshold: float = 1.0
 
     @classmethod
     def from_settings(cls, sai, *, spring: bool = True) -> "DeformParams":
@@ -60,7 +71,8 @@ class DeformParams(NamedTuple):
         return cls(alpha=sai.alpha, beta=sai.beta, gamma=sai.gamma if spring else 0.0,
                    damping=sai.damping, spring_constant=sai.spring_constant,
                    distance_threshold=sai.distance_threshold, stop_error=sai.stop_error,
-                   spring_normal=0.0 if sai.spring_tangential else 1.0)
+                   spring_normal=0.0 if sai.spring_tangential else 1.0,
+                   reverse_weight=sai.reverse_weight)
 
 
 class SurfaceModel(NamedTuple):
@@ -174,6 +186,7 @@ class _State(NamedTuple):
     p: Array
     p_prev: Array
     nearest: Array
+    owner: Array
     step: Array
     done: Array
     result: Array
@@ -191,13 +204,62 @@ def _closest_points(model: SurfaceModel, p, nearest, closest_point: str):
     return jnp.take(model.points.T, nearest, axis=1, mode="clip")
 
 
+def reverse_samples_of(model: SurfaceModel, n_samples: int) -> Float[Array, "3 s"]:
+    """A fixed, evenly strided subset of ``n_samples`` of the model's real vertices, (3, s)
+    (vertex floor(i c / s) of the c real ones; repeats where c < s). Static shape under
+    ``vmap`` over padded models."""
+    count = jnp.sum(model.mask).astype(model.points.dtype)
+    idx = jnp.floor(jnp.arange(n_samples, dtype=model.points.dtype) * (count / n_samples))
+    return jnp.take(model.points, idx.astype(jnp.int32), axis=0, mode="clip").T
+
+
+def node_near_sets(neighbours: Int[Array, "n 3"]) -> Int[Array, "n 13"]:
+    """Each node, its three neighbours and their neighbours (with repeats): the near sets
+    of the reverse search over the simplex mesh."""
+    two = jnp.take(neighbours, neighbours, axis=0).reshape(neighbours.shape[0], 9)
+    return jnp.concatenate([jnp.arange(neighbours.shape[0], dtype=neighbours.dtype)[:, None],
+                            neighbours, two], axis=1)
+
+
+def reverse_force(p: Float[Array, "3 n"], normal: Float[Array, "3 n"],
+                  samples: Float[Array, "3 s"], owner: Int[Array, " s"], threshold,
+                  outward) -> Float[Array, "3 n"]:
+    """Beyond the thesis: the reverse external force, model -> mesh (two-way closest points,
+    as in bidirectional ICP / bidirectional deformable models). Every model sample V_s pulls
+    its nearest node P_j (``owner``) by :func:`~fowljax.core.forces.reverse_pull`, and each
+    node takes the mean of its samples' pulls:
+
+        F_rev,j = sum_{s: owner(s) = j} w_s G(|V_s - P_j| / D) (V_s - P_j) / n_j,
+
+    n_j the node's sample count (no samples, no force), w_s the outward gate. A protrusion
+    that no node is closest to (a beak tip, an ear) still has model points whose nearest
+    node it pulls out, where F_ext alone leaves it. (3, n) positions and normals,
+    (3, s) samples; scattered with a segment sum (static shapes)."""
+    n = p.shape[1]
+    soa = functools.partial(jax.vmap, in_axes=(-1, -1, -1, None, None), out_axes=-1)
+    pulls = soa(reverse_pull)(jnp.take(p, owner, axis=1, mode="clip"), samples,
+                              jnp.take(normal, owner, axis=1, mode="clip"), threshold, outward)
+    # One scatter of (pull, 1) rows: the sums and the counts together.
+    rows = jnp.concatenate([pulls, jnp.ones((1, owner.shape[0]), p.dtype)]).T
+    total = jax.ops.segment_sum(rows, owner, num_segments=n).T
+    return total[:3] / jnp.maximum(total[3], 1.0)
+
+
 def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Array, "n 3"],
            params: DeformParams, *, max_steps: int = 1000, search: str = "fast",
-           full_search_every: int = 100, closest_point: str = "vertex") -> DeformSolution:
+           full_search_every: int = 100, closest_point: str = "vertex",
+           initial: Float[Array, "n 3"] | None = None,
+           reverse_samples: int = 0) -> DeformSolution:
     """Fit the 2-simplex mesh (unit ``sphere`` positions, ``neighbours``) onto one ``model``
     by eq. 4.7 (see the module docstring). ``search`` is ``"exact"`` (a full nearest-vertex
     search every step, the thesis's conventional method) or ``"fast"`` (4.7.2);
-    ``closest_point`` is ``"vertex"`` (the thesis) or ``"triangle"``.
+    ``closest_point`` is ``"vertex"`` (the thesis) or ``"triangle"``. ``initial`` (n, 3,
+    model units): start from these positions (at rest) instead of the enclosing sphere.
+    ``reverse_samples`` > 0 adds ``params.reverse_weight`` times :func:`reverse_force`
+    from that many model vertices (:func:`reverse_samples_of`) to F_ext; their nearest
+    nodes come from an exact search at every full search and, between, from a search of
+    each previous nearest node's near set (:func:`node_near_sets`); ``search="exact"``
+    searches exactly every step.
 
     Inside the loop positions are (3, n), coordinates first, and the per-node kernels are
     lifted with ``vmap(..., in_axes=-1)``, so every update is one elementwise pass over the
@@ -210,16 +272,21 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
     points_t = with_sentinel(points)
     near = jnp.minimum(model.near, m_pad)
     radius = 1.02 * jnp.sqrt(jnp.max(jnp.where(mask, jnp.sum(points**2, axis=1), 0.0)))
-    p0 = (sphere * radius).T
+    p0 = (sphere * radius).T if initial is None else ((initial - model.centre) / model.scale).T
+    p0 = p0.astype(points.dtype)
     n_nodes = sphere.shape[0]
     nb = [neighbours[:, j] for j in range(3)]
     zeros = jnp.zeros(max_steps, points.dtype)
-    init = _State(p0, p0, jnp.zeros(n_nodes, jnp.int32), jnp.asarray(0), jnp.asarray(False),
+    n_rev = max(int(reverse_samples), 1)
+    samples = reverse_samples_of(model, n_rev) if reverse_samples else None
+    node_near = node_near_sets(neighbours) if reverse_samples else None
+    init = _State(p0, p0, jnp.zeros(n_nodes, jnp.int32), jnp.zeros(n_rev, jnp.int32),
+                  jnp.asarray(0), jnp.asarray(False),
                   jnp.asarray(int(RESULTS.max_steps_reached)), zeros, zeros, zeros, zeros)
     a, b, c, k = params.alpha, params.beta, params.gamma, params.damping
     soa = functools.partial(jax.vmap, in_axes=-1, out_axes=-1)
 
-    def step(s: _State, nearest) -> _State:
+    def step(s: _State, nearest, owner) -> _State:
         m = _closest_points(model, s.p, nearest, closest_point)
         d = s.p - m
         dist = jnp.sqrt(jnp.sum(d * d, axis=0))  # NaN stays NaN (norm3 would hide it)
@@ -230,6 +297,10 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
         node = soa(simplex_node)(s.p, *q)
         f_ext = soa(external_force, in_axes=(-1, -1, -1, None))(s.p, m, node.normal,
                                                                 params.distance_threshold)
+        if reverse_samples:
+            f_ext = f_ext + params.reverse_weight * reverse_force(
+                s.p, node.normal, samples, owner, params.reverse_threshold,
+                params.reverse_outward)
         f_int = node.barycentre - node.foot
         f_spring = soa(spring_force, in_axes=(-1, -1, -1, -1, None, None))(
             s.p, *q, rest, params.spring_constant)
@@ -244,7 +315,7 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
         moved = ~converged & finite
         new = _State(
             p=jnp.where(moved, p_new, s.p), p_prev=jnp.where(moved, s.p, s.p_prev),
-            nearest=nearest, step=s.step + moved.astype(s.step.dtype),
+            nearest=nearest, owner=owner, step=s.step + moved.astype(s.step.dtype),
             done=converged | ~finite,
             result=jnp.where(converged, int(RESULTS.successful),
                              jnp.where(finite, s.result, int(RESULTS.nonfinite))),
@@ -257,19 +328,27 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
     def full_search(p):
         return nearest_vertex(p.T, points, mask)[0]
 
+    def full_reverse_search(p):
+        if not reverse_samples:
+            return jnp.zeros(n_rev, jnp.int32)
+        return jnp.minimum(nearest_vertex(samples.T, p.T)[0], n_nodes - 1)
+
     def epoch(s: _State) -> _State:
-        nearest = full_search(s.p)
+        nearest, owner = full_search(s.p), full_reverse_search(s.p)
 
         def inner(_, carry):
-            s, nearest = carry
+            s, nearest, owner = carry
             if search == "exact":
-                nearest = full_search(s.p)
-            s = step(s, nearest)
+                nearest, owner = full_search(s.p), full_reverse_search(s.p)
+            s = step(s, nearest, owner)
             if search == "fast":
                 nearest = nearest_in_near_sets(points_t, near, s.p, s.nearest)
-            return s, nearest
+                if reverse_samples:
+                    owner = nearest_in_near_sets(with_sentinel(s.p.T), node_near, samples,
+                                                 s.owner)
+            return s, nearest, owner
 
-        s, _ = jax.lax.fori_loop(0, full_search_every, inner, (s, nearest))
+        s, _, _ = jax.lax.fori_loop(0, full_search_every, inner, (s, nearest, owner))
         return s
 
     final = jax.lax.while_loop(lambda s: ~s.done & (s.step < max_steps), epoch, init)
@@ -279,3 +358,26 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
         positions=final.p.T * scale + centre, closest=m.T * scale + centre, steps=final.step,
         result=final.result, error_mean=final.error_mean, error_sum=final.error_sum,
         edge_variance=final.edge_variance, edge_cv=final.edge_cv)
+
+
+def regularise(model: SurfaceModel, positions: Float[Array, "n 3"],
+               neighbours: Int[Array, "n 3"], params: DeformParams, *, steps: int = 500,
+               beta: float = 0.5, search: str = "fast", full_search_every: int = 100,
+               closest_point: str = "vertex", reverse_samples: int = 0) -> DeformSolution:
+    """A final regularisation phase after a fit (beyond the thesis): ``steps`` steps of eq.
+    4.7 from the fitted ``positions`` (model units) with the spring force off (gamma = 0),
+    the internal force at ``beta`` and no stop rule.
+
+    F_int = G - Q (eq. 4.5) lies in the plane of a node's neighbours and F_ext (eq. 4.3) along
+    its normal, so the nodes slide along the surface toward local regularity (metric
+    parameters 1/3) while F_ext keeps them on it. The SAI presumes a locally regular mesh
+    (SPEC 3.5): only then do the simplex angles alone determine the shape. The spring force
+    evens the edge lengths instead, a different regularity that the angles do not encode.
+    The result is ``max_steps_reached`` (or ``nonfinite``) by construction; the histories are
+    those of the phase. ``reverse_samples``: as in :func:`deform` (the reverse force keeps
+    the nodes on protrusions while the internal force evens them out)."""
+    reg = params._replace(beta=beta, gamma=0.0, stop_error=0.0)
+    return deform(model, jnp.zeros_like(positions), neighbours, reg, max_steps=steps,
+                  search=search, full_search_every=full_search_every,
+                  closest_point=closest_point, initial=positions,
+                  reverse_samples=reverse_samples)

@@ -9,7 +9,7 @@ from jaxtyping import Array, Float
 
 from ._safe import safe_div, safe_norm
 
-__all__ = ["g_weight", "external_force", "internal_force", "spring_force"]
+__all__ = ["g_weight", "external_force", "internal_force", "spring_force", "reverse_pull"]
 
 
 def g_weight(x: Array) -> Array:
@@ -38,3 +38,17 @@ def spring_force(p: Float[Array, "3"], p1: Float[Array, "3"], p2: Float[Array, "
     d = jnp.stack([p1, p2, p3]) - p
     length = safe_norm(d, axis=-1, keepdims=True)
     return stiffness * jnp.sum((length - rest_length) * safe_div(d, length), axis=0)
+
+
+def reverse_pull(p: Float[Array, "3"], sample: Float[Array, "3"], normal: Float[Array, "3"],
+                 threshold, outward) -> Float[Array, "3"]:
+    """Beyond the thesis: the pull of one model point V on its nearest node P (the reverse,
+    model -> mesh pairing of two-way closest points), G(|V - P| / D) (V - P) with G of eq.
+    4.4. With ``outward`` = 1 only a point outside the node's tangent plane pulls
+    ((V - P) . N > 0, N the outward normal), so inner surfaces do not draw the mesh in;
+    ``outward`` = 0: every point. Unlike eq. 4.3 the pull is not projected on N: a node
+    must also slide along the surface into a protrusion. :func:`fowljax.core.deform.
+    reverse_force` averages the pulls of each node's points."""
+    d = sample - p
+    gate = jnp.where(jnp.dot(d, normal) > 0, 1.0, 1.0 - outward)
+    return gate * g_weight(safe_norm(d) / threshold) * d

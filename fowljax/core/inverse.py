@@ -120,9 +120,9 @@ class _ThesisState(NamedTuple):
 
 def inverse_thesis(phi: Float[Array, " n"], neighbours: Int[Array, "n 3"],
                    sphere: Float[Array, "n 3"], metric: Float[Array, "n 3"] | None = None, *,
-                   max_steps: int = 2000, tolerance: float = 1e-6, alpha: float = 0.2,
-                   beta: float = 0.3, damping: float = 0.5,
-                   max_height: float = 1.0) -> InverseSolution:
+                   max_steps: int = 2000, tolerance: float = 1e-6, alpha: float = 0.4,
+                   beta: float = 0.5, damping: float = 0.5,
+                   max_height: float = 1.0, ramp_steps: int = 0) -> InverseSolution:
     """The thesis's iteration (module docstring), from the dome ``sphere``.
 
     P(t) = P(t-1) + (1 - k)(P(t-1) - P(t-2)) + beta (Q* - Q) + alpha (t* - t) N, with Q*
@@ -131,27 +131,35 @@ def inverse_thesis(phi: Float[Array, " n"], neighbours: Int[Array, "n 3"],
     the RMS node displacement of a step falls below ``tolerance`` mean edge lengths. The
     target height is clipped to +/- ``max_height`` r (|phi| near pi asks for a needle, and
     one such node would otherwise throw its neighbours far off). Non-finite targets are not
-    run (``degenerate_input``, the dome returned)."""
+    run (``degenerate_input``, the dome returned). ``ramp_steps`` > 0 (beyond the thesis):
+    the target angles move linearly from the dome's to ``phi`` over the first ``ramp_steps``
+    steps (a homotopy; measured on a level-4 skull fit 5.2 % instead of 7.0 %, no gain on the
+    bunny, so off by default). Defaults alpha = 0.4, beta = 0.5 reach in 4000 steps what
+    0.2, 0.3 reach in 8000 (regularised Max Planck fit, level 4: 0.62 % of the diagonal)."""
     n = sphere.shape[0]
     metric = jnp.full((n, 3), 1.0 / 3.0) if metric is None else metric
     bad = _nonfinite(phi, metric)
     phi, metric = _finite(phi, metric)
     edge = _mean_edge(sphere, neighbours)
 
-    def forces(p):
+    phi0 = simplex_angles(sphere, neighbours).phi
+
+    def forces(p, step):
         node = simplex_angles(p, neighbours)
+        tau = jnp.minimum(1.0, (step + 1.0) / max(ramp_steps, 1))
+        target = phi0 + tau * (phi - phi0)
         foot_target = _target_foot(metric, p[neighbours])
         l_target = jnp.linalg.norm(foot_target - node.circumcentre, axis=-1)
-        t_target = jnp.clip(height_from_angle(phi, node.r, l_target), -max_height * node.r,
+        t_target = jnp.clip(height_from_angle(target, node.r, l_target), -max_height * node.r,
                             max_height * node.r)
         return beta * (foot_target - node.foot) + alpha * (t_target - node.t)[:, None] * node.normal
 
     def body(s: _ThesisState) -> _ThesisState:
-        p_new = s.p + (1.0 - damping) * (s.p - s.p_prev) + forces(s.p)
+        p_new = s.p + (1.0 - damping) * (s.p - s.p_prev) + forces(s.p, s.step)
         p_new, p_old = _regauge(p_new, s.p, neighbours, edge)
         move = jnp.sqrt(jnp.mean(jnp.sum((p_new - p_old) ** 2, axis=-1))) / edge
         finite = jnp.all(jnp.isfinite(p_new))
-        converged = finite & (move < tolerance)
+        converged = finite & (move < tolerance) & (s.step >= ramp_steps)
         return _ThesisState(
             p=jnp.where(finite, p_new, s.p), p_prev=jnp.where(finite, p_old, s.p_prev),
             step=s.step + 1, done=converged | ~finite,
