@@ -337,7 +337,7 @@ def _stage_scan(ctx: _Context) -> None:
 
 
 def _stage_align(ctx: _Context) -> None:
-    from .align import align_views
+    from .align import align_views, pose_differences
     from .io.rangefile import read_conf, write_conf
     from .scan import read_scan
 
@@ -350,6 +350,14 @@ def _stage_align(ctx: _Context) -> None:
         info = {"iterations": int(result.iterations), "result": int(result.result),
                 "residual_rms": float(np.mean(result.residuals)),
                 "pairwise_residual_rms": float(np.mean(result.pairwise_residuals))}
+        true = ctx.diagnostics.get(s.name, {}).get("scan", {}).get("true_poses")
+        if true is not None:  # the virtual rig knows the truth: audit the alignment
+            deg, shift = pose_differences(result.poses, np.asarray(true))
+            start, _ = pose_differences(conf.poses, np.asarray(true))
+            info.update({"pose_error_median_deg": float(np.median(deg[1:])),
+                         "pose_error_max_deg": float(deg.max()),
+                         "pose_shift_median": float(np.median(shift[1:])),
+                         "nominal_error_max_deg": float(start.max())})
         return [path], info
 
     _per_specimen(ctx, "align", _align_key, work, "scan")
@@ -372,6 +380,15 @@ def _stage_merge(ctx: _Context) -> None:
 
     _per_specimen(ctx, "merge", _merge_key, work, "align")
     ctx.merged = {}
+    columns = {"scan": ("views", "retries"),
+               "align": ("iterations", "residual_rms", "nominal_error_max_deg",
+                         "pose_error_median_deg", "pose_error_max_deg"),
+               "merge": ("vertices", "triangles", "fragments_dropped")}
+    rows = [{"name": s.name, **{f"{stage}_{k}": ctx.diagnostics.get(s.name, {}).get(
+        stage, {}).get(k) for stage, keys in columns.items() for k in keys}}
+            for s in ctx.cohort]
+    write_csv(ctx.out / "scan.csv", rows,
+              ["name"] + [f"{stage}_{k}" for stage, keys in columns.items() for k in keys])
 
 
 def _load_merged(ctx: _Context) -> None:
@@ -450,7 +467,7 @@ def _stage_section(ctx: _Context) -> None:
 def _stage_sai(ctx: _Context) -> None:
     """Fit every specimen's SAI in batches of ``sai.batch_size`` (one jitted, vmapped call
     each); each finished specimen is committed at once, so an interrupted stage resumes."""
-    from .sai import fit_sais, write_sai_outputs
+    from .sai import convergence_picture, fit_sais, write_sai_outputs
 
     settings = ctx.settings.sai
     store = ctx.store("sai")
@@ -486,6 +503,11 @@ def _stage_sai(ctx: _Context) -> None:
             for name in (s.name for s in specimens)]
     write_csv(ctx.out / "sai.csv", rows,
               ["name", "result", "steps", "error_mean", "edge_cv", "seconds"])
+    groups = dict(zip(ctx.cohort.names, ctx.cohort.groups))
+    done = [s.name for s in specimens if store.done(s.name, keys[s.name])]
+    if done:
+        convergence_picture(store.root, done, [groups[n] for n in done],
+                            store.root / "convergence.png")
     ctx.stages["sai"] = counts
     ctx.log(f"sai: {counts['done']} fitted, {counts['reused']} reused, {counts['failed']} "
             f"failed (dome level {settings.dome_level}); wrote {store.root}")

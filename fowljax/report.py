@@ -37,6 +37,12 @@ class Section:
 SECTIONS = (
     Section("Cohort", "The specimens, their groups and mesh facts (size: cube root of the "
             "volume).", tables=("meshes.csv",)),
+    Section("Scan, alignment, merging (thesis ch. 2)",
+            "Per specimen: views captured and line retries; the alignment's multi-view "
+            "iterations, RMS point-to-plane residual (data units) and, for the virtual rig, "
+            "the largest start error of the nominal poses and the median and largest pose "
+            "error after alignment (degrees, relative to the fixed view); the merged mesh.",
+            tables=("scan.csv",)),
     Section("Profile curves (thesis 3.1.1-3.1.3)",
             "Each specimen's characteristic plane (rule and mirror-asymmetry scores of the "
             "three PCA planes), mid-sagittal section, outer profile, horizontal line and "
@@ -59,7 +65,9 @@ SECTIONS = (
     Section("Spherical Attribute Images (thesis 4.3, 4.8.1)",
             "Each specimen's fitted 2-simplex mesh and its SAI sphere coloured by simplex "
             "angle (red convex, blue concave); steps and final errors as fractions of the "
-            "bounding-box diagonal.", tables=("sai.csv",), figures=("sai/*.sai.png",)),
+            "bounding-box diagonal; the deformation curves of every fit (Fig. 4.17-4.20 for "
+            "this run's method; experiments/deformation_methods.py compares the four).",
+            tables=("sai.csv",), figures=("sai/convergence.png", "sai/*.sai.png")),
     Section("SAI comparison (thesis 4.4, 4.8.2, Fig. 4.21)",
             "All pairs of SAIs matched over the 3n node correspondences (then a continuous "
             "rotation refinement); the tree of the distance matrix (UPGMA), and PCA with "

@@ -33,11 +33,11 @@ from .core.deform import DeformParams, deform, regularise, stack_models
 from .core.dome import cell_triangles, simplex_mesh
 from .core.simplex import simplex_angles
 from .io import save_mesh
-from .io.saifile import save_sai
+from .io.saifile import load_sai, save_sai
 from .mesh import Mesh
 
 __all__ = ["METHODS", "SaiFit", "FitCoverage", "settings_method", "fit_sais", "fit_coverage",
-           "surface_samples", "write_sai_outputs", "angle_colors"]
+           "surface_samples", "write_sai_outputs", "angle_colors", "convergence_picture"]
 
 # method -> (search, spring force on)
 METHODS = {"thesis": ("exact", False), "spring": ("exact", True), "fast": ("fast", False),
@@ -349,3 +349,33 @@ def _picture(fit: SaiFit, dome, faces, colors, path: Path) -> Path:
     fig.savefig(path, dpi=80)
     plt.close(fig)
     return path
+
+
+def convergence_picture(sai_dir: str | Path, names: list[str], groups: list[str],
+                        path: str | Path) -> Path:
+    """The run's deformation curves (the thesis's Fig. 4.17-4.20 for its one method): the
+    mean node-to-model distance and the coefficient of variation of the edge lengths against
+    the step, one line per specimen (``NAME.sai.npz`` in ``sai_dir``), coloured by group."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    order = sorted(set(groups))
+    colours = {g: plt.get_cmap("tab10")(i % 10) for i, g in enumerate(order)}
+    fig, (ax_e, ax_v) = plt.subplots(1, 2, figsize=(11, 4))
+    for name, group in zip(names, groups):
+        sai = load_sai(Path(sai_dir) / f"{name}.sai.npz")
+        steps = np.arange(1, len(sai["error_mean"]) + 1)
+        ax_e.semilogy(steps, sai["error_mean"], color=colours[group], lw=0.8)
+        ax_v.plot(steps, sai["edge_cv"], color=colours[group], lw=0.8)
+    ax_e.set(xlabel="step", ylabel="mean distance to the model (of the diagonal)",
+             title="external error")
+    ax_v.set(xlabel="step", ylabel="edge-length CV", title="regularity")
+    for g in order:
+        ax_v.plot([], [], color=colours[g], label=g)
+    ax_v.legend(fontsize=8, frameon=False)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return Path(path)

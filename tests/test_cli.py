@@ -94,7 +94,8 @@ def test_run_on_a_folder_with_a_corrupt_mesh_names_it_and_exits_1(data_dir, tmp_
     (folder / "T.BicolorB.stl").write_bytes(b"solid broken\nfacet normal 0 0 1\n")
     config = tmp_path / "quick.toml"
     config.write_text("[section]\nbootstrap_replicates = 20\n"
-                      "[sai]\ndome_level = 2\nmax_steps = 100\n[inverse]\nmax_steps = 200\n")
+                      "[sai]\ndome_level = 2\nmax_steps = 100\nregularise_steps = 50\n"
+                      "[inverse]\nmax_steps = 200\n")
     code = main(["run", "--specimens", str(folder), "--group-by", "species",
                  "-o", str(tmp_path / "out"), "--config", str(config)])
     captured = capsys.readouterr()

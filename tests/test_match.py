@@ -85,9 +85,21 @@ def synthetic(data_dir):
     return {f.name: f for f in fits}, r
 
 
-def test_resampled_copy_is_matched_with_its_rotation_and_the_exhaustive_best(synthetic):
-    fits, _ = synthetic
-    phi = fits["bunny"].phi
+@pytest.fixture(scope="module")
+def plain_bunny_phi(data_dir):
+    """The bunny's SAI from the thesis's plain fit (no regularisation phase), level 3. The
+    regularised fit's SAI is smoother: at 1280 nodes its best proper and improper
+    candidates against a resampled mirror copy are 0.7 % apart (0.2037 / 0.2022), so the
+    resampling noise decides between them; the plain fit's are 2 % apart."""
+    from fowljax.io import load_mesh
+    from fowljax.sai import fit_sais
+
+    s = dataclasses.replace(load_settings().sai, dome_level=LEVEL, regularise_steps=0)
+    return fit_sais([("bunny", load_mesh(data_dir / "meshes" / "libigl_bunny.off"))], s)[0].phi
+
+
+def test_resampled_copy_is_matched_with_its_rotation_and_the_exhaustive_best(plain_bunny_phi):
+    phi = plain_bunny_phi
     d = simplex_mesh(LEVEL)
     r = Rotation.random(random_state=1).as_matrix()
     for t_true, mirror in ((r, False), (r @ M.MIRROR, True)):

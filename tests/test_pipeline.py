@@ -2,6 +2,7 @@
 the report (checked in a real browser), and a small cohort end to end, interrupted and
 resumed."""
 
+import csv
 import io
 import json
 import os
@@ -115,7 +116,8 @@ def _mini_configs(tmp_path):
     (tmp_path / "mini.toml").write_text(
         "[scan]\nimage_width = 320\nimage_height = 240\n"
         "[section]\nbootstrap_replicates = 50\n"
-        "[sai]\ndome_level = 2\nmax_steps = 150\n[run]\nsai_batch_size = 2\n")
+        "[sai]\ndome_level = 2\nmax_steps = 150\nregularise_steps = 100\n"
+        "[run]\nsai_batch_size = 2\n")
     return tmp_path / "cohort.toml", tmp_path / "mini.toml"
 
 
@@ -142,14 +144,14 @@ def test_killed_run_resumes_without_redoing_finished_specimens(tmp_path, float32
     spec, config = _mini_configs(tmp_path)
     settings = load_settings(config)
     reference = run(settings, tmp_path / "whole", cohort_spec=spec, scan=False,
-                    progress="quiet", log=lambda *a: None)
+                    stages=("sai",), progress="quiet", log=lambda *a: None)
     assert not reference.failures
 
     out = tmp_path / "killed"
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     proc = subprocess.Popen([sys.executable, "-m", "fowljax", "run", "-o", str(out),
                              "--config", str(config), "--cohort-spec", str(spec),
-                             "--no-scan"],
+                             "--no-scan", "--stages", "sai"],
                             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     done = out / "sai" / ".done"
     deadline = time.monotonic() + 300
@@ -163,8 +165,8 @@ def test_killed_run_resumes_without_redoing_finished_specimens(tmp_path, float32
 
     logged = []
     t0 = time.perf_counter()
-    resumed = run(settings, out, cohort_spec=spec, scan=False, progress="quiet",
-                  log=logged.append)
+    resumed = run(settings, out, cohort_spec=spec, scan=False, stages=("sai",),
+                  progress="quiet", log=logged.append)
     seconds = time.perf_counter() - t0
     assert not resumed.failures
     line = next(s for s in logged if s.startswith("sai:"))
@@ -191,6 +193,14 @@ def test_main_job_end_to_end_writes_every_stage_and_a_report_that_loads(tmp_path
     # The built-in cohort runs the whole thesis pipeline: virtual scans, alignment, merging.
     assert len(list((out / "scan" / "gifu01").glob("view*.ply"))) == 11
     assert len(list((out / "merge").glob("*.ply"))) == 10
+    with open(out / "scan.csv") as f:  # the alignment audited against the rig's true poses
+        scan = list(csv.DictReader(f))
+    assert len(scan) == 10
+    for row in scan:
+        assert float(row["align_nominal_error_max_deg"]) > 1.0, row  # the turntable error
+        assert float(row["align_pose_error_max_deg"]) < 0.5, row
+        assert int(row["merge_triangles"]) > 1000 and row["scan_views"] == "11", row
+    assert (out / "sai" / "convergence.png").is_file()
     for feature in ("heights", "curvatures"):
         for name in ("pca.csv", "variance.csv", "tree.nwk", "dendrogram.png"):
             assert (out / "section" / feature / name).is_file(), (feature, name)
