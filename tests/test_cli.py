@@ -97,7 +97,8 @@ def test_run_on_a_folder_with_a_corrupt_mesh_names_it_and_exits_1(data_dir, tmp_
                       "[sai]\ndome_level = 2\nmax_steps = 100\nregularise_steps = 50\n"
                       "[inverse]\nmax_steps = 200\n")
     code = main(["run", "--specimens", str(folder), "--group-by", "species",
-                 "-o", str(tmp_path / "out"), "--config", str(config)])
+                 "-o", str(tmp_path / "out"), "--config", str(config),
+                 "--stages", "section,report"])  # the whole chain: test_pipeline
     captured = capsys.readouterr()
     assert code == 1
     assert "T.BicolorB.stl" in captured.out and "FAILED" in captured.out
