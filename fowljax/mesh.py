@@ -22,7 +22,8 @@ from .errors import (
     NoTrianglesError,
 )
 
-__all__ = ["Mesh", "MeshInfo", "mesh_from_arrays", "mesh_info", "face_areas", "edges_unique",
+__all__ = ["Mesh", "MeshInfo", "mesh_from_arrays", "mesh_info", "face_areas", "surface_samples",
+           "edges_unique",
            "face_components", "unique_rows"]
 
 
@@ -64,6 +65,26 @@ def face_areas(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """Area of every triangle, (F,)."""
     a, b, c = (vertices[triangles[:, i]] for i in range(3))
     return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+
+
+def surface_samples(vertices: np.ndarray, triangles: np.ndarray, n_samples: int, *,
+                    seed: int = 0) -> np.ndarray:
+    """``n_samples`` points (n, 3) uniform by area on a triangle mesh: a face drawn with
+    probability proportional to its area, then uniform barycentric coordinates
+    (u, v) -> (1 - sqrt(u), sqrt(u) (1 - v), sqrt(u) v). Deterministic for a ``seed``."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(triangles, np.int64)
+    if n_samples < 1 or len(f) == 0:
+        raise ValueError(f"need n_samples >= 1 and a non-empty mesh, got {n_samples}, "
+                         f"{len(f)} triangles")
+    area = face_areas(v, f)
+    if not area.sum() > 0:
+        raise ValueError("the mesh has no area")
+    rng = np.random.default_rng(seed)
+    face = rng.choice(len(f), size=n_samples, p=area / area.sum())
+    su, w = np.sqrt(rng.random(n_samples)), rng.random(n_samples)
+    a, b, c = (v[f[face, i]] for i in range(3))
+    return (1 - su)[:, None] * a + (su * (1 - w))[:, None] * b + (su * w)[:, None] * c
 
 
 def unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -34,10 +34,10 @@ from .core.dome import cell_triangles, simplex_mesh
 from .core.simplex import simplex_angles
 from .io import save_mesh
 from .io.saifile import load_sai, save_sai
-from .mesh import Mesh
+from .mesh import Mesh, surface_samples
 
 __all__ = ["METHODS", "SaiFit", "FitCoverage", "settings_method", "fit_sais", "fit_coverage",
-           "surface_samples", "write_sai_outputs", "angle_colors", "convergence_picture"]
+           "write_sai_outputs", "angle_colors", "convergence_picture"]
 
 # method -> (search, spring force on)
 METHODS = {"thesis": ("exact", False), "spring": ("exact", True), "fast": ("fast", False),
@@ -245,34 +245,13 @@ class FitCoverage:
     scale: float
 
 
-def surface_samples(vertices: np.ndarray, triangles: np.ndarray, n_samples: int, *,
-                    seed: int = 0) -> np.ndarray:
-    """``n_samples`` points (n, 3) uniform by area on a triangle mesh: a face drawn with
-    probability proportional to its area, then uniform barycentric coordinates
-    (u, v) -> (1 - sqrt(u), sqrt(u) (1 - v), sqrt(u) v). Deterministic for a ``seed``."""
-    v = np.asarray(vertices, np.float64)
-    f = np.asarray(triangles, np.int64)
-    if n_samples < 1 or len(f) == 0:
-        raise ValueError(f"need n_samples >= 1 and a non-empty mesh, got {n_samples}, "
-                         f"{len(f)} triangles")
-    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
-    if not area.sum() > 0:
-        raise ValueError("the mesh has no area")
-    rng = np.random.default_rng(seed)
-    face = rng.choice(len(f), size=n_samples, p=area / area.sum())
-    su, w = np.sqrt(rng.random(n_samples)), rng.random(n_samples)
-    return ((1 - su)[:, None] * a[face] + (su * (1 - w))[:, None] * b[face]
-            + (su * w)[:, None] * c[face])
-
-
 def fit_coverage(fit_positions: np.ndarray, fit_triangles: np.ndarray,
                  model_vertices: np.ndarray, model_triangles: np.ndarray, *,
                  n_samples: int = 20000, seed: int = 0) -> FitCoverage:
     """How well a fitted mesh (``fit_positions`` (n, 3), ``fit_triangles``, e.g. the dome's
     cells fanned by :func:`~fowljax.core.dome.cell_triangles`, as in ``NAME.fit.ply``)
     covers its model, both ways, by exact point-to-triangle distances (trimesh): nodes ->
-    model surface, and ``n_samples`` model-surface points (:func:`surface_samples`) ->
+    model surface, and ``n_samples`` model-surface points (:func:`fowljax.mesh.surface_samples`) ->
     fitted surface. See :class:`FitCoverage`."""
     import trimesh
 

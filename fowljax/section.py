@@ -43,7 +43,7 @@ from .config import SectionSettings
 from .core._results import RESULTS
 from .errors import FowljaxError
 from .io.files import write_bytes_atomic, write_csv
-from .mesh import Mesh, face_areas
+from .mesh import Mesh, face_areas, surface_samples
 
 __all__ = ["SectionError", "CharacteristicPlane", "Profile", "ProfileResult",
            "characteristic_plane", "mirror_asymmetry", "plane_section", "extract_profile",
@@ -123,19 +123,6 @@ def _vertex_pca(vertices: np.ndarray, tolerance: float, max_sweeps: int):
     return m, np.asarray(sol.values), np.asarray(sol.vectors).T, int(sol.sweeps)
 
 
-def surface_samples(vertices: np.ndarray, triangles: np.ndarray, n: int,
-                    seed: int = 0) -> np.ndarray:
-    """``n`` points (n, 3) uniform on the surface (area-weighted triangle choice, uniform
-    barycentric coordinates), from a fixed seed."""
-    rng = np.random.default_rng(seed)
-    areas = face_areas(vertices, triangles)
-    tri = rng.choice(len(triangles), size=n, p=areas / areas.sum())
-    r1, r2 = rng.random(n), rng.random(n)
-    s = np.sqrt(r1)
-    a, b, c = (vertices[triangles[tri, i]] for i in range(3))
-    return ((1 - s)[:, None] * a + (s * (1 - r2))[:, None] * b + (s * r2)[:, None] * c)
-
-
 def mirror_asymmetry(samples: np.ndarray, origin: np.ndarray, normals: np.ndarray,
                      tree: scipy.spatial.cKDTree | None = None, *,
                      queries: int | None = None) -> np.ndarray:
@@ -210,7 +197,7 @@ def characteristic_plane(mesh: Mesh, *, rule: str, tolerance: float, max_sweeps:
         raise ValueError(f"plane rule must be 'pca' or 'symmetric', not {rule!r}")
     v = np.asarray(mesh.vertices, dtype=np.float64)
     m, values, axes, sweeps = _vertex_pca(v, tolerance, max_sweeps)
-    samples = surface_samples(v, mesh.triangles, symmetry_samples, seed)
+    samples = surface_samples(v, mesh.triangles, symmetry_samples, seed=seed)
     tree = scipy.spatial.cKDTree(samples)
     scores = mirror_asymmetry(samples, m, axes, tree)
     if rule == "pca":

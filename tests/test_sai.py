@@ -232,7 +232,7 @@ def test_fit_coverage_finds_a_missed_protrusion():
 
 
 def test_surface_samples_are_uniform_by_area_and_on_the_faces():
-    from fowljax.sai import surface_samples
+    from fowljax.mesh import surface_samples
 
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [3, 0, 1], [0, 1, 1.0]])
     f = np.array([[0, 1, 2], [3, 4, 5]])  # areas 1/2 and 3/2, in the planes z = 0 and z = 1
