@@ -1,7 +1,7 @@
 """Deformable surface: the batched JAX fit against a plain NumPy + cKDTree implementation.
 
     JAX_PLATFORMS=cpu python benchmarks/bench_deform.py [--steps 1000] [--specimens 24]
-        [--baseline-specimens 3] [--method both] [--float64]
+        [--baseline-specimens 3] [--method both] [--float64] [--chunk N]
 
 fowljax fits all ``--specimens`` built-in cohort skulls (5120 nodes, ``--steps`` steps) in
 one jitted, vmapped call (``fowljax.sai.fit_sais``, compile time reported apart). The peer,
@@ -48,6 +48,8 @@ def main():
     parser.add_argument("--baseline-specimens", type=int, default=3)
     parser.add_argument("--method", default="both", choices=tuple(METHODS))
     parser.add_argument("--float64", action="store_true", help="JAX in float64 (default 32)")
+    parser.add_argument("--chunk", type=int, default=None,
+                        help="[sai] batch_chunk (default: the settings'; 0: one vmap)")
     args = parser.parse_args()
     if args.float64:
         jax.config.update("jax_enable_x64", True)
@@ -55,12 +57,16 @@ def main():
     cohort = builtin_cohort()
     specimens = [(s.name, s.mesh) for s in list(cohort)[: args.specimens]]
     sai = dataclasses.replace(load_settings().sai, max_steps=args.steps)
+    if args.chunk is not None:
+        sai = dataclasses.replace(sai, batch_chunk=args.chunk)
     print(f"{len(specimens)} specimens, {sum(m.n_vertices for _, m in specimens)} model "
           f"vertices, 5120 nodes, {args.steps} steps, method {args.method}, "
-          f"{'float64' if args.float64 else 'float32'}, devices {jax.devices()}")
+          f"{'float64' if args.float64 else 'float32'}, chunk {sai.batch_chunk}, "
+          f"devices {jax.devices()}")
 
     t0 = time.perf_counter()
-    fits = fit_sais(specimens, sai, method=args.method)
+    # The fit alone (no regularisation phase), as the NumPy peer runs it.
+    fits = fit_sais(specimens, sai, method=args.method, regularise_steps=0)
     wall = time.perf_counter() - t0
     ours = fits[0].seconds / args.steps
     ours_err = np.mean([_surface_error(m, f.positions) for (_, m), f in zip(specimens, fits)])

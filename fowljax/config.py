@@ -146,6 +146,7 @@ class SaiSettings:
     regularise_beta: float = setting(lo=0.0, hi=1.0)
     reverse_samples: int = setting(lo=0, hi=10_000_000)
     reverse_weight: float = setting(lo=0.0, hi=10.0)
+    batch_chunk: int = setting(lo=0, hi=4096)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -79,25 +79,40 @@ def _angles(positions, neighbours):
 
 
 
+def _specimen_map(fn, chunk: int):
+    """``fn`` (one specimen) lifted over a leading specimen axis of its first two arguments:
+    ``vmap`` over chunks of ``chunk`` specimens, ``lax.map`` over the chunks (``chunk`` 0: one
+    ``vmap`` over all). On a CPU a small chunk keeps each step's arrays in cache: 24 built-in
+    skulls, 0.96 ms per specimen-step in one ``vmap``, 0.53 ms in chunks of 4
+    (docs/BENCHMARKS.md). Each chunk also stops when its own specimens have converged."""
+    lifted = jax.vmap(fn, in_axes=(0, 0, None, None))
+    if chunk <= 0:
+        return jax.jit(lifted)
+
+    def mapped(first, second, nb, params):
+        return jax.lax.map(lambda xy: fn(xy[0], xy[1], nb, params), (first, second),
+                           batch_size=chunk)
+
+    return jax.jit(mapped)
+
+
 @functools.lru_cache(maxsize=16)
 def _batched_regularise(steps, beta, search, full_search_every, closest_point,
-                        reverse_samples=0):
-    fn = jax.vmap(lambda model, positions, nb, params: regularise(
+                        reverse_samples=0, chunk=0):
+    return _specimen_map(lambda model, positions, nb, params: regularise(
         model, positions, nb, params, steps=steps, beta=beta, search=search,
         full_search_every=full_search_every, closest_point=closest_point,
-        reverse_samples=reverse_samples),
-        in_axes=(0, 0, None, None))
-    return jax.jit(fn)
+        reverse_samples=reverse_samples), chunk)
 
 
 @functools.lru_cache(maxsize=16)
-def _batched_deform(max_steps, search, full_search_every, closest_point, reverse_samples=0):
-    fn = jax.vmap(lambda model, sphere, nb, params: deform(
+def _batched_deform(max_steps, search, full_search_every, closest_point, reverse_samples=0,
+                    chunk=0):
+    """The batched fit; the sphere is passed per specimen (broadcast by the caller)."""
+    return _specimen_map(lambda model, sphere, nb, params: deform(
         model, sphere, nb, params, max_steps=max_steps, search=search,
         full_search_every=full_search_every, closest_point=closest_point,
-        reverse_samples=reverse_samples),
-        in_axes=(0, None, None, None))
-    return jax.jit(fn)
+        reverse_samples=reverse_samples), chunk)
 
 
 def _shard(batch, n_devices: int):
@@ -176,12 +191,15 @@ def _fit_batch(specimens, settings: SaiSettings, dome, search: str, spring: bool
         batch = _shard(batch, n_devices)
     # Beyond the thesis: the reverse (model -> mesh) external force, off with 0 samples.
     reverse = _reverse_samples(settings, params)
+    # Several devices: one vmap over the sharded specimen axis.
+    chunk = settings.batch_chunk if n_devices == 1 else 0
     run = _batched_deform(settings.max_steps, search, settings.full_search_every,
-                          settings.closest_point, reverse)
+                          settings.closest_point, reverse, chunk)
     dtype = jnp.dtype(settings.precision) if jax.config.jax_enable_x64 else jnp.float32
     fit_batch = batch._replace(points=jnp.asarray(batch.points, dtype))
-    args = (fit_batch, jnp.asarray(dome.sphere, dtype), jnp.asarray(dome.neighbours),
-            params)
+    spheres = jnp.broadcast_to(jnp.asarray(dome.sphere, dtype),
+                               (len(batch.points), *dome.sphere.shape))
+    args = (fit_batch, spheres, jnp.asarray(dome.neighbours), params)
     t0 = time.perf_counter()
     compiled = run.lower(*args).compile()
     t1 = time.perf_counter()
@@ -190,7 +208,7 @@ def _fit_batch(specimens, settings: SaiSettings, dome, search: str, spring: bool
     reg_compile = 0.0
     if steps_reg > 0:
         run_reg = _batched_regularise(steps_reg, beta_reg, search, settings.full_search_every,
-                                      settings.closest_point, reverse)
+                                      settings.closest_point, reverse, chunk)
         reg_args = (fit_batch, sol.positions, args[2], params)
         t2 = time.perf_counter()
         reg_compiled = run_reg.lower(*reg_args).compile()
@@ -202,7 +220,7 @@ def _fit_batch(specimens, settings: SaiSettings, dome, search: str, spring: bool
                            result=jnp.where(bad, after.result, sol.result))
     seconds = (time.perf_counter() - t1 - reg_compile) / n
     record = {**record, "compile_seconds": t1 - t0 + reg_compile, "batch_size": n,
-              "devices": n_devices, "regularise_steps": steps_reg,
+              "devices": n_devices, "batch_chunk": chunk, "regularise_steps": steps_reg,
               "regularise_beta": beta_reg, "reverse_samples": reverse,
               "reverse_weight": params.reverse_weight,
               "reverse_outward": bool(params.reverse_outward)}

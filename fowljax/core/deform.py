@@ -24,7 +24,6 @@ is ``vmap``-able over a padded batch (:func:`stack_models`).
 
 from __future__ import annotations
 
-import functools
 from typing import NamedTuple
 
 import jax
@@ -36,9 +35,9 @@ from ._results import RESULTS
 from .closest import (VertexFaces, closest_point_on_faces, near_sets, nearest_in_near_sets,
                       nearest_vertex, vertex_faces, with_sentinel)
 from ._safe import safe_div
-from ._vec import Vec3, norm3
-from .forces import external_force, reverse_pull, spring_force
-from .simplex import simplex_node
+from ._vec import Vec3, dot3, norm3
+from .forces import external_force, internal_force, reverse_pull, spring_force
+from .simplex import simplex_node_vec
 
 __all__ = ["DeformParams", "SurfaceModel", "DeformSolution", "surface_model", "stack_models",
            "deform", "regularise", "reverse_force", "reverse_samples_of", "node_near_sets"]
@@ -236,11 +235,10 @@ def reverse_force(p: Float[Array, "3 n"], normal: Float[Array, "3 n"],
     node it pulls out, where F_ext alone leaves it. (3, n) positions and normals,
     (3, s) samples; scattered with a segment sum (static shapes)."""
     n = p.shape[1]
-    soa = functools.partial(jax.vmap, in_axes=(-1, -1, -1, None, None), out_axes=-1)
-    pulls = soa(reverse_pull)(jnp.take(p, owner, axis=1, mode="clip"), samples,
-                              jnp.take(normal, owner, axis=1, mode="clip"), threshold, outward)
+    at_owner = [Vec3(*(jnp.take(c, owner, mode="clip") for c in x)) for x in (p, normal)]
+    pulls = reverse_pull(at_owner[0], Vec3.of(samples), at_owner[1], threshold, outward)
     # One scatter of (pull, 1) rows: the sums and the counts together.
-    rows = jnp.concatenate([pulls, jnp.ones((1, owner.shape[0]), p.dtype)]).T
+    rows = jnp.stack([*pulls, jnp.ones(owner.shape[0], p.dtype)], axis=1)
     total = jax.ops.segment_sum(rows, owner, num_segments=n).T
     return total[:3] / jnp.maximum(total[3], 1.0)
 
@@ -261,10 +259,11 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
     each previous nearest node's near set (:func:`node_near_sets`); ``search="exact"``
     searches exactly every step.
 
-    Inside the loop positions are (3, n), coordinates first, and the per-node kernels are
-    lifted with ``vmap(..., in_axes=-1)``, so every update is one elementwise pass over the
-    nodes. The edge statistics come from the node-to-neighbour distances: each edge appears
-    twice among them, so their mean and variance are the edges'."""
+    Inside the loop positions are (3, n), coordinates first, and the per-node kernels run on
+    their coordinate rows (:class:`~fowljax.core._vec.Vec3`), so every update is one
+    elementwise pass over the nodes. The edge statistics come from the node-to-neighbour
+    distances: each edge appears twice among them, so their mean and variance are the
+    edges'."""
     if search not in ("exact", "fast") or closest_point not in ("vertex", "triangle"):
         raise ValueError(f"unknown search {search!r} or closest_point {closest_point!r}")
     points, mask = model.points, model.mask
@@ -284,31 +283,30 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
                   jnp.asarray(0), jnp.asarray(False),
                   jnp.asarray(int(RESULTS.max_steps_reached)), zeros, zeros, zeros, zeros)
     a, b, c, k = params.alpha, params.beta, params.gamma, params.damping
-    soa = functools.partial(jax.vmap, in_axes=-1, out_axes=-1)
 
     def step(s: _State, nearest, owner) -> _State:
         m = _closest_points(model, s.p, nearest, closest_point)
         d = s.p - m
         dist = jnp.sqrt(jnp.sum(d * d, axis=0))  # NaN stays NaN (norm3 would hide it)
         err_sum, err_mean = jnp.sum(dist), jnp.mean(dist)
-        q = [jnp.take(s.p, j, axis=1, mode="clip") for j in nb]
-        lengths = jnp.stack([norm3(Vec3.of(x - s.p)) for x in q])
+        pos = Vec3.of(s.p)
+        q = [Vec3(*(jnp.take(c, j, mode="clip") for c in pos)) for j in nb]
+        lengths = jnp.stack([norm3(x - pos) for x in q])
         rest = jnp.mean(lengths)
-        node = soa(simplex_node)(s.p, *q)
-        f_ext = soa(external_force, in_axes=(-1, -1, -1, None))(s.p, m, node.normal,
-                                                                params.distance_threshold)
+        node = simplex_node_vec(pos, *q)
+        f_ext = external_force(pos, Vec3.of(m), node.normal, params.distance_threshold)
         if reverse_samples:
-            f_ext = f_ext + params.reverse_weight * reverse_force(
-                s.p, node.normal, samples, owner, params.reverse_threshold,
-                params.reverse_outward)
-        f_int = node.barycentre - node.foot
-        f_spring = soa(spring_force, in_axes=(-1, -1, -1, -1, None, None))(
-            s.p, *q, rest, params.spring_constant)
+            f_ext = f_ext + Vec3.of(params.reverse_weight * reverse_force(
+                s.p, node.normal.stack(), samples, owner, params.reverse_threshold,
+                params.reverse_outward))
+        f_int = internal_force(node.foot, node.barycentre)
+        f_spring = spring_force(pos, *q, rest, params.spring_constant)
         # Beyond the thesis: keep only the tangential part (spring_normal = 0), so the spring
         # force evens the edges out along the surface without pulling against F_ext.
-        normal_part = (1.0 - params.spring_normal) * jnp.sum(f_spring * node.normal, axis=0)
-        f_spring = f_spring - normal_part * node.normal
-        p_new = s.p + (1.0 - k) * (s.p - s.p_prev) + a * f_ext + b * f_int + c * f_spring
+        normal_part = (1.0 - params.spring_normal) * dot3(f_spring, node.normal)
+        f_spring = f_spring - node.normal * normal_part
+        force = (f_ext * a + f_int * b + f_spring * c).stack()
+        p_new = s.p + (1.0 - k) * (s.p - s.p_prev) + force
         finite = jnp.all(jnp.isfinite(p_new)) & jnp.isfinite(err_mean)
         converged = finite & (err_mean < params.stop_error)
         i = jnp.minimum(s.step, max_steps - 1)

@@ -22,15 +22,17 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
-from ._safe import safe_div, safe_norm
+from ._safe import safe_div
+from ._vec import Vec3, cross3, dot3, norm3
 
-__all__ = ["SimplexNode", "simplex_node", "simplex_angles"]
+__all__ = ["SimplexNode", "simplex_node", "simplex_node_vec", "simplex_angles"]
 
 
 class SimplexNode(NamedTuple):
     """Geometry of one node: ``phi`` simplex angle, ``metric`` (3,) barycentric coordinates of
     the foot, ``t`` height, ``r`` circumradius, ``l`` foot-to-circumcentre distance,
-    ``normal`` (3,), ``foot`` Q (3,), ``circumcentre`` C (3,), ``barycentre`` G (3,)."""
+    ``normal`` (3,), ``foot`` Q (3,), ``circumcentre`` C (3,), ``barycentre`` G (3,).
+    From :func:`simplex_node_vec` the 3-vectors are :class:`~fowljax.core._vec.Vec3`."""
 
     phi: Array
     metric: Array
@@ -43,34 +45,50 @@ class SimplexNode(NamedTuple):
     barycentre: Array
 
 
-def simplex_node(p: Float[Array, "3"], p1: Float[Array, "3"], p2: Float[Array, "3"],
-                 p3: Float[Array, "3"]) -> SimplexNode:
-    """Simplex angle (eq. 4.1, closed form) and metric parameters of one node."""
+def simplex_node_vec(p: Vec3, p1: Vec3, p2: Vec3, p3: Vec3) -> SimplexNode:
+    """:func:`simplex_node` on :class:`~fowljax.core._vec.Vec3` components: every operation
+    is elementwise, so the same code runs on one node (scalar components) or on a whole mesh
+    ((n,) components) as one fused pass, forward and reverse. ``metric`` is a Vec3 too."""
     u, v = p2 - p1, p3 - p1
-    w = jnp.cross(u, v)
-    w2 = jnp.dot(w, w)
-    area2 = safe_norm(w)  # twice the triangle's area
+    w = cross3(u, v)
+    w2 = dot3(w, w)
+    area2 = norm3(w)  # twice the triangle's area
     normal = w / jnp.where(area2 > 0.0, area2, 1.0)
     # Circumcentre: C = P1 + (|u|^2 (v x w) + |v|^2 (w x u)) / (2 |w|^2); the barycentre
     # stands in for a degenerate (collinear) triangle.
     barycentre = (p1 + p2 + p3) / 3.0
-    offset = jnp.dot(u, u) * jnp.cross(v, w) + jnp.dot(v, v) * jnp.cross(w, u)
+    offset = cross3(v, w) * dot3(u, u) + cross3(w, u) * dot3(v, v)
     ok = w2 > 1e-30
-    circumcentre = jnp.where(ok, p1 + offset / (2.0 * jnp.where(ok, w2, 1.0)), barycentre)
-    r = safe_norm(circumcentre - p1)
-    t = jnp.dot(p - p1, normal)
-    foot = p - t * normal
-    l = safe_norm(foot - circumcentre)  # noqa: E741
+    inv = 1.0 / (2.0 * jnp.where(ok, w2, 1.0))
+    circumcentre = Vec3(*(jnp.where(ok, a + o * inv, g)
+                          for a, o, g in zip(p1, offset, barycentre)))
+    r = norm3(circumcentre - p1)
+    t = dot3(p - p1, normal)
+    foot = p - normal * t
+    l = norm3(foot - circumcentre)  # noqa: E741
     y, x = 2.0 * r * t, r * r - l * l - t * t
     flat = (x * x + y * y) > 0.0
     phi = jnp.where(flat, jnp.arctan2(jnp.where(flat, y, 0.0), jnp.where(flat, x, 1.0)), 0.0)
-    e1 = safe_div(jnp.dot(jnp.cross(p2 - foot, p3 - foot), normal), area2)
-    e2 = safe_div(jnp.dot(jnp.cross(p3 - foot, p1 - foot), normal), area2)
-    metric = jnp.stack([e1, e2, 1.0 - e1 - e2])
+    e1 = safe_div(dot3(cross3(p2 - foot, p3 - foot), normal), area2)
+    e2 = safe_div(dot3(cross3(p3 - foot, p1 - foot), normal), area2)
+    metric = Vec3(e1, e2, 1.0 - e1 - e2)
     return SimplexNode(phi, metric, t, r, l, normal, foot, circumcentre, barycentre)
 
 
+def _stacked(node: SimplexNode, axis: int) -> SimplexNode:
+    return SimplexNode(*(jnp.stack(f, axis=axis) if isinstance(f, Vec3) else f for f in node))
+
+
+def simplex_node(p: Float[Array, "3"], p1: Float[Array, "3"], p2: Float[Array, "3"],
+                 p3: Float[Array, "3"]) -> SimplexNode:
+    """Simplex angle (eq. 4.1, closed form) and metric parameters of one node."""
+    return _stacked(simplex_node_vec(*(Vec3.of(x) for x in (p, p1, p2, p3))), axis=0)
+
+
 def simplex_angles(positions: Float[Array, "n 3"], neighbours: Int[Array, "n 3"]) -> SimplexNode:
-    """:func:`simplex_node` for every node of a mesh (fields gain a leading n axis)."""
-    nb = positions[neighbours]
-    return jax.vmap(simplex_node)(positions, nb[:, 0], nb[:, 1], nb[:, 2])
+    """:func:`simplex_node` for every node of a mesh (fields gain a leading n axis). The
+    kernel runs on coordinate rows (:func:`simplex_node_vec`), one gather per coordinate and
+    neighbour, so the mesh is one elementwise pass."""
+    cols = Vec3.of(positions.T)
+    nb = [Vec3(*(jnp.take(c, neighbours[:, j], mode="clip") for c in cols)) for j in range(3)]
+    return _stacked(jax.vmap(simplex_node_vec)(cols, *nb), axis=-1)
