@@ -79,46 +79,58 @@ def _angles(positions, neighbours):
 
 
 
-def _specimen_map(fn, chunk: int):
+def _specimen_map(fn, chunk: int, n_devices: int = 1):
     """``fn`` (one specimen) lifted over a leading specimen axis of its first two arguments:
     ``vmap`` over chunks of ``chunk`` specimens, ``lax.map`` over the chunks (``chunk`` 0: one
     ``vmap`` over all). On a CPU a small chunk keeps each step's arrays in cache: 24 built-in
-    skulls, 0.96 ms per specimen-step in one ``vmap``, 0.53 ms in chunks of 4
-    (docs/BENCHMARKS.md). Each chunk also stops when its own specimens have converged."""
+    skulls, 0.86 ms per specimen-step in one ``vmap``, 0.52 ms in chunks of 4
+    (docs/BENCHMARKS.md). Each chunk also stops when its own specimens have converged. With
+    ``n_devices`` > 1 the specimen axis is split across the devices (``shard_map``; the
+    caller pads it to a multiple) and each device maps over its own chunks."""
     lifted = jax.vmap(fn, in_axes=(0, 0, None, None))
-    if chunk <= 0:
-        return jax.jit(lifted)
 
     def mapped(first, second, nb, params):
+        if chunk <= 0:
+            return lifted(first, second, nb, params)
         return jax.lax.map(lambda xy: fn(xy[0], xy[1], nb, params), (first, second),
                            batch_size=chunk)
 
+    if n_devices > 1:
+        spec = jax.sharding.PartitionSpec("specimens")
+        mapped = jax.shard_map(mapped, mesh=_device_mesh(n_devices),
+                               in_specs=(spec, spec, jax.sharding.PartitionSpec(),
+                                         jax.sharding.PartitionSpec()),
+                               out_specs=spec, check_vma=False)
     return jax.jit(mapped)
 
 
 @functools.lru_cache(maxsize=16)
 def _batched_regularise(steps, beta, search, full_search_every, closest_point,
-                        reverse_samples=0, chunk=0):
+                        reverse_samples=0, chunk=0, n_devices=1):
     return _specimen_map(lambda model, positions, nb, params: regularise(
         model, positions, nb, params, steps=steps, beta=beta, search=search,
         full_search_every=full_search_every, closest_point=closest_point,
-        reverse_samples=reverse_samples), chunk)
+        reverse_samples=reverse_samples), chunk, n_devices)
 
 
 @functools.lru_cache(maxsize=16)
 def _batched_deform(max_steps, search, full_search_every, closest_point, reverse_samples=0,
-                    chunk=0):
+                    chunk=0, n_devices=1):
     """The batched fit; the sphere is passed per specimen (broadcast by the caller)."""
     return _specimen_map(lambda model, sphere, nb, params: deform(
         model, sphere, nb, params, max_steps=max_steps, search=search,
         full_search_every=full_search_every, closest_point=closest_point,
-        reverse_samples=reverse_samples), chunk)
+        reverse_samples=reverse_samples), chunk, n_devices)
+
+
+def _device_mesh(n_devices: int) -> jax.sharding.Mesh:
+    return jax.sharding.Mesh(np.array(jax.devices()[:n_devices]), ("specimens",))
 
 
 def _shard(batch, n_devices: int):
     """Place the specimen axis of ``batch`` across the devices."""
-    mesh = jax.sharding.Mesh(np.array(jax.devices()[:n_devices]), ("specimens",))
-    spec = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("specimens"))
+    spec = jax.sharding.NamedSharding(_device_mesh(n_devices),
+                                      jax.sharding.PartitionSpec("specimens"))
     return jax.tree.map(lambda x: jax.device_put(x, spec), batch)
 
 
@@ -191,10 +203,9 @@ def _fit_batch(specimens, settings: SaiSettings, dome, search: str, spring: bool
         batch = _shard(batch, n_devices)
     # Beyond the thesis: the reverse (model -> mesh) external force, off with 0 samples.
     reverse = _reverse_samples(settings, params)
-    # Several devices: one vmap over the sharded specimen axis.
-    chunk = settings.batch_chunk if n_devices == 1 else 0
+    chunk = settings.batch_chunk
     run = _batched_deform(settings.max_steps, search, settings.full_search_every,
-                          settings.closest_point, reverse, chunk)
+                          settings.closest_point, reverse, chunk, n_devices)
     dtype = jnp.dtype(settings.precision) if jax.config.jax_enable_x64 else jnp.float32
     fit_batch = batch._replace(points=jnp.asarray(batch.points, dtype))
     spheres = jnp.broadcast_to(jnp.asarray(dome.sphere, dtype),
@@ -208,7 +219,7 @@ def _fit_batch(specimens, settings: SaiSettings, dome, search: str, spring: bool
     reg_compile = 0.0
     if steps_reg > 0:
         run_reg = _batched_regularise(steps_reg, beta_reg, search, settings.full_search_every,
-                                      settings.closest_point, reverse, chunk)
+                                      settings.closest_point, reverse, chunk, n_devices)
         reg_args = (fit_batch, sol.positions, args[2], params)
         t2 = time.perf_counter()
         reg_compiled = run_reg.lower(*reg_args).compile()

@@ -132,7 +132,10 @@ def test_mirrored_copy_matches_with_the_mirror_option_and_worse_without(syntheti
     off = M.match_sais(a, b, LEVEL, mirror=False)
     assert bool(on.mirrored) and not bool(off.mirrored)
     assert angle_deg(on.transform @ M.MIRROR, M.MIRROR @ M.MIRROR) < 5.0  # T = M
-    assert float(on.distance) < 0.85 * float(off.distance)  # measured 0.19 against 0.27
+    # The raw angles' distance is the noisier (measured 0.16-0.19 against 0.20-0.27, by the
+    # batch the fits ran in); the smoothed one separates them more (0.22 against 0.41).
+    assert float(on.distance) < float(off.distance)
+    assert float(on.smoothed_distance) < 0.7 * float(off.smoothed_distance)
     np.testing.assert_allclose(np.asarray(on.rotation) @ M.MIRROR, on.transform, atol=1e-12)
 
 
