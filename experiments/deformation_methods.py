@@ -53,7 +53,8 @@ def main():
     for r, (label, mesh) in enumerate(skulls):
         surface = trimesh.Trimesh(mesh.vertices, mesh.triangles, process=False)
         for method in METHODS:
-            fit = fit_sais([(label, mesh)], sai, method=method)[0]
+            # The thesis's methods alone: no regularisation phase after the fit.
+            fit = fit_sais([(label, mesh)], sai, method=method, regularise_steps=0)[0]
             per_step = fit.seconds / fit.steps  # fit.seconds: the whole fit of this skull
             time_axis = per_step * np.arange(1, fit.steps + 1)
             axes[r, 0].plot(time_axis, 100 * fit.error_mean, label=LABELS[method])
