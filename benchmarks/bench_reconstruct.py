@@ -10,8 +10,9 @@
     distance. fowljax twice: an exact search every iteration, and the thesis's fast search
     (4.7.2; ``target_near`` = each target point's 16 nearest, an exact search every 10
     iterations). Time per iteration (all forced to run a fixed number of iterations, best
-    of ``--repeat``) and, run to convergence, the inlier RMSE and the pose error against
-    bun.conf's relative pose.
+    of ``--repeat``; per call of 20 and, as the marginal cost, the time 40 add over 20)
+    and, run to convergence, the inlier RMSE and the pose error against bun.conf's
+    relative pose.
 (b) Signed-distance merging of the 10 scans at bun.conf's poses at ``--voxel-mm``:
     :func:`fowljax.merge.merge_views` against Open3D's ``t.geometry.VoxelBlockGrid`` (8^3
     blocks, truncation 4 voxels as in configs/thesis.toml). Open3D integrates depth images,
@@ -202,6 +203,12 @@ def _evaluate(transform, src, tgt, normals, usable, max_distance):
     return float(np.sqrt(np.mean(d[ok] ** 2))), float(np.sqrt(np.mean(r**2))), float(ok.mean())
 
 
+def _marginal(best: dict, iterations: int) -> float:
+    """Seconds per iteration beyond the first ``iterations`` (setup and the final exact
+    evaluation cancel out)."""
+    return (best[2 * iterations] - best[iterations]) / iterations
+
+
 def bench_icp(views, repeat: int, iterations: int = 20, max_distance: float = 0.01):
     by_name = {v.name: v for v in views}
     target, source = by_name["bun000.ply"], by_name["bun045.ply"]
@@ -227,17 +234,19 @@ def bench_icp(views, repeat: int, iterations: int = 20, max_distance: float = 0.
                 target_usable=usable, init=init, method="point_to_plane")
     for name, kw in (("fowljax", base),
                      ("fowljax-fs", {**base, "target_near": near, "full_search_every": 10})):
-        icp(src, tgt, max_iterations=iterations, tolerance=0.0, **kw)  # compile
-        best = np.inf
-        for _ in range(repeat):
-            t = time.perf_counter()
-            sol = icp(src, tgt, max_iterations=iterations, tolerance=0.0, **kw)
-            np.asarray(sol.transform)
-            best = min(best, time.perf_counter() - t)
-        it = int(sol.iterations)
+        best = {}
+        for its in (iterations, 2 * iterations):
+            icp(src, tgt, max_iterations=its, tolerance=0.0, **kw)  # compile
+            best[its] = np.inf
+            for _ in range(repeat):
+                t = time.perf_counter()
+                sol = icp(src, tgt, max_iterations=its, tolerance=0.0, **kw)
+                np.asarray(sol.transform)
+                best[its] = min(best[its], time.perf_counter() - t)
         conv = icp(src, tgt, max_iterations=100, tolerance=1e-7, **kw)
         tf = np.asarray(conv.transform)
-        rows[name] = (best / max(it, 1), *_evaluate(tf, src, tgt, tn, usable, max_distance),
+        rows[name] = (best[iterations] / iterations, _marginal(best, iterations),
+                      *_evaluate(tf, src, tgt, tn, usable, max_distance),
                       *pose_error(tf, truth), int(conv.iterations))
     import open3d as o3d
 
@@ -246,27 +255,33 @@ def bench_icp(views, repeat: int, iterations: int = 20, max_distance: float = 0.
     t_pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tgt[usable]))
     t_pc.normals = o3d.utility.Vector3dVector(tn[usable])
     est = reg.TransformationEstimationPointToPlane()
-    fixed = reg.ICPConvergenceCriteria(relative_fitness=0.0, relative_rmse=0.0,
-                                       max_iteration=iterations)
-    best = np.inf
-    for _ in range(repeat):
-        t = time.perf_counter()
-        reg.registration_icp(s_pc, t_pc, max_distance, init, est, fixed)
-        best = min(best, time.perf_counter() - t)
+    best = {}
+    for its in (iterations, 2 * iterations):
+        best[its] = np.inf
+        for _ in range(repeat):
+            t = time.perf_counter()
+            reg.registration_icp(s_pc, t_pc, max_distance, init, est,
+                                 reg.ICPConvergenceCriteria(relative_fitness=0.0,
+                                                            relative_rmse=0.0, max_iteration=its))
+            best[its] = min(best[its], time.perf_counter() - t)
     conv = reg.registration_icp(s_pc, t_pc, max_distance, init, est, reg.ICPConvergenceCriteria(
         relative_fitness=1e-7, relative_rmse=1e-7, max_iteration=100))
     tf = np.asarray(conv.transformation)
-    rows["open3d"] = (best / iterations, *_evaluate(tf, src, tgt, tn, usable, max_distance),
+    rows["open3d"] = (best[iterations] / iterations, _marginal(best, iterations),
+                      *_evaluate(tf, src, tgt, tn, usable, max_distance),
                       *pose_error(tf, truth), -1)
-    print(f"    {'':10s} {'ms/iter':>8s} {'RMSE mm':>8s} {'plane mm':>8s} {'inliers':>8s} "
-          f"{'rot deg':>8s} {'trans mm':>9s}   (pose error vs bun.conf)")
-    for name, (per, rmse, prmse, frac, rot, trans, it) in rows.items():
+    print(f"    {'':10s} {'ms/iter':>8s} {'marginal':>8s} {'RMSE mm':>8s} {'plane mm':>8s} "
+          f"{'inliers':>8s} {'rot deg':>8s} {'trans mm':>9s}   (pose error vs bun.conf)")
+    for name, (per, marg, rmse, prmse, frac, rot, trans, it) in rows.items():
         extra = f"  {it} iterations to converge" if it >= 0 else ""
-        print(f"    {name:10s} {per * 1e3:8.2f} {rmse * 1e3:8.4f} {prmse * 1e3:8.4f} {frac:8.3f} "
-              f"{rot:8.4f} {trans:9.4f}{extra}")
+        print(f"    {name:10s} {per * 1e3:8.2f} {marg * 1e3:8.2f} {rmse * 1e3:8.4f} "
+              f"{prmse * 1e3:8.4f} {frac:8.3f} {rot:8.4f} {trans:9.4f}{extra}")
     for name in ("fowljax", "fowljax-fs"):
-        print(f"    time per iteration {name} / open3d: "
-              f"{rows[name][0] / rows['open3d'][0]:.2f}")
+        print(f"    time per iteration {name} / open3d: {rows[name][0] / rows['open3d'][0]:.2f}"
+              f" (a call of {iterations}); marginal {rows[name][1] / rows['open3d'][1]:.2f}")
+    print(f"    (ms/iter: a call of {iterations} fixed iterations, with its setup and final "
+          f"evaluation, over {iterations}; marginal: the time {2 * iterations} iterations add "
+          f"over {iterations}, per iteration)")
     print("    (fowljax-fs: the thesis's fast search, 4.7.2, over 16-nearest near sets, an "
           "exact search every 10 iterations)")
 
