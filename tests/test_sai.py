@@ -51,6 +51,23 @@ def test_batch_equals_one_at_a_time(finches):
     assert batch[1].steps == alone.steps
 
 
+def test_chunked_batch_equals_one_vmap_over_all(finches):
+    """``batch_chunk`` changes how the batch runs (vmap per chunk under lax.map, the last
+    chunk short), not the fit: 5 specimens in chunks of 2 (2 + 2 + 1) against one vmap
+    over all 5, float64, with the regularisation phase."""
+    five = finches + [(f"{n} again", m) for n, m in finches[:2]]
+    short = dataclasses.replace(FAST, dome_level=2, max_steps=150, regularise_steps=50)
+    whole_run = fit_sais(five, dataclasses.replace(short, batch_chunk=0))
+    chunked = fit_sais(five, dataclasses.replace(short, batch_chunk=2))
+    assert chunked[0].params["batch_chunk"] == 2 and whole_run[0].params["batch_chunk"] == 0
+    for whole, part in zip(whole_run, chunked):
+        assert part.name == whole.name and part.steps == whole.steps
+        assert part.result == whole.result
+        np.testing.assert_allclose(part.positions, whole.positions, rtol=0,
+                                   atol=1e-4 * whole.scale, err_msg=whole.name)
+        np.testing.assert_allclose(part.error_mean, whole.error_mean, rtol=1e-6, atol=0)
+
+
 def test_a_degenerate_specimen_is_named_and_the_others_are_kept(finches):
     _, mesh = finches[0]
     point = Mesh(np.zeros_like(mesh.vertices), mesh.triangles)  # every vertex at one point
