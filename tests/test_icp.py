@@ -11,7 +11,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from fowljax.core._results import RESULTS
-from fowljax.core.icp import (block_capacity, block_nearest, icp, point_blocks,
+from fowljax.core.icp import (PointBlocks, block_capacity, block_nearest, icp, point_blocks,
                               robust_weights, rotation_from_vector)
 from fowljax.core.icp import kabsch as _kabsch
 from fowljax.core.icp import point_to_plane_step as _p2plane
@@ -143,6 +143,49 @@ def test_block_nearest_is_exact_within_the_distance(scan):
         assert not bool(overflow) and within.mean() > 0.3
         np.testing.assert_allclose(np.sqrt(got_d[within]), ref_d[within], rtol=0, atol=1e-12)
         assert (got_i[within] == ref_i[within]).mean() > 0.999  # exact ties aside
+
+
+def test_block_nearest_second_tier_is_exact(scan):
+    """Queries on the surface need few target blocks; a patch of queries lifted to nearly the
+    distance above it needs many, more than the first tier holds: the second tier searches
+    those blocks, and every answer is the k-d tree's, as with one tier."""
+    from fowljax.core.icp import _block_pairs
+
+    pts, normals, ok = scan
+    rng = np.random.default_rng(4)
+    on = pts[::3] + 1e-4 * rng.normal(size=(len(pts[::3]), 3))
+    good = np.flatnonzero(ok)
+    centre = pts[good[len(good) // 2]]
+    patch = good[np.argsort(np.linalg.norm(pts[good] - centre, axis=1))[:96]]
+    dist = 1e-2
+    off = pts[patch] + 0.9 * dist * normals[patch]  # near the reach: blocks searching wide
+    queries = np.concatenate([on, off])
+    target = point_blocks(pts, block=32)
+    # blocks in a random order (candidates come in index order), one in which a first tier
+    # alone misses 13 of the lifted queries' nearest points (seeds 0-2 miss none)
+    perm = np.random.default_rng(3).permutation(target.n_blocks)
+    target = PointBlocks(target.points[perm], target.mask[perm], target.order[perm],
+                         target.size)
+    source = point_blocks(queries, block=32)
+    cap, first = block_capacity(source, target, dist, tiers=True)
+    assert first is not None and first < cap
+    count = np.asarray(_block_pairs(source.points, source.mask, target, dist, cap)[2])
+    assert 0 < (count > first).sum() <= source.n_blocks // 8, (cap, first)
+    ref_d, _ = cKDTree(pts).query(queries)
+    assert (ref_d <= dist).all()
+    order = np.asarray(source.order).ravel()
+    real = order < len(queries)
+    for tier in (first, None):
+        idx, d2, overflow = block_nearest(source.points, source.mask, target, dist, cap, tier)
+        assert not bool(overflow)
+        got_d = np.full(len(queries), np.inf)
+        got_d[order[real]] = np.asarray(d2).ravel()[real]
+        np.testing.assert_allclose(np.sqrt(got_d), ref_d, rtol=0, atol=1e-12)
+    # the first tier alone misses some (flagged), so the second tier's answers are used
+    _, d2, overflow = block_nearest(source.points, source.mask, target, dist, first)
+    got_d[order[real]] = np.asarray(d2).ravel()[real]
+    assert bool(overflow) and (np.sqrt(got_d) > ref_d + 1e-12).any()
+    assert bool(block_nearest(source.points, source.mask, target, dist, cap, 8)[2])
 
 
 @pytest.mark.parametrize("method", ["point_to_point", "point_to_plane"])

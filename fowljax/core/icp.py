@@ -143,28 +143,68 @@ def _boxes(points, mask):
     return lo, hi
 
 
+def _pow2_capacity(need: float, n_blocks: int) -> int:
+    cap = 1 << int(np.ceil(np.log2(max(int(np.ceil(need)), 8))))  # few shapes, few compiles
+    return int(min(n_blocks, cap))
+
+
 def block_capacity(queries: PointBlocks, target: PointBlocks, max_distance: float,
-                   transform: ArrayLike | None = None, slack: float = 1.5) -> int:
-    """Target blocks a query block needs (those whose boxes lie within ``max_distance`` of
-    its box), largest over the query blocks at ``transform``, times ``slack`` (host)."""
+                   transform: ArrayLike | None = None, slack: float = 1.5, *,
+                   tiers: bool = False) -> int | tuple[int, int | None]:
+    """Target blocks a query block needs (those within its reach, :func:`_block_pairs`),
+    largest over the query blocks at ``transform``, times ``slack``, as a power of two
+    (host). ``tiers=True`` returns ``(capacity, first)`` for :func:`block_nearest`'s two
+    tiers: ``first`` from the count that all but 1/8 of the blocks stay within (times
+    ``slack``), or None where one tier searches less (the counts are even)."""
     transform = jnp.eye(4) if transform is None else jnp.asarray(transform)
-    count = _block_counts(queries, target, max_distance, transform)
-    need = int(np.ceil(slack * int(jnp.max(count))))
-    cap = 1 << int(np.ceil(np.log2(max(need, 8))))  # a power of two: few shapes, few compiles
-    return int(min(target.n_blocks, cap))
+    count = np.asarray(_block_counts(queries, target, max_distance, transform))
+    cap = _pow2_capacity(slack * count.max(), target.n_blocks)
+    if not tiers:
+        return cap
+    first = _pow2_capacity(slack * np.quantile(count, 1.0 - _BIG_FRACTION), target.n_blocks)
+    n_big = _n_big(len(count))
+    two_tier = len(count) * first + n_big * cap
+    return cap, (first if first < cap and two_tier < 0.75 * len(count) * cap else None)
+
+
+_BIG_FRACTION = 1 / 8  # at most this share of query blocks take the second tier
+
+
+def _n_big(n_query_blocks: int) -> int:
+    return max(1, int(n_query_blocks * _BIG_FRACTION))
 
 
 @jax.jit
 def _block_counts(queries, target, max_distance, transform):
     q = transform_points(transform, queries.points.reshape(-1, 3)).reshape(queries.points.shape)
-    return jnp.max(_block_pairs(q, queries.mask, target, max_distance, 1)[2])
+    return _block_pairs(q, queries.mask, target, max_distance, 1)[2]
+
+
+def _block_reach2(q, qmask, target, tlo, thi, max_distance):
+    """Squared search radius of each query block: the largest distance of its real queries
+    to the points of one "home" target block (the block whose box lies nearest the query
+    block's centroid), capped at ``max_distance``. Every query's nearest target point lies
+    within that distance, so a target block whose box is farther from the query block's
+    box cannot hold it."""
+    centre = jnp.sum(jnp.where(qmask[..., None], q, 0.0), axis=1) / jnp.maximum(
+        jnp.sum(qmask, axis=1), 1)[:, None]
+    gap2 = 0.0
+    for a in range(3):
+        g = jnp.maximum(0.0, jnp.maximum(tlo[None, :, a] - centre[:, None, a],
+                                         centre[:, None, a] - thi[None, :, a]))
+        gap2 = gap2 + g * g
+    home = jnp.argmin(gap2, axis=1)
+    p, pm = target.points[home], target.mask[home]  # (nq, B, 3), (nq, B)
+    d2 = jnp.where(pm[:, None, :], _sqdist(q[:, :, None, :], p[:, None, :, :]), jnp.inf)
+    reach = jnp.max(jnp.where(qmask, jnp.min(d2, axis=2), 0.0), axis=1)
+    return jnp.minimum(reach, max_distance**2)
 
 
 def _block_pairs(q, qmask, target, max_distance, capacity):
     """For each query block: the first ``capacity`` target blocks (in index order) whose
-    boxes lie within ``max_distance`` of its box, padded (validity flags), and the count of
-    such blocks. A cumulative sum and one scatter (``top_k`` and sorts are slow on the
-    CPU)."""
+    boxes lie within its reach (:func:`_block_reach2`, at most ``max_distance``) of its
+    box, padded (validity flags), and the count of such blocks. A cumulative sum and one
+    scatter (``top_k`` and sorts are slow on the CPU)."""
     qlo, qhi = _boxes(q, qmask)
     tlo, thi = _boxes(target.points, target.mask)
     gap2 = 0.0
@@ -172,7 +212,7 @@ def _block_pairs(q, qmask, target, max_distance, capacity):
         g = jnp.maximum(0.0, jnp.maximum(tlo[None, :, a] - qhi[:, None, a],
                                          qlo[:, None, a] - thi[None, :, a]))
         gap2 = gap2 + g * g
-    near = gap2 <= max_distance**2  # (nq, nt)
+    near = gap2 <= _block_reach2(q, qmask, target, tlo, thi, max_distance)[:, None]
     pos = jnp.cumsum(near, axis=1, dtype=jnp.int32) - 1
     nq, nt = near.shape
     slot = jnp.where(near & (pos < capacity), pos, capacity)
@@ -184,7 +224,8 @@ def _block_pairs(q, qmask, target, max_distance, capacity):
 
 
 def block_nearest(queries: Float[Array, "nq B 3"], query_mask: Bool[Array, "nq B"],
-                  target: PointBlocks, max_distance: float, capacity: int
+                  target: PointBlocks, max_distance: float, capacity: int,
+                  first_capacity: int | None = None
                   ) -> tuple[Int[Array, "nq B"], Float[Array, "nq B"], Bool[Array, ""]]:
     """Nearest target point of every query, exact whenever it lies within
     ``max_distance``: ``(index, sqdist, overflow)``, ``index`` into the caller's target
@@ -199,24 +240,34 @@ def block_nearest(queries: Float[Array, "nq B 3"], query_mask: Bool[Array, "nq B
     each query's nearest point; that block is then searched exactly in the input precision
     (so a near-tie across blocks at float32 rounding, ~1e-7 of the block's extent squared,
     may pick the second nearest). Memory O(B^2 x capacity) per block; blocks run in small
-    batches.
+    batches. The target blocks searched are those within the query block's reach
+    (:func:`_block_reach2`, often far less than ``max_distance``). With ``first_capacity``
+    (< ``capacity``; :func:`block_capacity` with ``tiers=True``) in two tiers: every block
+    searches its first ``first_capacity``, and the at most 1/8 of blocks that need more
+    are searched again with all ``capacity`` (more of them: ``overflow``).
     """
     sel, sel_ok, count = _block_pairs(queries, query_mask, target, max_distance, capacity)
-    overflow = jnp.any(count > capacity)
     b = target.block
+    nq = queries.shape[0]
+    # Two tiers: every query block searches its first `small` target blocks; the few that
+    # need more (at most `n_big` of them, else `overflow`) are searched again with all
+    # `capacity`. At a capacity of every target block, one tier: that search is complete.
+    small, n_big = capacity, 0
+    if first_capacity is not None and first_capacity < capacity < target.n_blocks:
+        small, n_big = int(first_capacity), _n_big(nq)
 
     def one(args):
-        q, qm, s, ok = args  # (B, 3), (B,), (capacity,), (capacity,)
-        p = target.points[s]  # (capacity, B, 3)
+        q, qm, s, ok = args  # (B, 3), (B,), (cap,), (cap,)
+        p = target.points[s]  # (cap, B, 3)
         pm = target.mask[s] & ok[:, None]
         c = jnp.mean(q, axis=0)
         qc, pc = q - c, p - c
         # coarse pass in float32: the block holding each query's nearest point
         pp = jnp.where(pm, _sqdist(pc, 0.0 * pc), 1e30)
-        nq = q.shape[0]
-        q4 = jnp.concatenate([-2.0 * qc, jnp.ones((nq, 1), qc.dtype)], axis=1)
+        n_q = q.shape[0]
+        q4 = jnp.concatenate([-2.0 * qc, jnp.ones((n_q, 1), qc.dtype)], axis=1)
         p4 = jnp.concatenate([pc, pp[..., None]], axis=-1).reshape(-1, 4)
-        d = (q4.astype(jnp.float32) @ p4.astype(jnp.float32).T).reshape(nq, capacity, b)
+        d = (q4.astype(jnp.float32) @ p4.astype(jnp.float32).T).reshape(n_q, s.shape[0], b)
         k, _ = _first_min(jnp.min(d, axis=2))
         # exact pass inside that block
         pk, pmk = p[k], pm[k]  # (Bq, B, 3), (Bq, B)
@@ -226,7 +277,21 @@ def block_nearest(queries: Float[Array, "nq B 3"], query_mask: Bool[Array, "nq B
         idx = target.order[s[k], j]
         return jnp.where(hit, idx, target.size), jnp.where(hit, low, jnp.inf)
 
-    idx, d2 = jax.lax.map(one, (queries, query_mask, sel, sel_ok), batch_size=_BATCH)
+    idx, d2 = jax.lax.map(one, (queries, query_mask, sel[:, :small], sel_ok[:, :small]),
+                          batch_size=_BATCH)
+    big = count > small
+    overflow = jnp.any(count > capacity) | (jnp.sum(big) > n_big)
+    if n_big:
+        # the blocks that need more than `small`, in index order (padding: block nq, dropped)
+        pos = jnp.cumsum(big, dtype=jnp.int32) - 1
+        rows = jnp.full(n_big + 1, nq, jnp.int32).at[jnp.where(big & (pos < n_big), pos,
+                                                                n_big)].set(
+            jnp.arange(nq, dtype=jnp.int32), mode="drop")[:n_big]
+        take = jnp.minimum(rows, nq - 1)
+        idx_big, d2_big = jax.lax.map(one, (queries[take], query_mask[take] & (rows < nq)[:, None],
+                                            sel[take], sel_ok[take]), batch_size=_BATCH)
+        idx = idx.at[rows].set(idx_big, mode="drop")
+        d2 = d2.at[rows].set(d2_big, mode="drop")
     return idx, d2, overflow
 
 
@@ -343,17 +408,19 @@ class _Params(NamedTuple):
     loss: str
     capacity: int
     full_search_every: int  # 0: every iteration exact (no near sets)
+    first_capacity: int | None = None  # block_nearest's first tier (None: one tier)
 
 
 def _moved(source: PointBlocks, transform):
     return transform_points(transform, source.points.reshape(-1, 3))
 
 
-def _exact_nearest(source: PointBlocks, target: PointBlocks, moved, max_distance, capacity):
+def _exact_nearest(source: PointBlocks, target: PointBlocks, moved, max_distance,
+                   params: "_Params"):
     """Flat (block order) nearest target indices (``target.size`` where none is in reach),
     squared distances and the overflow flag, by :func:`block_nearest`."""
     idx, d2, overflow = block_nearest(moved.reshape(source.points.shape), source.mask, target,
-                                      max_distance, capacity)
+                                      max_distance, params.capacity, params.first_capacity)
     return idx.reshape(-1), d2.reshape(-1), overflow
 
 
@@ -392,10 +459,10 @@ def _icp_run(source: PointBlocks, target: PointBlocks, target_points, normals, u
     def nearest(transform, it, previous):
         moved = _moved(source, transform)
         if every == 0:
-            return moved, *_exact_nearest(source, target, moved, max_distance, params.capacity)
+            return moved, *_exact_nearest(source, target, moved, max_distance, params)
 
         def exact(_):
-            return _exact_nearest(source, target, moved, max_distance, params.capacity)
+            return _exact_nearest(source, target, moved, max_distance, params)
 
         def local(_):
             idx, d2 = _local_nearest(moved, targets_t, near, previous, size)
@@ -444,7 +511,7 @@ def _icp_run(source: PointBlocks, target: PointBlocks, target_points, normals, u
 
     # quality at the final transform, all inliers, by an exact search
     moved = _moved(source, transform)
-    idx, d2, over = _exact_nearest(source, target, moved, max_distance, params.capacity)
+    idx, d2, over = _exact_nearest(source, target, moved, max_distance, params)
     safe, inlier = _inliers(source, usable, idx, d2, size, max_distance, 1.0)
     count = jnp.sum(inlier)
     res = jnp.sum((moved - target_points[safe]) * normals[safe], axis=1)
@@ -534,8 +601,9 @@ def icp(source: ArrayLike, target: ArrayLike, *, max_distance: float,
         return sol
     sblocks = point_blocks(src, smask, block=block) if source_blocks is None else source_blocks
     tblocks = point_blocks(tgt, block=block) if target_blocks is None else target_blocks
+    first = None
     if capacity is None:
-        capacity = block_capacity(sblocks, tblocks, max_distance, init)
+        capacity, first = block_capacity(sblocks, tblocks, max_distance, init, tiers=True)
     # pad the per-point target arrays to the blocks' size (shapes from few values)
     size = max(len(tgt), tblocks.n_blocks * tblocks.block, pad_to or 0)
     pad = size - len(tgt)
@@ -556,11 +624,12 @@ def icp(source: ArrayLike, target: ArrayLike, *, max_distance: float,
             jnp.asarray(tolerance, dtype), jnp.asarray(robust_scale, dtype))
     for attempt in range(2):
         params = _Params(method, int(max_iterations), float(trim), robust_loss, int(capacity),
-                         every)
+                         every, first)
         sol = _icp_run(sblocks, tblocks, *args, params=params)
         if not bool(sol.overflow) or capacity >= tblocks.n_blocks:
             break
         capacity = min(tblocks.n_blocks, 2 * capacity)
+        first = None if first is None else min(capacity, 2 * first)
     if throw and int(sol.result) != RESULTS.successful:
         raise RuntimeError(f"icp: {RESULTS(int(sol.result)).message}")
     return sol
