@@ -23,8 +23,7 @@ from .errors import (
 )
 
 __all__ = ["Mesh", "MeshInfo", "mesh_from_arrays", "mesh_info", "face_areas", "surface_samples",
-           "edges_unique",
-           "face_components", "unique_rows"]
+           "edges_unique", "face_components", "unique_rows"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -78,7 +78,6 @@ def _angles(positions, neighbours):
     return node.phi, node.metric
 
 
-
 def _specimen_map(fn, chunk: int, n_devices: int = 1):
     """``fn`` (one specimen) lifted over a leading specimen axis of its first two arguments:
     ``vmap`` over chunks of ``chunk`` specimens, ``lax.map`` over the chunks (``chunk`` 0: one

@@ -180,6 +180,17 @@ def _block_counts(queries, target, max_distance, transform):
     return _block_pairs(q, queries.mask, target, max_distance, 1)[2]
 
 
+def _box_gap2(qlo, qhi, tlo, thi):
+    """Squared distance between every query box (nq, 3) and every target box (nt, 3),
+    (nq, nt); a point is a box with lo = hi."""
+    gap2 = 0.0
+    for a in range(3):  # per axis: an (nq, nt, 3) layout is ~25x slower on the CPU
+        g = jnp.maximum(0.0, jnp.maximum(tlo[None, :, a] - qhi[:, None, a],
+                                         qlo[:, None, a] - thi[None, :, a]))
+        gap2 = gap2 + g * g
+    return gap2
+
+
 def _block_reach2(q, qmask, target, tlo, thi, max_distance):
     """Squared search radius of each query block: the largest distance of its real queries
     to the points of one "home" target block (the block whose box lies nearest the query
@@ -188,12 +199,7 @@ def _block_reach2(q, qmask, target, tlo, thi, max_distance):
     box cannot hold it."""
     centre = jnp.sum(jnp.where(qmask[..., None], q, 0.0), axis=1) / jnp.maximum(
         jnp.sum(qmask, axis=1), 1)[:, None]
-    gap2 = 0.0
-    for a in range(3):
-        g = jnp.maximum(0.0, jnp.maximum(tlo[None, :, a] - centre[:, None, a],
-                                         centre[:, None, a] - thi[None, :, a]))
-        gap2 = gap2 + g * g
-    home = jnp.argmin(gap2, axis=1)
+    home = jnp.argmin(_box_gap2(centre, centre, tlo, thi), axis=1)
     p, pm = target.points[home], target.mask[home]  # (nq, B, 3), (nq, B)
     d2 = jnp.where(pm[:, None, :], _sqdist(q[:, :, None, :], p[:, None, :, :]), jnp.inf)
     reach = jnp.max(jnp.where(qmask, jnp.min(d2, axis=2), 0.0), axis=1)
@@ -207,12 +213,8 @@ def _block_pairs(q, qmask, target, max_distance, capacity):
     scatter (``top_k`` and sorts are slow on the CPU)."""
     qlo, qhi = _boxes(q, qmask)
     tlo, thi = _boxes(target.points, target.mask)
-    gap2 = 0.0
-    for a in range(3):  # per axis: an (nq, nt, 3) layout is ~25x slower on the CPU
-        g = jnp.maximum(0.0, jnp.maximum(tlo[None, :, a] - qhi[:, None, a],
-                                         qlo[:, None, a] - thi[None, :, a]))
-        gap2 = gap2 + g * g
-    near = gap2 <= _block_reach2(q, qmask, target, tlo, thi, max_distance)[:, None]
+    reach2 = _block_reach2(q, qmask, target, tlo, thi, max_distance)
+    near = _box_gap2(qlo, qhi, tlo, thi) <= reach2[:, None]
     pos = jnp.cumsum(near, axis=1, dtype=jnp.int32) - 1
     nq, nt = near.shape
     slot = jnp.where(near & (pos < capacity), pos, capacity)
@@ -284,12 +286,13 @@ def block_nearest(queries: Float[Array, "nq B 3"], query_mask: Bool[Array, "nq B
     if n_big:
         # the blocks that need more than `small`, in index order (padding: block nq, dropped)
         pos = jnp.cumsum(big, dtype=jnp.int32) - 1
-        rows = jnp.full(n_big + 1, nq, jnp.int32).at[jnp.where(big & (pos < n_big), pos,
-                                                                n_big)].set(
-            jnp.arange(nq, dtype=jnp.int32), mode="drop")[:n_big]
+        slot = jnp.where(big & (pos < n_big), pos, n_big)
+        rows = jnp.full(n_big + 1, nq, jnp.int32).at[slot].set(
+            jnp.arange(nq, dtype=jnp.int32))[:n_big]
         take = jnp.minimum(rows, nq - 1)
-        idx_big, d2_big = jax.lax.map(one, (queries[take], query_mask[take] & (rows < nq)[:, None],
-                                            sel[take], sel_ok[take]), batch_size=_BATCH)
+        real = query_mask[take] & (rows < nq)[:, None]
+        idx_big, d2_big = jax.lax.map(one, (queries[take], real, sel[take], sel_ok[take]),
+                                      batch_size=_BATCH)
         idx = idx.at[rows].set(idx_big, mode="drop")
         d2 = d2.at[rows].set(d2_big, mode="drop")
     return idx, d2, overflow
