@@ -84,10 +84,13 @@ class MergeResult:
 
 
 def _size_bucket(n: float, m: int) -> int:
-    """The smallest ``m * 2^k`` >= ``n``: the jitted kernels' static shapes then repeat
-    across specimens of similar size, so one or two compilations serve a cohort (the
-    arrays so padded are small beside the fused field)."""
-    return int(m * 2 ** max(0, math.ceil(math.log2(max(float(n), 1.0) / m) - 1e-12)))
+    """The smallest of ``m, 1.5 m, 2 m, 3 m, 4 m, 6 m, ...`` (``m 2^k`` and ``1.5 m 2^k``)
+    >= ``n``: the jitted kernels' static shapes then repeat across specimens of similar
+    size, so a few compilations serve a cohort, and padding stays under 50 % (a power-of-two
+    ladder pads the 40k-point bunny scans to 65536, which cost the point kernels 30 %)."""
+    k = max(0, math.ceil(math.log2(max(float(n), 1.0) / m) - 1e-12))
+    b = m * 2**k
+    return int(3 * b // 4) if k > 0 and 3 * b // 4 >= n else int(b)
 
 
 def _sight_frame(image: RangeImage) -> tuple[np.ndarray, np.ndarray, float]:
@@ -209,9 +212,8 @@ def merge_views(views: list[RangeImage], poses=None, settings: MergeSettings | N
     if n_points == 0:
         raise MergeError(f"none of the {len(views)} views has a valid point with a grid "
                          f"normal (a pixel needs its four grid neighbours)")
-    world = np.einsum("vij,vnj->vni", poses[:, :3, :3], fv.points.astype(np.float64)) \
-        + poses[:, None, :3, 3]
-    wv = world[fv.valid]
+    wv = np.concatenate([fv.points[i][fv.valid[i]] @ poses[i, :3, :3].T + poses[i, :3, 3]
+                         for i in range(len(views))])
     lo, hi = wv.min(axis=0), wv.max(axis=0)
     extent = float(np.max(hi - lo))
     if voxel > 0.25 * max(extent, 1e-300):
@@ -305,12 +307,14 @@ def _drop_fragments(faces: np.ndarray, n_vertices: int, fraction: float
     as in :func:`fowljax.mesh.face_components`) holding fewer than ``fraction`` x all faces;
     and how many pieces were dropped."""
     f = len(faces)
-    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    key = e[:, 0] * np.int64(n_vertices) + e[:, 1]
+    a0 = faces.T.reshape(-1)  # edge i of face j is row i f + j: (v_i, v_i+1)
+    a1 = faces[:, [1, 2, 0]].T.reshape(-1)
+    key = np.minimum(a0, a1).astype(np.int64) * n_vertices + np.maximum(a0, a1)
     order = np.argsort(key)
-    same = key[order[1:]] == key[order[:-1]]  # consecutive copies of one edge
+    ks = key[order]
+    same = ks[1:] == ks[:-1]  # consecutive copies of one edge
     a, b = order[:-1][same] % f, order[1:][same] % f
-    graph = scipy.sparse.coo_matrix((np.ones(len(a), np.int8), (a, b)), shape=(f, f))
+    graph = scipy.sparse.csr_matrix((np.ones(len(a), np.int8), (a, b)), shape=(f, f))
     n, labels = scipy.sparse.csgraph.connected_components(graph, directed=False)
     sizes = np.bincount(labels, minlength=n)
     keep = sizes >= fraction * f
@@ -353,15 +357,14 @@ def extract_surface(sdf: np.ndarray, weight: np.ndarray, coords: np.ndarray,
     from skimage.measure import marching_cubes
 
     eps = 1e-3 * max(1.0, truncation / voxel / 4.0)
-    tiles_all, cubes = tsdf.block_tiles(jnp.asarray(sdf / voxel), jnp.asarray(weight),
+    tiles_all, cubes, active = tsdf.block_tiles(jnp.asarray(sdf / voxel), jnp.asarray(weight),
                                         jnp.asarray(coords, jnp.int32),
                                         jnp.asarray(lookup, jnp.int32), tuple(coarse),
                                         jnp.float32(eps))
-    cubes = np.asarray(cubes)
-    active = np.flatnonzero(cubes.reshape(len(cubes), -1).any(axis=1))
+    active = np.flatnonzero(np.asarray(active))
     if active.size == 0:
         return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
-    d, ok = np.asarray(tiles_all)[active], cubes[active]
+    d, ok = np.asarray(tiles_all)[active], np.asarray(cubes)[active]
     t = _E + 1
     side = int(np.ceil(len(active) ** (1 / 3)))
     ny = side
@@ -369,7 +372,7 @@ def extract_surface(sdf: np.ndarray, weight: np.ndarray, coords: np.ndarray,
     nx = -(-len(active) // (ny * nz))
     n_pad = nx * ny * nz
     tiles = np.zeros((n_pad, t, t, t), np.float32)
-    tiles[:len(active)] = np.nan_to_num(d, nan=0.0)
+    tiles[:len(active)] = d
     mask = np.zeros((n_pad, t, t, t), bool)
     mask[:len(active), 1:, 1:, 1:] = ok  # skimage runs the cube whose upper corner
     # is masked True (checked in tests/test_merge.py through the sphere's closed surface)

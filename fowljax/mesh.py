@@ -62,8 +62,12 @@ class Mesh:
 
 def face_areas(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """Area of every triangle, (F,)."""
-    a, b, c = (vertices[triangles[:, i]] for i in range(3))
-    return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    a = vertices[triangles[:, 0]]
+    u, v = vertices[triangles[:, 1]] - a, vertices[triangles[:, 2]] - a
+    cx = u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1]  # the cross product by components: np.cross
+    cy = u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2]  # costs 3x as much on (F, 3) arrays
+    cz = u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
+    return 0.5 * np.sqrt(cx * cx + cy * cy + cz * cz)
 
 
 def surface_samples(vertices: np.ndarray, triangles: np.ndarray, n_samples: int, *,

@@ -71,6 +71,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ._results import RESULTS
 from ._safe import safe_div, safe_normalize
+from ._vec import Vec3, cross3, dot3
 
 __all__ = ["BLOCK_EDGE", "FusionViews", "PlaneImages", "BlockAllocation", "FusionSolution",
            "lateral_coordinates", "plane_images", "allocate_blocks",
@@ -387,26 +388,40 @@ def grid_geometry(points: Float[Array, "V H W 3"], mask: Bool[Array, "V H W"],
     end is invalid."""
 
     def one(p, m, s, c, f):
-        du = p[1:-1, 2:] - p[1:-1, :-2]
-        dv = p[2:, 1:-1] - p[:-2, 1:-1]
-        n = jnp.cross(du, dv)
-        length = jnp.sqrt(jnp.sum(n * n, axis=-1))
+        # By components (Vec3): a vmapped cross product and 3 x 3 matmul per pixel cost 2.5x.
+        pv = Vec3(p[..., 0], p[..., 1], p[..., 2])
+
+        def at(rows, cols):
+            return Vec3(pv.x[rows, cols], pv.y[rows, cols], pv.z[rows, cols])
+
+        mid = slice(1, -1)
+        n = cross3(at(mid, slice(2, None)) - at(mid, slice(None, -2)),
+                   at(slice(2, None), mid) - at(slice(None, -2), mid))
+        length = jnp.sqrt(dot3(n, n))
         inner = (m[1:-1, 1:-1] & m[1:-1, 2:] & m[1:-1, :-2] & m[2:, 1:-1] & m[:-2, 1:-1]
                  & (length > 0))
-        n = jnp.where(inner[..., None], n / jnp.where(inner, length, 1.0)[..., None], 0.0)
-        pc = p[1:-1, 1:-1]
-        sight = jnp.where(f > 0, c - pc, s[2])
-        n = n * jnp.where(jnp.sum(n * sight, axis=-1) < 0, -1.0, 1.0)[..., None]
-        normals = jnp.zeros_like(p).at[1:-1, 1:-1].set(n)
+        persp = f > 0
+        centre_v = Vec3(c[0], c[1], c[2])
+        pc = at(mid, mid)
+        toward = jnp.where(persp, dot3(n, centre_v - pc),
+                           n.x * s[2, 0] + n.y * s[2, 1] + n.z * s[2, 2])
+        scale = jnp.where(inner, jnp.where(toward < 0, -1.0, 1.0) / jnp.where(inner, length,
+                                                                             1.0), 0.0)
+        n = n * scale
+        normals = jnp.zeros_like(p).at[1:-1, 1:-1].set(jnp.stack([n.x, n.y, n.z], axis=-1))
         ok = jnp.zeros(m.shape, bool).at[1:-1, 1:-1].set(inner)
-        q, front = jax.vmap(jax.vmap(lateral_coordinates, in_axes=(0, None, None, None)),
-                            in_axes=(0, None, None, None))(p, s, c, f)
+        d = pv - centre_v  # lateral_coordinates, by components
+        y0, y1, y2 = (s[i, 0] * d.x + s[i, 1] * d.y + s[i, 2] * d.z for i in range(3))
+        lateral = jnp.where(persp, safe_div(f, -y2), 1.0)
+        q0, q1 = y0 * lateral, y1 * lateral
+        front = ~persp | (y2 < 0)
         good = m & front
         step_c = jnp.where(good[:, 1:] & good[:, :-1],
-                           jnp.sqrt(jnp.sum((q[:, 1:] - q[:, :-1]) ** 2, axis=-1)), jnp.nan)
+                           jnp.sqrt((q0[:, 1:] - q0[:, :-1]) ** 2
+                                    + (q1[:, 1:] - q1[:, :-1]) ** 2), jnp.nan)
         step_r = jnp.where(good[1:] & good[:-1],
-                           jnp.sqrt(jnp.sum((q[1:] - q[:-1]) ** 2, axis=-1)), jnp.nan)
-        return normals, ok & front, q, step_c, step_r
+                           jnp.sqrt((q0[1:] - q0[:-1]) ** 2 + (q1[1:] - q1[:-1]) ** 2), jnp.nan)
+        return normals, ok & front, jnp.stack([q0, q1], axis=-1), step_c, step_r
 
     return jax.vmap(one)(points, mask, to_sight, centre, focal)
 
@@ -416,9 +431,10 @@ def block_tiles(sdf: Float[Array, "B 512"], weight: Float[Array, "B 512"],
                 coords: Int[Array, "B 3"], lookup: Int[Array, " C"],
                 coarse: tuple[int, int, int], eps: Float[Array, ""]):
     """Each block's 8^3 fused values and one voxel layer of its +x/+y/+z neighbours,
-    ``tiles`` (B, 9, 9, 9) float32 (NaN where unseen, W = 0, or not allocated; values within
-    ``eps`` of 0 moved to +-eps), and ``cubes`` (B, 8, 8, 8): the cubes whose eight corners
-    are seen and whose values change sign, i.e. those marching cubes must visit."""
+    ``tiles`` (B, 9, 9, 9) float32 (0 where unseen, W = 0, or not allocated; values within
+    ``eps`` of 0 moved to +-eps), ``cubes`` (B, 8, 8, 8): the cubes whose eight corners
+    are seen and whose values change sign, i.e. those marching cubes must visit, and
+    ``active`` (B,): the blocks with such a cube."""
     cx, cy, cz = (int(c) for c in coarse)
     b = sdf.shape[0]
     d = jnp.where(jnp.abs(sdf) < eps, jnp.where(sdf < 0, -eps, eps), sdf)
@@ -450,4 +466,4 @@ def block_tiles(sdf: Float[Array, "B 512"], weight: Float[Array, "B 512"],
                 corner = tiles[:, a:a + 8, bb:bb + 8, c:c + 8]
                 lo, hi = jnp.minimum(lo, corner), jnp.maximum(hi, corner)  # NaN propagates
     cubes = (lo < 0) & (hi > 0)
-    return tiles, cubes
+    return jnp.nan_to_num(tiles, nan=0.0), cubes, jnp.any(cubes, axis=(1, 2, 3))
