@@ -188,6 +188,42 @@ def test_block_nearest_second_tier_is_exact(scan):
     assert bool(block_nearest(source.points, source.mask, target, dist, cap, 8)[2])
 
 
+def test_block_nearest_bounded_by_partners_is_exact_and_smaller(scan):
+    """With each query's distance to a known partner as a bound (ICP's previous partner,
+    here a k-d tree's second nearest), the near blocks shrink and the ``tight`` search
+    runs: the same answers as the k-d tree. Where the bounds are loose (none), the tight
+    search does not fit and the full one answers instead, again exactly."""
+    from fowljax.core.icp import _near_blocks, _tiers_fit
+
+    pts, _, _ = scan
+    rng = np.random.default_rng(5)
+    queries = pts[::3] + 2e-4 * rng.normal(size=(len(pts[::3]), 3))
+    target = point_blocks(pts, block=32)
+    source = point_blocks(queries, block=32)
+    dist = 1e-2
+    cap, first = block_capacity(source, target, dist, tiers=True)
+    tree_d, _ = cKDTree(pts).query(queries, k=2)
+    order = np.asarray(source.order)
+    real = order < len(queries)
+    bound = np.full(order.shape, np.inf)
+    bound[real] = tree_d[order[real], 1] ** 2  # a partner, not the nearest point
+    bound = jnp.asarray(bound, source.points.dtype)
+    _, loose = _near_blocks(source.points, source.mask, target, dist)
+    _, tight_count = _near_blocks(source.points, source.mask, target, dist, bound)
+    assert np.asarray(tight_count).max() < 0.5 * np.asarray(loose).max()
+    tight = (24, 12)
+    n_blocks = source.n_blocks
+    assert bool(_tiers_fit(tight_count, n_blocks, *tight))
+    assert not bool(_tiers_fit(loose, n_blocks, *tight))
+    for b in (bound, None):
+        idx, d2, overflow = block_nearest(source.points, source.mask, target, dist, cap, first,
+                                          bound=b, tight=tight)
+        got_d = np.full(len(queries), np.inf)
+        got_d[order[real]] = np.asarray(d2)[real]
+        assert not bool(overflow)
+        np.testing.assert_allclose(np.sqrt(got_d), tree_d[:, 0], rtol=0, atol=1e-12)
+
+
 @pytest.mark.parametrize("method", ["point_to_point", "point_to_plane"])
 def test_icp_recovers_a_known_motion_of_a_real_scan(scan, method):
     pts, normals, ok = scan

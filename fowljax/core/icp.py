@@ -24,7 +24,10 @@ compact blocks (the leaves of a median-split k-d tree, :func:`point_blocks`), an
 source (which moves rigidly, so its blocks stay compact). Each source block is compared with
 the target blocks whose bounding boxes lie within ``max_distance`` of its own, by one dense
 distance matrix (a matmul: what the CPU and the GPU do fastest), so the nearest target point
-within ``max_distance`` is found exactly; memory O(B^2 x capacity) per block.
+within ``max_distance`` is found exactly; memory O(B^2 x capacity) per block. After the
+first iteration each source point's distance to its previous partner bounds its search, so
+far fewer target blocks are near; a smaller search, compiled beside the full one, runs
+whenever they fit (``lax.cond``), with the same answers.
 
 The thesis's fast search (4.7.2), as an option: with ``target_near`` (each target point's K
 nearest target points, the point-cloud analogue of a mesh vertex's near set), iterations
@@ -122,11 +125,12 @@ def point_blocks(points: ArrayLike, mask: ArrayLike | None = None, *, block: int
     src = np.concatenate([idx, idx[fill]])
     real = np.concatenate([np.ones(len(idx), bool), np.zeros(total - len(idx), bool)])
     seg = 1
+    coords = np.ascontiguousarray(p.T)  # (3, m): reductions along contiguous rows are fast
     while seg < nb:  # split every segment at its median along its longest axis
-        x = p[src].reshape(seg, total // seg, 3)
-        axis = np.argmax(x.max(axis=1) - x.min(axis=1), axis=1)
-        key = np.take_along_axis(x, axis[:, None, None], axis=2)[..., 0]
-        o = np.argsort(key, axis=1, kind="stable")
+        x = np.take(coords, src, axis=1).reshape(3, seg, total // seg)  # C order (not [:, src])
+        axis = np.argmax(x.max(axis=2) - x.min(axis=2), axis=0)
+        key = x[axis, np.arange(seg)]
+        o = np.argpartition(key, total // seg // 2 - 1, axis=1)  # a median split, O(n)
         src = np.take_along_axis(src.reshape(seg, -1), o, axis=1).reshape(-1)
         real = np.take_along_axis(real.reshape(seg, -1), o, axis=1).reshape(-1)
         seg *= 2
@@ -137,7 +141,7 @@ def point_blocks(points: ArrayLike, mask: ArrayLike | None = None, *, block: int
 
 
 def _boxes(points, mask):
-    big = jnp.asarray(1e300, points.dtype)
+    big = jnp.asarray(jnp.finfo(points.dtype).max, points.dtype)
     lo = jnp.min(jnp.where(mask[..., None], points, big), axis=-2)
     hi = jnp.max(jnp.where(mask[..., None], points, -big), axis=-2)
     return lo, hi
@@ -191,43 +195,68 @@ def _box_gap2(qlo, qhi, tlo, thi):
     return gap2
 
 
-def _block_reach2(q, qmask, target, tlo, thi, max_distance):
+def _block_reach2(q, qmask, target, tlo, thi, max_distance, bound=None):
     """Squared search radius of each query block: the largest distance of its real queries
     to the points of one "home" target block (the block whose box lies nearest the query
     block's centroid), capped at ``max_distance``. Every query's nearest target point lies
     within that distance, so a target block whose box is farther from the query block's
-    box cannot hold it."""
+    box cannot hold it. ``bound`` (nq, B), optional: a squared distance each query is known
+    to have a target point within (e.g. its previous partner's), which tightens its radius."""
     centre = jnp.sum(jnp.where(qmask[..., None], q, 0.0), axis=1) / jnp.maximum(
         jnp.sum(qmask, axis=1), 1)[:, None]
     home = jnp.argmin(_box_gap2(centre, centre, tlo, thi), axis=1)
     p, pm = target.points[home], target.mask[home]  # (nq, B, 3), (nq, B)
     d2 = jnp.where(pm[:, None, :], _sqdist(q[:, :, None, :], p[:, None, :, :]), jnp.inf)
-    reach = jnp.max(jnp.where(qmask, jnp.min(d2, axis=2), 0.0), axis=1)
+    d2 = jnp.min(d2, axis=2)
+    if bound is not None:
+        d2 = jnp.minimum(d2, bound)
+    reach = jnp.max(jnp.where(qmask, d2, 0.0), axis=1)
     return jnp.minimum(reach, max_distance**2)
 
 
-def _block_pairs(q, qmask, target, max_distance, capacity):
-    """For each query block: the first ``capacity`` target blocks (in index order) whose
-    boxes lie within its reach (:func:`_block_reach2`, at most ``max_distance``) of its
-    box, padded (validity flags), and the count of such blocks. A cumulative sum and one
-    scatter (``top_k`` and sorts are slow on the CPU)."""
+def _near_blocks(q, qmask, target, max_distance, bound=None):
+    """Which target blocks each query block must search, (nq, nt) bool: those whose boxes
+    lie within its reach (:func:`_block_reach2`) of its box; and their count per block."""
     qlo, qhi = _boxes(q, qmask)
     tlo, thi = _boxes(target.points, target.mask)
-    reach2 = _block_reach2(q, qmask, target, tlo, thi, max_distance)
+    reach2 = _block_reach2(q, qmask, target, tlo, thi, max_distance, bound)
     near = _box_gap2(qlo, qhi, tlo, thi) <= reach2[:, None]
+    return near, jnp.sum(near, axis=1, dtype=jnp.int32)
+
+
+def _select(near, capacity):
+    """The first ``capacity`` near target blocks of each query block (in index order),
+    padded, with validity flags: a cumulative sum and one scatter (``top_k`` and sorts are
+    slow on the CPU)."""
     pos = jnp.cumsum(near, axis=1, dtype=jnp.int32) - 1
     nq, nt = near.shape
     slot = jnp.where(near & (pos < capacity), pos, capacity)
     rows = jnp.broadcast_to(jnp.arange(nq)[:, None], (nq, nt))
     cols = jnp.broadcast_to(jnp.arange(nt, dtype=jnp.int32)[None, :], (nq, nt))
     sel = jnp.zeros((nq, capacity + 1), jnp.int32).at[rows, slot].set(cols, mode="drop")
-    count = pos[:, -1] + 1
-    return sel[:, :capacity], jnp.arange(capacity)[None, :] < count[:, None], count
+    return sel[:, :capacity], jnp.arange(capacity)[None, :] < (pos[:, -1] + 1)[:, None]
+
+
+def _block_pairs(q, qmask, target, max_distance, capacity):
+    """For each query block: the first ``capacity`` target blocks within its reach
+    (:func:`_near_blocks`), padded, their validity flags, and the count of such blocks."""
+    near, count = _near_blocks(q, qmask, target, max_distance)
+    return (*_select(near, capacity), count)
+
+
+def _tiers_fit(count, n_query_blocks: int, capacity: int, first: int | None):
+    """Whether a search at (``capacity``, ``first``) covers every near block."""
+    ok = jnp.max(count) <= capacity
+    if first is not None and first < capacity:
+        ok = ok & (jnp.sum(count > first) <= _n_big(n_query_blocks))
+    return ok
 
 
 def block_nearest(queries: Float[Array, "nq B 3"], query_mask: Bool[Array, "nq B"],
                   target: PointBlocks, max_distance: float, capacity: int,
-                  first_capacity: int | None = None
+                  first_capacity: int | None = None, *,
+                  bound: Float[Array, "nq B"] | None = None,
+                  tight: tuple[int, int | None] | None = None,
                   ) -> tuple[Int[Array, "nq B"], Float[Array, "nq B"], Bool[Array, ""]]:
     """Nearest target point of every query, exact whenever it lies within
     ``max_distance``: ``(index, sqdist, overflow)``, ``index`` into the caller's target
@@ -247,8 +276,29 @@ def block_nearest(queries: Float[Array, "nq B 3"], query_mask: Bool[Array, "nq B
     (< ``capacity``; :func:`block_capacity` with ``tiers=True``) in two tiers: every block
     searches its first ``first_capacity``, and the at most 1/8 of blocks that need more
     are searched again with all ``capacity`` (more of them: ``overflow``).
+
+    ``bound`` (nq, B): squared distances within which each query is known to have a target
+    point (its previous partner's, in ICP; inf where none), so the reach shrinks to the
+    queries' own scale. ``tight`` = (capacity, first_capacity): a smaller search, run
+    instead where the near blocks fit in it (checked at run time, ``lax.cond``; the answers
+    are the same, only cheaper).
     """
-    sel, sel_ok, count = _block_pairs(queries, query_mask, target, max_distance, capacity)
+    nq = queries.shape[0]
+    near, count = _near_blocks(queries, query_mask, target, max_distance, bound)
+
+    def run(cap, first):
+        return _tiered_search(queries, query_mask, target, near, count, cap, first)
+
+    if tight is None:
+        return run(capacity, first_capacity)
+    t_cap, t_first = min(int(tight[0]), capacity), tight[1]
+    return jax.lax.cond(_tiers_fit(count, nq, t_cap, t_first), lambda: run(t_cap, t_first),
+                        lambda: run(capacity, first_capacity))
+
+
+def _tiered_search(queries, query_mask, target, near, count, capacity, first_capacity):
+    """:func:`block_nearest` over the near blocks at one (capacity, first tier)."""
+    sel, sel_ok = _select(near, capacity)
     b = target.block
     nq = queries.shape[0]
     # Two tiers: every query block searches its first `small` target blocks; the few that
@@ -412,6 +462,14 @@ class _Params(NamedTuple):
     capacity: int
     full_search_every: int  # 0: every iteration exact (no near sets)
     first_capacity: int | None = None  # block_nearest's first tier (None: one tier)
+    tight: tuple[int, int | None] | None = None  # block_nearest's search near the partners
+
+
+def _tight(capacity: int, first: int | None) -> tuple[int, int]:
+    """:func:`block_nearest`'s ``tight`` search for the iterations after the first: near
+    the previous partners the reach shrinks to the scan's own scale (on the bunny pair the
+    near blocks fall from 17 to 8 at the 7/8 quantile, from 74 to 33 at most)."""
+    return max(8, capacity // 2), max(4, (first or capacity) // 4)
 
 
 def _moved(source: PointBlocks, transform):
@@ -419,11 +477,18 @@ def _moved(source: PointBlocks, transform):
 
 
 def _exact_nearest(source: PointBlocks, target: PointBlocks, moved, max_distance,
-                   params: "_Params"):
+                   params: "_Params", target_points, previous):
     """Flat (block order) nearest target indices (``target.size`` where none is in reach),
-    squared distances and the overflow flag, by :func:`block_nearest`."""
-    idx, d2, overflow = block_nearest(moved.reshape(source.points.shape), source.mask, target,
-                                      max_distance, params.capacity, params.first_capacity)
+    squared distances and the overflow flag, by :func:`block_nearest`. The distances to
+    the ``previous`` partners (``target.size``: none) bound the search (its ``tight``
+    configuration, where they are close)."""
+    size = target.size
+    prev = target_points[jnp.where(previous < size, previous, 0)]
+    bound = jnp.where(previous < size, jnp.sum((moved - prev) ** 2, axis=1), jnp.inf)
+    shape = source.points.shape
+    idx, d2, overflow = block_nearest(moved.reshape(shape), source.mask, target, max_distance,
+                                      params.capacity, params.first_capacity,
+                                      bound=bound.reshape(shape[:2]), tight=params.tight)
     return idx.reshape(-1), d2.reshape(-1), overflow
 
 
@@ -462,10 +527,12 @@ def _icp_run(source: PointBlocks, target: PointBlocks, target_points, normals, u
     def nearest(transform, it, previous):
         moved = _moved(source, transform)
         if every == 0:
-            return moved, *_exact_nearest(source, target, moved, max_distance, params)
+            return moved, *_exact_nearest(source, target, moved, max_distance, params,
+                                          target_points, previous)
 
         def exact(_):
-            return _exact_nearest(source, target, moved, max_distance, params)
+            return _exact_nearest(source, target, moved, max_distance, params, target_points,
+                                  previous)
 
         def local(_):
             idx, d2 = _local_nearest(moved, targets_t, near, previous, size)
@@ -510,11 +577,12 @@ def _icp_run(source: PointBlocks, target: PointBlocks, target_points, normals, u
     previous = jnp.full(source.mask.size, size, jnp.int32)
     init_state = (init, jnp.int32(0), jnp.asarray(jnp.inf, init.dtype), start.astype(jnp.int32),
                   jnp.asarray(False), previous)
-    transform, it, _, result, overflow, _ = jax.lax.while_loop(cond, body, init_state)
+    transform, it, _, result, overflow, previous = jax.lax.while_loop(cond, body, init_state)
 
     # quality at the final transform, all inliers, by an exact search
     moved = _moved(source, transform)
-    idx, d2, over = _exact_nearest(source, target, moved, max_distance, params)
+    idx, d2, over = _exact_nearest(source, target, moved, max_distance, params, target_points,
+                                   previous)
     safe, inlier = _inliers(source, usable, idx, d2, size, max_distance, 1.0)
     count = jnp.sum(inlier)
     res = jnp.sum((moved - target_points[safe]) * normals[safe], axis=1)
@@ -627,7 +695,7 @@ def icp(source: ArrayLike, target: ArrayLike, *, max_distance: float,
             jnp.asarray(tolerance, dtype), jnp.asarray(robust_scale, dtype))
     for attempt in range(2):
         params = _Params(method, int(max_iterations), float(trim), robust_loss, int(capacity),
-                         every, first)
+                         every, first, _tight(capacity, first))
         sol = _icp_run(sblocks, tblocks, *args, params=params)
         if not bool(sol.overflow) or capacity >= tblocks.n_blocks:
             break
