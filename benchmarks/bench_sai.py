@@ -64,14 +64,20 @@ def bench_inverse(targets):
     print(f"{'SAI':10s} {'method':14s} {'seconds':>8s} {'steps':>6s} {'result':>7s} "
           f"{'phi_rms':>9s} {'peak MB':>8s}")
     times = {}
+    runs = (("thesis", dict(method="thesis")),
+            ("lsq-dome", dict(method="least_squares", start="dome")),
+            ("lsq-thesis", dict(method="least_squares", start="thesis")))
     for name, phi in targets:
-        for method in ("thesis", "least_squares"):
-            sol, dt = timed(inverse_map, jnp.asarray(phi), LEVEL, method=method)
-            times.setdefault(method, []).append(dt)
-            print(f"{name:10s} {method:14s} {dt:8.2f} {int(sol.steps):6d} "
+        for label, kw in runs:
+            sol, dt = timed(inverse_map, jnp.asarray(phi), LEVEL, **kw)
+            times.setdefault(label, []).append(dt)
+            print(f"{name:10s} {label:14s} {dt:8.2f} {int(sol.steps):6d} "
                   f"{int(sol.result):7d} {float(sol.phi_rms):9.2e} {peak_mb():8.0f}")
-    ratio = np.mean(times["least_squares"]) / np.mean(times["thesis"])
-    print(f"least squares / thesis time: {ratio:.1f}x")
+    for label in ("lsq-dome", "lsq-thesis"):
+        print(f"{label} / thesis time: {np.mean(times[label]) / np.mean(times['thesis']):.1f}x"
+              f" (mean {np.mean(times[label]):.1f} s; target under 10 s)")
+    print("(thesis: 2000 steps; lsq-dome: 100 Gauss-Newton steps from the sphere; lsq-thesis: "
+          "10 steps from the thesis iteration's result after 4000 steps)")
 
 
 def bench_match(n_sais: int, n_check: int):

@@ -11,7 +11,8 @@ thesis's plain fit), then record
   metric parameters and the count of nodes with max |e - 1/3| > 0.2;
 - for each inverse mapping (``thesis``: :func:`~fowljax.core.inverse.inverse_thesis`,
   ``--thesis-steps``; ``least_squares``: :func:`~fowljax.core.inverse.inverse_least_squares`,
-  100 Gauss-Newton steps), from phi alone (metric 1/3): the reconstruction, moved onto the
+  100 Gauss-Newton steps from the dome; ``least_squares_thesis``: 10 steps from the thesis
+  iteration's result), from phi alone (metric 1/3): the reconstruction, moved onto the
   fitted nodes by the least-squares similarity (Umeyama), and two measures, both RMS in % of
   the fitted mesh's bounding-box diagonal: ``node`` (node to its own fitted node) and
   ``surface`` (node to the fitted simplex mesh's surface, its cells fanned into triangles);
@@ -117,7 +118,7 @@ def main() -> None:
     args = ap.parse_args()
     meshes = models(args.skulls, real=not args.no_real)
     tri = cell_triangles(simplex_mesh(load_settings().sai.dome_level).cells)
-    methods = ["thesis"] + ([] if args.no_ls else ["least_squares"])
+    methods = ["thesis"] + ([] if args.no_ls else ["least_squares", "least_squares_thesis"])
     rows = []
     for reg, reverse in ((r, v) for r in args.reg for v in args.reverse):
         settings = with_reverse(load_settings().sai, reverse, args.reverse_weight)
@@ -134,9 +135,11 @@ def main() -> None:
                         metric_dev=round(float(dev.mean()), 4),
                         irregular_nodes=int((dev.max(1) > 0.2).sum()))
             for method in methods:
-                steps = args.thesis_steps if method == "thesis" else 100
-                run = lambda: inverse_map(jnp.asarray(fit.phi), fit.level,  # noqa: E731
-                                          method=method, max_steps=steps)
+                opts = {"thesis": dict(method="thesis", max_steps=args.thesis_steps),
+                        "least_squares": dict(method="least_squares", max_steps=100),
+                        "least_squares_thesis": dict(method="least_squares", start="thesis",
+                                                     start_steps=args.thesis_steps)}[method]
+                run = lambda: inverse_map(jnp.asarray(fit.phi), fit.level, **opts)  # noqa: E731
                 jax.block_until_ready(run())  # compile
                 t0 = time.perf_counter()
                 sol = jax.block_until_ready(run())

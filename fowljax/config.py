@@ -156,6 +156,7 @@ class InverseSettings:
     method: str = setting(choices=("thesis", "least_squares"))
     max_steps: int = setting(lo=1, hi=1_000_000)
     tolerance: float = setting(lo=0.0, lo_open=True)
+    start: str = setting(choices=("dome", "thesis"))
 
 
 @dataclasses.dataclass(frozen=True)

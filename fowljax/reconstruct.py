@@ -85,13 +85,20 @@ def reconstruct(phi: np.ndarray, level: int, *, settings: InverseSettings | None
                 metric: np.ndarray | None = None, **kwargs) -> Reconstruction:
     """Inverse mapping of ``phi`` on the dome of ``level``. ``method`` (default the
     settings') ``"thesis"`` uses the settings' ``max_steps`` and ``tolerance``;
-    ``"least_squares"`` their ``tolerance`` and ``kwargs.get("max_steps", 100)`` (its steps
-    are Gauss-Newton steps). ``scale``: rescale to that bounding-box diagonal. Other
-    ``kwargs`` go to the core method (:func:`~fowljax.core.inverse.inverse_thesis` /
+    ``"least_squares"`` their ``tolerance``, ``start`` (from the thesis iteration's result,
+    run for ``max_steps``, or from the dome) and ``kwargs.get("max_steps")`` Gauss-Newton
+    steps (default 10 from the thesis's result, 100 from the dome). ``scale``: rescale to
+    that bounding-box diagonal. Other ``kwargs`` go to the core method
+    (:func:`~fowljax.core.inverse.inverse_thesis` /
     :func:`~fowljax.core.inverse.inverse_least_squares`)."""
     s = _settings(settings)
     method = s.method if method is None else method
-    steps = kwargs.pop("max_steps", s.max_steps if method == "thesis" else 100)
+    if method == "least_squares":
+        kwargs.setdefault("start", s.start)
+        kwargs.setdefault("start_steps", s.max_steps)
+        steps = kwargs.pop("max_steps", 10 if kwargs["start"] == "thesis" else 100)
+    else:
+        steps = kwargs.pop("max_steps", s.max_steps)
     t0 = time.perf_counter()
     sol = inverse_map(jnp.asarray(phi), level, None if metric is None else jnp.asarray(metric),
                       method=method, max_steps=steps, tolerance=s.tolerance, **kwargs)

@@ -260,6 +260,21 @@ def test_regularised_fit_of_a_real_mesh_is_rebuilt_from_angles_alone(max_planck_
     assert dev[300] < 0.05 * dev[0], dev
 
 
+def test_least_squares_from_the_thesis_result_polishes_it(max_planck_fits):
+    # start="thesis": 10 least-squares steps from the thesis iteration's result. Measured
+    # at level 4: bunny 3.75 % vs 6.27 % from the dome, Max Planck 1.35 % vs 1.48 %.
+    fit = max_planck_fits[300]
+    thesis = inverse_map(fit.phi, 3, method="thesis", max_steps=4000)
+    sol = inverse_map(fit.phi, 3, method="least_squares", start="thesis", start_steps=4000)
+    assert int(sol.result) in (RESULTS.successful, RESULTS.max_steps_reached)
+    assert int(thesis.steps) < int(sol.steps) <= int(thesis.steps) + 10
+    assert float(sol.phi_rms) < 0.9 * float(thesis.phi_rms)
+    p, q = np.asarray(sol.positions), np.asarray(thesis.positions)
+    assert rms_percent(p, fit.positions) <= min(1.0, 1.05 * rms_percent(q, fit.positions))
+    with pytest.raises(ValueError, match="start"):
+        inverse_map(fit.phi, 3, method="least_squares", start="sphere")
+
+
 @pytest.mark.slow
 def test_least_squares_rebuilds_the_regularised_real_fit(max_planck_fits):
     # Measured 0.34 % (node) / 0.18 % (surface) of the diagonal.

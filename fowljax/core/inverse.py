@@ -48,9 +48,10 @@ from .simplex import simplex_angles
 
 __all__ = ["InverseSolution", "MultilevelBasis", "height_from_angle", "dome_edge_length",
            "multilevel_basis", "inverse_thesis", "inverse_least_squares", "inverse_map",
-           "METHODS"]
+           "METHODS", "STARTS"]
 
 METHODS = ("thesis", "least_squares")
+STARTS = ("dome", "thesis")  # where the least-squares solve starts (inverse_map)
 
 
 class InverseSolution(eqx.Module):
@@ -390,13 +391,22 @@ def inverse_least_squares(phi: Float[Array, " n"], neighbours: Int[Array, "n 3"]
 
 def inverse_map(phi, level: int, metric=None, *, method: str = "least_squares",
                 max_steps: int | None = None, tolerance: float | None = None,
-                **kwargs) -> InverseSolution:
+                start: str = "dome", start_steps: int = 4000, **kwargs) -> InverseSolution:
     """Inverse mapping of simplex angles ``phi`` (n,) on the dome of ``level`` by ``method``
     (``"thesis"``: :func:`inverse_thesis`; ``"least_squares"``: :func:`inverse_least_squares`).
     Jitted; ``kwargs`` go to the method. Defaults: thesis 2000 steps, tolerance 1e-6;
-    least squares 100 steps, tolerance 1e-8."""
+    least squares 100 steps, tolerance 1e-8.
+
+    ``start`` (least squares only, beyond the thesis): ``"dome"`` solves from the sphere;
+    ``"thesis"`` from the thesis iteration's result (``start_steps`` steps), so the solve
+    only polishes it (default 10 steps then). Measured at level 4 (regularised fits): bunny
+    node RMS 3.75 % vs 6.27 % from the dome, Max Planck 1.35 % vs 1.48 %, in 6-7 s instead
+    of 30-34 s (experiments/README.md). ``steps`` then counts both stages. The gradient in
+    ``phi`` is the least-squares solution's (the start carries none)."""
     if method not in METHODS:
         raise ValueError(f"unknown inverse-mapping method {method!r}; one of {METHODS}")
+    if start not in STARTS:
+        raise ValueError(f"unknown least-squares start {start!r}; one of {STARTS}")
     dome = simplex_mesh(level)
     phi = jnp.asarray(phi, dtype=float)  # strong float type: one compilation per shape
     metric = None if metric is None else jnp.asarray(metric, dtype=float)
@@ -407,6 +417,12 @@ def inverse_map(phi, level: int, metric=None, *, method: str = "least_squares",
     if method == "thesis":
         opts = dict(max_steps=max_steps or 2000, tolerance=tolerance or 1e-6, **kwargs)
         return _jit_thesis(phi, nb, sphere, metric, **opts)
+    if start == "thesis":
+        first = _jit_thesis(phi, nb, sphere, metric, max_steps=start_steps, tolerance=1e-6)
+        opts = dict(max_steps=max_steps or 10, tolerance=tolerance or 1e-8,
+                    initial=jax.lax.stop_gradient(first.positions), **kwargs)
+        sol = _jit_least_squares(phi, nb, sphere, multilevel_basis(level), metric, **opts)
+        return eqx.tree_at(lambda s: s.steps, sol, sol.steps + first.steps)
     opts = dict(max_steps=max_steps or 100, tolerance=tolerance or 1e-8, **kwargs)
     return _jit_least_squares(phi, nb, sphere, multilevel_basis(level), metric, **opts)
 
