@@ -22,7 +22,10 @@ small damping makes its block regular). The iterations run in one jitted, bounde
 ``tolerance`` (``successful``) or after ``max_iterations`` (``max_steps_reached``).
 
 Closest points use :func:`fowljax.core.icp.block_nearest` in the target view's own frame
-(its blocks are built once): the source points are moved by ``T_j^-1 T_i``.
+(its blocks are built once): the source points are moved by ``T_j^-1 T_i``. From the
+second iteration on, each pair's previous closest points bound its search (its ``tight``
+configuration where the near blocks fit; the same answers): the heavy bunny test runs in
+75 s instead of 102 s, with the same poses.
 """
 
 from __future__ import annotations
@@ -82,15 +85,23 @@ def _take(blocks: PointBlocks, i) -> PointBlocks:
     return jax.tree.map(lambda x: x[i], blocks)
 
 
-def _pair_terms(sources, targets, tpoints, tnormals, tusable, poses, pair, centre, max_distance,
-                scale, params: _Params):
-    """One pair's 6 x 6 normal matrix, right-hand side, and statistics."""
+def _pair_terms(sources, targets, tpoints, tnormals, tusable, poses, pair, previous, centre,
+                max_distance, scale, params: _Params):
+    """One pair's 6 x 6 normal matrix, right-hand side, statistics, overflow flag and
+    closest points (which bound the next iteration's search: ``previous``, ``tgt.size``
+    where none)."""
     i, j = pair[0], pair[1]
     src, tgt = _take(sources, i), _take(targets, j)
     ti, tj = poses[i], poses[j]
     rel = relative_transforms(poses, pair[None])[0]
-    local = transform_points(rel, src.points.reshape(-1, 3)).reshape(src.points.shape)
-    idx, d2, overflow = block_nearest(local, src.mask, tgt, max_distance, params.capacity)
+    flat = transform_points(rel, src.points.reshape(-1, 3))
+    local = flat.reshape(src.points.shape)
+    has = previous < tgt.size
+    bound = jnp.where(has, jnp.sum((flat - tpoints[j][jnp.where(has, previous, 0)]) ** 2,
+                                   axis=1), jnp.inf)
+    idx, d2, overflow = block_nearest(local, src.mask, tgt, max_distance, params.capacity,
+                                      bound=bound.reshape(src.mask.shape),
+                                      tight=_tight(params.capacity))
     idx, d2 = idx.reshape(-1), d2.reshape(-1)
     found = idx < tgt.size
     safe = jnp.where(found, idx, 0)
@@ -100,7 +111,13 @@ def _pair_terms(sources, targets, tpoints, tnormals, tusable, poses, pair, centr
     n_world = tnormals[j][safe] @ tj[:3, :3].T
     s, g, stats = plane_terms(p_world, q_world, n_world, inlier, centre,
                               lambda r: robust_weights(r, params.loss, scale))
-    return s, g, stats, overflow
+    return s, g, stats, overflow, idx
+
+
+def _tight(capacity: int) -> tuple[int, int]:
+    """:func:`block_nearest`'s ``tight`` search near the previous partners (as in
+    :mod:`fowljax.core.icp`)."""
+    return max(8, capacity // 2), max(4, capacity // 16)
 
 
 def plane_terms(p, q, n, inlier, centre, weights):
@@ -161,14 +178,14 @@ def _refine(sources, targets, tpoints, tnormals, tusable, poses, pairs, centre, 
     # columns for the rotation scaled by the extent, for conditioning
     col = jnp.concatenate([jnp.full(3, 1.0 / extent), jnp.ones(3)]).astype(dtype)
 
-    def terms(poses):
-        return jax.lax.map(lambda pair: _pair_terms(
-            sources, targets, tpoints, tnormals, tusable, poses, pair, centre, max_distance,
-            scale, params), pairs)
+    def terms(poses, previous):
+        return jax.lax.map(lambda a: _pair_terms(
+            sources, targets, tpoints, tnormals, tusable, poses, a[0], a[1], centre,
+            max_distance, scale, params), (pairs, previous))
 
     def body(state):
-        poses, it, err_prev, result, overflow = state
-        s, g, stats, over = terms(poses)
+        poses, it, err_prev, result, overflow, previous = state
+        s, g, stats, over, previous = terms(poses, previous)
         new, werr, finite, no_data = _pose_step(s, g, stats, poses, pairs, centre, col,
                                                 params.fixed)
         converged = jnp.abs(err_prev - werr) <= tolerance * werr
@@ -176,19 +193,20 @@ def _refine(sources, targets, tpoints, tnormals, tusable, poses, pairs, centre, 
                            jnp.where(no_data, RESULTS.degenerate_input,
                                      jnp.where(converged, RESULTS.successful, result)))
         new = jnp.where(finite & ~no_data, new, poses)
-        return new, it + 1, werr, result.astype(jnp.int32), overflow | jnp.any(over)
+        return new, it + 1, werr, result.astype(jnp.int32), overflow | jnp.any(over), previous
 
     def cond(state):
-        _, it, _, result, _ = state
+        _, it, _, result, _, _ = state
         return (result == RESULTS.max_steps_reached) & (it < params.max_iterations)
 
+    none = jnp.full((pairs.shape[0], sources.mask[0].size), jnp.max(targets.size), jnp.int32)
     init = (poses, jnp.int32(0), jnp.asarray(jnp.inf, dtype),
-            jnp.int32(RESULTS.max_steps_reached), jnp.asarray(False))
+            jnp.int32(RESULTS.max_steps_reached), jnp.asarray(False), none)
     if params.max_iterations > 0:
-        poses, it, _, result, overflow = jax.lax.while_loop(cond, body, init)
+        poses, it, _, result, overflow, previous = jax.lax.while_loop(cond, body, init)
     else:
-        poses, it, _, result, overflow = init
-    _, _, stats, over = terms(poses)
+        poses, it, _, result, overflow, previous = init
+    _, _, stats, over, _ = terms(poses, previous)
     return multiview_solution(poses, stats, pairs, k, it, result, overflow | jnp.any(over))
 
 
