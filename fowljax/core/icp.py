@@ -53,7 +53,8 @@ from ._rotation import rotation_from_vector
 from ._safe import safe_div
 from .closest import _first_min, _sqdist, nearest_in_near_sets, with_sentinel
 
-__all__ = ["PointBlocks", "point_blocks", "block_capacity", "block_nearest", "kabsch",
+__all__ = ["PointBlocks", "point_blocks", "block_capacity", "block_nearest",
+           "tight_capacities", "kabsch",
            "point_to_plane_step", "rotation_from_vector", "robust_weights", "ICPSolution",
            "icp", "transform_points", "LOSSES", "METHODS"]
 
@@ -465,11 +466,12 @@ class _Params(NamedTuple):
     tight: tuple[int, int | None] | None = None  # block_nearest's search near the partners
 
 
-def _tight(capacity: int, first: int | None) -> tuple[int, int]:
-    """:func:`block_nearest`'s ``tight`` search for the iterations after the first: near
-    the previous partners the reach shrinks to the scan's own scale (on the bunny pair the
-    near blocks fall from 17 to 8 at the 7/8 quantile, from 74 to 33 at most)."""
-    return max(8, capacity // 2), max(4, (first or capacity) // 4)
+def tight_capacities(capacity: int, first: int | None = None) -> tuple[int, int]:
+    """:func:`block_nearest`'s ``tight`` search for the iterations after the first (ICP,
+    multi-view): near the previous partners the reach shrinks to the scan's own scale (on
+    the bunny pair the near blocks fall from 17 to 8 at the 7/8 quantile, from 74 to 33 at
+    most). Half the capacity, a quarter of the first tier (of ``capacity`` / 4 for one)."""
+    return max(8, capacity // 2), max(4, (first or capacity // 4) // 4)
 
 
 def _moved(source: PointBlocks, transform):
@@ -695,7 +697,7 @@ def icp(source: ArrayLike, target: ArrayLike, *, max_distance: float,
             jnp.asarray(tolerance, dtype), jnp.asarray(robust_scale, dtype))
     for attempt in range(2):
         params = _Params(method, int(max_iterations), float(trim), robust_loss, int(capacity),
-                         every, first, _tight(capacity, first))
+                         every, first, tight_capacities(capacity, first))
         sol = _icp_run(sblocks, tblocks, *args, params=params)
         if not bool(sol.overflow) or capacity >= tblocks.n_blocks:
             break

@@ -42,7 +42,7 @@ from jaxtyping import Array, ArrayLike
 from ._results import RESULTS
 from ._safe import safe_div
 from .icp import (LOSSES, PointBlocks, block_nearest, robust_weights, rotation_from_vector,
-                  transform_points, _block_pairs)
+                  tight_capacities, transform_points, _block_pairs)
 
 __all__ = ["MultiviewSolution", "multiview_refine", "pair_capacity", "relative_transforms"]
 
@@ -101,7 +101,7 @@ def _pair_terms(sources, targets, tpoints, tnormals, tusable, poses, pair, previ
                                    axis=1), jnp.inf)
     idx, d2, overflow = block_nearest(local, src.mask, tgt, max_distance, params.capacity,
                                       bound=bound.reshape(src.mask.shape),
-                                      tight=_tight(params.capacity))
+                                      tight=tight_capacities(params.capacity))
     idx, d2 = idx.reshape(-1), d2.reshape(-1)
     found = idx < tgt.size
     safe = jnp.where(found, idx, 0)
@@ -112,12 +112,6 @@ def _pair_terms(sources, targets, tpoints, tnormals, tusable, poses, pair, previ
     s, g, stats = plane_terms(p_world, q_world, n_world, inlier, centre,
                               lambda r: robust_weights(r, params.loss, scale))
     return s, g, stats, overflow, idx
-
-
-def _tight(capacity: int) -> tuple[int, int]:
-    """:func:`block_nearest`'s ``tight`` search near the previous partners (as in
-    :mod:`fowljax.core.icp`)."""
-    return max(8, capacity // 2), max(4, capacity // 16)
 
 
 def plane_terms(p, q, n, inlier, centre, weights):
