@@ -83,14 +83,16 @@ class MergeResult:
     stats: MergeStats
 
 
-def _size_bucket(n: float, m: int) -> int:
-    """The smallest of ``m, 1.5 m, 2 m, 3 m, 4 m, 6 m, ...`` (``m 2^k`` and ``1.5 m 2^k``)
-    >= ``n``: the jitted kernels' static shapes then repeat across specimens of similar
-    size, so a few compilations serve a cohort, and padding stays under 50 % (a power-of-two
-    ladder pads the 40k-point bunny scans to 65536, which cost the point kernels 30 %)."""
+def _size_bucket(n: float, m: int, *, half_steps: bool = False) -> int:
+    """The smallest ``m 2^k`` >= ``n`` (with ``half_steps`` also ``1.5 m 2^k``): the jitted
+    kernels' static shapes then repeat across specimens of similar size, so one or two
+    compilations serve a cohort (the arrays so padded are small beside the fused field).
+    Half steps serve the point count and the lateral grid (a power of two pads the 40k-point
+    bunny scans to 65536, which cost the point kernels 30 %); on the block counts too they
+    cost the 24-skull cohort a third more time in compilations (28 s against 21 s)."""
     k = max(0, math.ceil(math.log2(max(float(n), 1.0) / m) - 1e-12))
     b = m * 2**k
-    return int(3 * b // 4) if k > 0 and 3 * b // 4 >= n else int(b)
+    return int(3 * b // 4) if half_steps and k > 0 and 3 * b // 4 >= n else int(b)
 
 
 def _sight_frame(image: RangeImage) -> tuple[np.ndarray, np.ndarray, float]:
@@ -135,7 +137,7 @@ def _prepare(views: list[RangeImage], poses: np.ndarray):
             to_sight[i], centre[i], focal[i] = _sight_frame(view)
     normals, ok, q, step_c, step_r = (np.asarray(a) for a in tsdf.grid_geometry(
         grid, gmask, to_sight, centre, focal))
-    n_max = _size_bucket(max(v.n_points for v in views), 1024)
+    n_max = _size_bucket(max(v.n_points for v in views), 1024, half_steps=True)
     pts = np.zeros((k, n_max, 3), np.float32)
     nrm = np.zeros((k, n_max, 3), np.float32)
     valid = np.zeros((k, n_max), bool)
@@ -156,7 +158,7 @@ def _prepare(views: list[RangeImage], poses: np.ndarray):
         lo, hi = qv.min(axis=0) - cell[i], qv.max(axis=0) + cell[i]
         lat_origin[i] = lo
         dims[i] = np.ceil((hi - lo) / cell[i]).astype(np.int64) + 1
-    side = _size_bucket(dims.max(), 16)  # square, so a view's orientation does not matter
+    side = _size_bucket(dims.max(), 16, half_steps=True)  # square: any view orientation
     lateral_dims = (side, side)
     fv = tsdf.FusionViews(pts, nrm, valid, poses.astype(np.float32), to_sight, centre, focal,
                           lat_origin, cell)
