@@ -149,7 +149,7 @@ def test_block_nearest_second_tier_is_exact(scan):
     """Queries on the surface need few target blocks; a patch of queries lifted to nearly the
     distance above it needs many, more than the first tier holds: the second tier searches
     those blocks, and every answer is the k-d tree's, as with one tier."""
-    from fowljax.core.icp import _block_pairs
+    from fowljax.core.icp import _near_blocks
 
     pts, normals, ok = scan
     rng = np.random.default_rng(4)
@@ -169,7 +169,7 @@ def test_block_nearest_second_tier_is_exact(scan):
     source = point_blocks(queries, block=32)
     cap, first = block_capacity(source, target, dist, tiers=True)
     assert first is not None and first < cap
-    count = np.asarray(_block_pairs(source.points, source.mask, target, dist, cap)[2])
+    count = np.asarray(_near_blocks(source.points, source.mask, target, dist)[1])
     assert 0 < (count > first).sum() <= source.n_blocks // 8, (cap, first)
     ref_d, _ = cKDTree(pts).query(queries)
     assert (ref_d <= dist).all()

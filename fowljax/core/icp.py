@@ -54,7 +54,7 @@ from ._safe import safe_div
 from .closest import _first_min, _sqdist, nearest_in_near_sets, with_sentinel
 
 __all__ = ["PointBlocks", "point_blocks", "block_capacity", "block_nearest",
-           "tight_capacities", "kabsch",
+           "partner_bound", "tight_capacities", "kabsch",
            "point_to_plane_step", "rotation_from_vector", "robust_weights", "ICPSolution",
            "icp", "transform_points", "LOSSES", "METHODS"]
 
@@ -156,7 +156,7 @@ def _pow2_capacity(need: float, n_blocks: int) -> int:
 def block_capacity(queries: PointBlocks, target: PointBlocks, max_distance: float,
                    transform: ArrayLike | None = None, slack: float = 1.5, *,
                    tiers: bool = False) -> int | tuple[int, int | None]:
-    """Target blocks a query block needs (those within its reach, :func:`_block_pairs`),
+    """Target blocks a query block needs (those within its reach, :func:`_near_blocks`),
     largest over the query blocks at ``transform``, times ``slack``, as a power of two
     (host). ``tiers=True`` returns ``(capacity, first)`` for :func:`block_nearest`'s two
     tiers: ``first`` from the count that all but 1/8 of the blocks stay within (times
@@ -182,7 +182,7 @@ def _n_big(n_query_blocks: int) -> int:
 @jax.jit
 def _block_counts(queries, target, max_distance, transform):
     q = transform_points(transform, queries.points.reshape(-1, 3)).reshape(queries.points.shape)
-    return _block_pairs(q, queries.mask, target, max_distance, 1)[2]
+    return _near_blocks(q, queries.mask, target, max_distance)[1]
 
 
 def _box_gap2(qlo, qhi, tlo, thi):
@@ -238,11 +238,13 @@ def _select(near, capacity):
     return sel[:, :capacity], jnp.arange(capacity)[None, :] < (pos[:, -1] + 1)[:, None]
 
 
-def _block_pairs(q, qmask, target, max_distance, capacity):
-    """For each query block: the first ``capacity`` target blocks within its reach
-    (:func:`_near_blocks`), padded, their validity flags, and the count of such blocks."""
-    near, count = _near_blocks(q, qmask, target, max_distance)
-    return (*_select(near, capacity), count)
+def partner_bound(queries: Float[Array, "n 3"], target_points: Float[Array, "m 3"],
+                  previous: Int[Array, " n"], size) -> Float[Array, " n"]:
+    """Squared distance of each query to its previous partner ``target_points[previous]``,
+    inf where it has none (``previous`` = ``size``): :func:`block_nearest`'s ``bound``."""
+    has = previous < size
+    d = queries - target_points[jnp.where(has, previous, 0)]
+    return jnp.where(has, jnp.sum(d * d, axis=1), jnp.inf)
 
 
 def _tiers_fit(count, n_query_blocks: int, capacity: int, first: int | None):
@@ -484,9 +486,7 @@ def _exact_nearest(source: PointBlocks, target: PointBlocks, moved, max_distance
     squared distances and the overflow flag, by :func:`block_nearest`. The distances to
     the ``previous`` partners (``target.size``: none) bound the search (its ``tight``
     configuration, where they are close)."""
-    size = target.size
-    prev = target_points[jnp.where(previous < size, previous, 0)]
-    bound = jnp.where(previous < size, jnp.sum((moved - prev) ** 2, axis=1), jnp.inf)
+    bound = partner_bound(moved, target_points, previous, target.size)
     shape = source.points.shape
     idx, d2, overflow = block_nearest(moved.reshape(shape), source.mask, target, max_distance,
                                       params.capacity, params.first_capacity,

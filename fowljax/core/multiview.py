@@ -41,8 +41,8 @@ from jaxtyping import Array, ArrayLike
 
 from ._results import RESULTS
 from ._safe import safe_div
-from .icp import (LOSSES, PointBlocks, block_nearest, robust_weights, rotation_from_vector,
-                  tight_capacities, transform_points, _block_pairs)
+from .icp import (LOSSES, PointBlocks, block_nearest, partner_bound, robust_weights,
+                  rotation_from_vector, tight_capacities, transform_points, _near_blocks)
 
 __all__ = ["MultiviewSolution", "multiview_refine", "pair_capacity", "relative_transforms"]
 
@@ -96,9 +96,7 @@ def _pair_terms(sources, targets, tpoints, tnormals, tusable, poses, pair, previ
     rel = relative_transforms(poses, pair[None])[0]
     flat = transform_points(rel, src.points.reshape(-1, 3))
     local = flat.reshape(src.points.shape)
-    has = previous < tgt.size
-    bound = jnp.where(has, jnp.sum((flat - tpoints[j][jnp.where(has, previous, 0)]) ** 2,
-                                   axis=1), jnp.inf)
+    bound = partner_bound(flat, tpoints[j], previous, tgt.size)
     idx, d2, overflow = block_nearest(local, src.mask, tgt, max_distance, params.capacity,
                                       bound=bound.reshape(src.mask.shape),
                                       tight=tight_capacities(params.capacity))
@@ -225,7 +223,7 @@ def _pair_counts(sources, targets, poses, pairs, max_distance):
         src, tgt = _take(sources, pair[0]), _take(targets, pair[1])
         rel = relative_transforms(poses, pair[None])[0]
         local = transform_points(rel, src.points.reshape(-1, 3)).reshape(src.points.shape)
-        return jnp.max(_block_pairs(local, src.mask, tgt, max_distance, 1)[2])
+        return jnp.max(_near_blocks(local, src.mask, tgt, max_distance)[1])
 
     return jax.lax.map(one, pairs)
 
