@@ -34,11 +34,12 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.sparse
 import scipy.sparse.csgraph
+from jaxtyping import ArrayLike
 
 from .config import MergeSettings
 from .core import tsdf
 from .errors import FowljaxError
-from .mesh import Mesh, face_areas
+from .mesh import Mesh
 from .rangeimage import RangeImage, check_pose
 
 __all__ = ["MergeError", "MergeStats", "MergeResult", "merge_views", "merge_directory",
@@ -266,8 +267,7 @@ def merge_views(views: list[RangeImage], poses=None, settings: MergeSettings | N
                            jnp.float32(voxel), jnp.float32(truncation), lateral_dims,
                            chunk=chunk, behind=behind)
     # Full capacity (padding blocks have W = 0), so block_tiles compiles once per bucket.
-    sdf = np.asarray(sol.sdf)
-    weight = np.asarray(sol.weight)
+    sdf, weight = jax.block_until_ready((sol.sdf, sol.weight))
     timings["fuse"] = time.perf_counter() - t
     result = int(sol.result)
     if result != 0:
@@ -282,17 +282,14 @@ def merge_views(views: list[RangeImage], poses=None, settings: MergeSettings | N
         raise MergeError("the fused field has no zero crossing in the seen voxels "
                          "(no surface); check the poses and the voxel size")
     vertices = origin + (vertices + 0.5) * voxel
-    # Marching cubes makes a few zero-area faces (vertices on a voxel, or collinear ones);
-    # drop them with mesh_from_arrays's own rule so that it has nothing to repair.
-    diag = float(np.linalg.norm(np.ptp(vertices, axis=0)))
-    faces = faces[face_areas(vertices, faces) > 1e-12 * diag**2]
     faces, dropped = _drop_fragments(faces, len(vertices), settings.min_fragment_fraction)
     mesh = _surface_mesh(vertices, faces)
     timings["extract"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t_start
     stats = MergeStats(
         voxel=voxel, truncation=truncation, n_views=len(views), n_points=n_points,
-        n_blocks=n_blocks, n_pairs=n_pairs, n_voxels_seen=int(np.count_nonzero(weight > 0)),
+        n_blocks=n_blocks, n_pairs=n_pairs,
+        n_voxels_seen=int(np.count_nonzero(np.asarray(weight) > 0)),
         overflow=overflow, reallocations=reallocations, fragments_dropped=dropped,
         timings=timings,
         peak_device_bytes=int(2 * sol.sdf.nbytes + planes.planes.nbytes))
@@ -309,8 +306,9 @@ def _drop_fragments(faces: np.ndarray, n_vertices: int, fraction: float
     as in :func:`fowljax.mesh.face_components`) holding fewer than ``fraction`` x all faces;
     and how many pieces were dropped."""
     f = len(faces)
-    a0 = faces.T.reshape(-1)  # edge i of face j is row i f + j: (v_i, v_i+1)
-    a1 = faces[:, [1, 2, 0]].T.reshape(-1)
+    ft = np.ascontiguousarray(faces.T)  # a view of faces in Fortran order (extract_surface)
+    a0 = ft.reshape(-1)  # edge i of face j is row i f + j: (v_i, v_i+1)
+    a1 = ft[[1, 2, 0]].reshape(-1)
     key = np.minimum(a0, a1).astype(np.int64) * n_vertices + np.maximum(a0, a1)
     order = np.argsort(key)
     ks = key[order]
@@ -323,7 +321,7 @@ def _drop_fragments(faces: np.ndarray, n_vertices: int, fraction: float
     n_dropped = int(np.count_nonzero(~keep))
     if n_dropped == 0:
         return faces, 0
-    return faces[keep[labels]], n_dropped
+    return ft[:, keep[labels]].T, n_dropped
 
 
 def _surface_mesh(vertices: np.ndarray, faces: np.ndarray) -> Mesh:
@@ -338,16 +336,18 @@ def _surface_mesh(vertices: np.ndarray, faces: np.ndarray) -> Mesh:
     used = np.zeros(len(vertices), bool)
     used[faces.ravel()] = True
     remap = np.cumsum(used) - 1
-    return Mesh(vertices[used], remap[faces])
+    return Mesh(vertices[used], np.ascontiguousarray(remap[faces]))
 
 
-def extract_surface(sdf: np.ndarray, weight: np.ndarray, coords: np.ndarray,
+def extract_surface(sdf: ArrayLike, weight: ArrayLike, coords: np.ndarray,
                     lookup: np.ndarray, coarse, voxel: float, truncation: float
                     ) -> tuple[np.ndarray, np.ndarray]:
     """Zero level set of the fused field on the allocated blocks, by scikit-image's marching
     cubes, as one deduplicated mesh: vertices (n, 3) in global voxel-index coordinates
-    (voxel (i, j, k) at (i, j, k)), faces (f, 3) with outward normals (D > 0 outside).
-    Only cubes whose eight corners have W > 0 are used.
+    (voxel (i, j, k) at (i, j, k)), faces (f, 3) with outward normals (D > 0 outside), in
+    Fortran order, none with a repeated corner or of zero area under
+    :func:`fowljax.mesh.mesh_from_arrays`'s rule. Only cubes whose eight corners have W > 0
+    are used.
 
     The active tiles go through one ``marching_cubes`` call, packed as a 3-D mosaic (small
     coordinates, so its float32 vertices locate their edge unambiguously). Values within
@@ -359,10 +359,10 @@ def extract_surface(sdf: np.ndarray, weight: np.ndarray, coords: np.ndarray,
     from skimage.measure import marching_cubes
 
     eps = 1e-3 * max(1.0, truncation / voxel / 4.0)
-    tiles_all, cubes, active = tsdf.block_tiles(jnp.asarray(sdf / voxel), jnp.asarray(weight),
-                                        jnp.asarray(coords, jnp.int32),
-                                        jnp.asarray(lookup, jnp.int32), tuple(coarse),
-                                        jnp.float32(eps))
+    tiles_all, cubes, active = tsdf.block_tiles(jnp.asarray(sdf), jnp.asarray(weight),
+                                                jnp.asarray(coords, jnp.int32),
+                                                jnp.asarray(lookup, jnp.int32), tuple(coarse),
+                                                jnp.float32(eps), jnp.float32(1.0 / voxel))
     active = np.flatnonzero(np.asarray(active))
     if active.size == 0:
         return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
@@ -385,25 +385,25 @@ def extract_surface(sdf: np.ndarray, weight: np.ndarray, coords: np.ndarray,
 
     verts, faces, _, _ = marching_cubes(mosaic(tiles), 0.0, mask=mosaic(mask),
                                         gradient_direction="ascent")
-    verts = verts.astype(np.float64)
-    tile3 = np.floor((verts + 0.5) / t).astype(np.int64)
-    local = verts - tile3 * t
-    tid = (tile3[:, 0] * ny + tile3[:, 1]) * nz + tile3[:, 2]
-    frac_axes = np.abs(local - np.round(local)) > 5e-5
-    on_edge = frac_axes.sum(axis=1) == 1  # else a vertex inside a cube (Lewiner's cases)
-    axis = np.argmax(frac_axes, axis=1)
-    base = np.round(local).astype(np.int64)
-    rows = np.flatnonzero(on_edge)
-    base[rows, axis[rows]] = np.floor(local[rows, axis[rows]]).astype(np.int64)
-    step = np.zeros_like(base)
-    step[rows, axis[rows]] = 1
-    d0 = tiles[tid, base[:, 0], base[:, 1], base[:, 2]].astype(np.float64)
-    top = base + step
-    d1 = tiles[tid, top[:, 0], top[:, 1], top[:, 2]].astype(np.float64)
+    # Per coordinate (rows of (3, n) arrays: column slices of (n, 3) ones are strided).
+    vt = verts.T.astype(np.float64)
+    tile3 = np.floor((vt + 0.5) / t).astype(np.int64)
+    local = vt - tile3 * t
+    tid = (tile3[0] * ny + tile3[1]) * nz + tile3[2]
+    rounded = np.round(local)
+    off = np.abs(local - rounded) > 5e-5  # the axis a vertex moves along
+    on_edge = off.sum(axis=0) == 1  # else a vertex inside a cube (Lewiner's cases)
+    along = off & on_edge
+    axis = np.where(along[1], 1, 0) + np.where(along[2], 2, 0)
+    base = np.where(along, np.floor(local), rounded).astype(np.int64)
+    flat = ((tid * t + base[0]) * t + base[1]) * t + base[2]
+    tiles_flat = tiles.reshape(-1)
+    d0 = tiles_flat[flat].astype(np.float64)
+    d1 = tiles_flat[flat + along[0] * t * t + along[1] * t + along[2]].astype(np.float64)
     frac = np.where(on_edge, d0 / np.where(on_edge, d0 - d1, 1.0), 0.0)
-    g = coords[active][tid] * _E + base  # global base voxel
+    g = coords[active].T[:, tid] * _E + base  # global base voxel, (3, n)
     dims = np.asarray(coarse, np.int64) * _E + 1
-    key = ((g[:, 0] * dims[1] + g[:, 1]) * dims[2] + g[:, 2]) * 3 + axis
+    key = ((g[0] * dims[1] + g[1]) * dims[2] + g[2]) * 3 + axis
     key = np.where(on_edge, key, -1 - np.arange(len(key)))  # inner vertices: never shared
     order = np.argsort(key, kind="stable")
     ks = key[order]
@@ -412,13 +412,21 @@ def extract_surface(sdf: np.ndarray, weight: np.ndarray, coords: np.ndarray,
     inverse = np.empty(len(ks), np.int64)
     inverse[order] = np.cumsum(new) - 1
     first = order[new]
-    vertices = g[first].astype(np.float64)
-    vertices[np.arange(len(first)), axis[first]] += frac[first]
+    vertices = (g[:, first] + along[:, first] * frac[first]).astype(np.float64)
     inner = ~on_edge[first]
-    vertices[inner] = (coords[active][tid[first[inner]]] * _E + local[first[inner]])
-    faces = inverse[faces]
-    faces = faces[(faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2])
-                  & (faces[:, 2] != faces[:, 0])]
+    vertices[:, inner] = g[:, first[inner]] - base[:, first[inner]] + local[:, first[inner]]
+    # faces without a repeated corner, and of nonzero area (mesh_from_arrays's rule, against
+    # the diagonal of all vertices: at least as strict), so that it has nothing to repair
+    ft = inverse[np.ascontiguousarray(faces.T)]  # (3, f)
+    keep = (ft[0] != ft[1]) & (ft[1] != ft[2]) & (ft[2] != ft[0])
+    ft = ft[:, keep]
+    a, b, c = vertices[:, ft[0]], vertices[:, ft[1]], vertices[:, ft[2]]
+    u, w = b - a, c - a
+    area2 = ((u[1] * w[2] - u[2] * w[1]) ** 2 + (u[2] * w[0] - u[0] * w[2]) ** 2
+             + (u[0] * w[1] - u[1] * w[0]) ** 2)  # (2 area)^2
+    diag2 = float(np.sum(np.ptp(vertices, axis=1) ** 2))
+    ft = ft[:, area2 > 4e-24 * diag2**2]
+    return vertices.T, ft.T  # faces in Fortran order: the callers read its columns
     return vertices, faces
 
 

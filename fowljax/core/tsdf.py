@@ -429,41 +429,48 @@ def grid_geometry(points: Float[Array, "V H W 3"], mask: Bool[Array, "V H W"],
 @eqx.filter_jit
 def block_tiles(sdf: Float[Array, "B 512"], weight: Float[Array, "B 512"],
                 coords: Int[Array, "B 3"], lookup: Int[Array, " C"],
-                coarse: tuple[int, int, int], eps: Float[Array, ""]):
-    """Each block's 8^3 fused values and one voxel layer of its +x/+y/+z neighbours,
+                coarse: tuple[int, int, int], eps: Float[Array, ""],
+                scale: Float[Array, ""] | float = 1.0):
+    """Each block's 8^3 fused values times ``scale`` and one voxel layer of its +x/+y/+z neighbours,
     ``tiles`` (B, 9, 9, 9) float32 (0 where unseen, W = 0, or not allocated; values within
     ``eps`` of 0 moved to +-eps), ``cubes`` (B, 8, 8, 8): the cubes whose eight corners
     are seen and whose values change sign, i.e. those marching cubes must visit, and
     ``active`` (B,): the blocks with such a cube."""
     cx, cy, cz = (int(c) for c in coarse)
     b = sdf.shape[0]
-    d = jnp.where(jnp.abs(sdf) < eps, jnp.where(sdf < 0, -eps, eps), sdf)
+    d = sdf * scale
+    d = jnp.where(jnp.abs(d) < eps, jnp.where(d < 0, -eps, eps), d)
     d = jnp.where(weight > 0, d, jnp.nan).astype(jnp.float32).reshape(b, 8, 8, 8)
     d = jnp.concatenate([d, jnp.full((1, 8, 8, 8), jnp.nan, jnp.float32)])  # row b: none
 
-    def neighbour(off):
+    def neighbour(off, part):
+        """``part`` of the neighbouring block at offset ``off`` (NaN where none): slices
+        gathered, not whole blocks (the seven gathers move 217 values a block, not 3584)."""
         n = coords + jnp.array(off, jnp.int32)
         inside = jnp.all((n >= 0) & (n < jnp.array([cx, cy, cz])), axis=1)
         flat = (n[:, 0] * cy + n[:, 1]) * cz + n[:, 2]
         nid = jnp.where(inside, lookup[jnp.clip(flat, 0, cx * cy * cz - 1)], -1)
-        return d[jnp.where(nid >= 0, nid, b)]
+        return d[(slice(None), *part)][jnp.where(nid >= 0, nid, b)]
 
-    x, y, z = neighbour((1, 0, 0)), neighbour((0, 1, 0)), neighbour((0, 0, 1))
-    xy, xz, yz = neighbour((1, 1, 0)), neighbour((1, 0, 1)), neighbour((0, 1, 1))
-    xyz = neighbour((1, 1, 1))
+    first, whole = slice(0, 1), slice(None)
+    x = neighbour((1, 0, 0), (first, whole, whole))  # (b, 1, 8, 8)
+    y = neighbour((0, 1, 0), (whole, first, whole))  # (b, 8, 1, 8)
+    z = neighbour((0, 0, 1), (whole, whole, first))  # (b, 8, 8, 1)
+    xy = neighbour((1, 1, 0), (first, first, whole))
+    xz = neighbour((1, 0, 1), (first, whole, first))
+    yz = neighbour((0, 1, 1), (whole, first, first))
+    xyz = neighbour((1, 1, 1), (first, first, first))
     own = d[:b]
-    top = jnp.concatenate([own, x[:, :1]], axis=1)  # (b, 9, 8, 8)
-    top_y = jnp.concatenate([y[:, :, :1], xy[:, :1, :1]], axis=1)  # (b, 9, 1, 8)
+    top = jnp.concatenate([own, x], axis=1)  # (b, 9, 8, 8)
+    top_y = jnp.concatenate([y, xy], axis=1)  # (b, 9, 1, 8)
     t2 = jnp.concatenate([top, top_y], axis=2)  # (b, 9, 9, 8)
-    z_face = jnp.concatenate([jnp.concatenate([z[:, :, :, :1], xz[:, :1, :, :1]], axis=1),
-                              jnp.concatenate([yz[:, :, :1, :1], xyz[:, :1, :1, :1]],
-                                              axis=1)], axis=2)  # (b, 9, 9, 1)
+    z_face = jnp.concatenate([jnp.concatenate([z, xz], axis=1),
+                              jnp.concatenate([yz, xyz], axis=1)], axis=2)  # (b, 9, 9, 1)
     tiles = jnp.concatenate([t2, z_face], axis=3)
-    lo = hi = tiles[:, :8, :8, :8]
-    for a in (0, 1):
-        for bb in (0, 1):
-            for c in (0, 1):
-                corner = tiles[:, a:a + 8, bb:bb + 8, c:c + 8]
-                lo, hi = jnp.minimum(lo, corner), jnp.maximum(hi, corner)  # NaN propagates
+    lo = hi = tiles  # the eight corners' min and max, one axis at a time (NaN propagates)
+    for axis in (1, 2, 3):
+        head = tuple(slice(0, 8) if a == axis else slice(None) for a in range(4))
+        tail = tuple(slice(1, 9) if a == axis else slice(None) for a in range(4))
+        lo, hi = jnp.minimum(lo[head], lo[tail]), jnp.maximum(hi[head], hi[tail])
     cubes = (lo < 0) & (hi > 0)
     return jnp.nan_to_num(tiles, nan=0.0), cubes, jnp.any(cubes, axis=(1, 2, 3))
