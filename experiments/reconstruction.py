@@ -4,7 +4,8 @@
 
 For the real bunny and Max Planck meshes and the first ``--skulls`` phantom cohort skulls:
 fit at dome level 4 (the settings' method) with ``regularise_steps`` in ``--reg`` (0: the
-thesis's plain fit), then record
+thesis's plain fit) and the shape constraint's weight ``regularise_shape`` in ``--shape``
+(0: the metric alone), then record
 
 - the forward error: mean node-to-surface distance of the fitted nodes to the model (exact
   point-to-triangle, trimesh), % of the model's diagonal; the mean |e - 1/3| of the fit's
@@ -25,9 +26,9 @@ percentile, % of the diagonal; :func:`~fowljax.sai.fit_coverage`) is recorded to
 ``--no-real`` leaves out the bunny and Max Planck head.
 
 Writes ``OUT/reconstruction.csv``; prints the table. Run:
-``JAX_PLATFORMS=cpu python experiments/reconstruction.py [--reg 0 500] [--skulls 1] [--no-ls]
-[--reverse 0 8192] [--no-real]`` (a few minutes on 2 cores: each least-squares solve takes
-~40 s).
+``JAX_PLATFORMS=cpu python experiments/reconstruction.py [--reg 0 2000] [--shape 0 0.3]
+[--skulls 1] [--no-ls] [--reverse 0 8192] [--no-real]`` (a few minutes on 2 cores: each
+least-squares solve from the dome takes ~35 s).
 """
 
 from __future__ import annotations
@@ -52,7 +53,7 @@ from fowljax.io import load_mesh, write_csv  # noqa: E402
 from fowljax.sai import fit_coverage, fit_sais  # noqa: E402
 
 OUT = Path(__file__).parent / "out"
-FIELDS = ["mesh", "regularise_steps", "reverse_samples", "forward_error_pct",
+FIELDS = ["mesh", "regularise_steps", "regularise_shape", "reverse_samples", "forward_error_pct",
           "coverage_mean_pct", "coverage_p95_pct", "metric_dev", "irregular_nodes", "method",
           "node_rms_pct", "surface_rms_pct", "steps", "result", "seconds"]
 
@@ -108,7 +109,9 @@ def models(n_skulls: int, real: bool = True):
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--reg", type=int, nargs="+", default=[0, 500])
+    ap.add_argument("--reg", type=int, nargs="+", default=[0, 2000])
+    ap.add_argument("--shape", type=float, nargs="+",
+                    default=[load_settings().sai.regularise_shape])
     ap.add_argument("--skulls", type=int, default=1)
     ap.add_argument("--thesis-steps", type=int, default=4000)
     ap.add_argument("--no-ls", action="store_true")
@@ -120,15 +123,18 @@ def main() -> None:
     tri = cell_triangles(simplex_mesh(load_settings().sai.dome_level).cells)
     methods = ["thesis"] + ([] if args.no_ls else ["least_squares", "least_squares_thesis"])
     rows = []
-    for reg, reverse in ((r, v) for r in args.reg for v in args.reverse):
-        settings = with_reverse(load_settings().sai, reverse, args.reverse_weight)
+    for reg, shape, reverse in ((r, w, v) for r in args.reg for w in args.shape
+                                for v in args.reverse):
+        settings = dataclasses.replace(with_reverse(load_settings().sai, reverse,
+                                                    args.reverse_weight), regularise_shape=shape)
         fits = fit_sais(meshes, settings, regularise_steps=reg)
-        print(f"regularise_steps {reg}, reverse_samples {reverse}: fit {fits[0].seconds:.2f} s "
-              f"per specimen")
+        print(f"regularise_steps {reg}, regularise_shape {shape}, reverse_samples {reverse}: "
+              f"fit {fits[0].seconds:.2f} s per specimen")
         for (name, mesh), fit in zip(meshes, fits):
             cov = fit_coverage(fit.positions, tri, mesh.vertices, mesh.triangles)
             dev = np.abs(fit.metric - 1 / 3)
-            base = dict(mesh=name, regularise_steps=reg, reverse_samples=reverse,
+            base = dict(mesh=name, regularise_steps=reg, regularise_shape=shape,
+                        reverse_samples=reverse,
                         forward_error_pct=round(100 * cov.forward_mean, 4),
                         coverage_mean_pct=round(100 * cov.coverage_mean, 4),
                         coverage_p95_pct=round(100 * cov.coverage_p95, 4),

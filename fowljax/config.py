@@ -144,6 +144,7 @@ class SaiSettings:
     precision: str = setting(choices=("float32", "float64"))
     regularise_steps: int = setting(lo=0, hi=1_000_000)
     regularise_beta: float = setting(lo=0.0, hi=1.0)
+    regularise_shape: float = setting(lo=0.0, hi=1.0)
     reverse_samples: int = setting(lo=0, hi=10_000_000)
     reverse_weight: float = setting(lo=0.0, hi=10.0)
     batch_chunk: int = setting(lo=0, hi=4096)

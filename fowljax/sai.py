@@ -7,9 +7,10 @@ neighbourhood search), ``both`` (spring force and fast search; the thesis's prop
 
 Beyond the thesis, every method can end with a regularisation phase
 (:func:`~fowljax.core.deform.regularise`: ``regularise_steps`` steps, internal force
-``regularise_beta``, no spring force) that makes the fitted mesh locally regular while it stays
-on the surface, so that the SAI's simplex angles alone give the shape back (inverse mapping,
-issue 6); ``regularise_steps = 0`` keeps the thesis's plain fit. Also beyond the thesis, the
+``regularise_beta``, Delingette's shape constraint ``regularise_shape``, no spring force) that
+makes the fitted mesh locally regular, with no needle node, while it stays on the surface, so
+that the SAI's simplex angles alone give the shape back (inverse mapping, issue 6);
+``regularise_steps = 0`` keeps the thesis's plain fit. Also beyond the thesis, the
 external force can have a reverse, model -> mesh part (settings ``reverse_samples``,
 ``reverse_weight``, ``reverse_outward``, ``reverse_threshold``;
 :func:`~fowljax.core.deform.reverse_force`), in both phases, so the fit reaches thin
@@ -105,11 +106,11 @@ def _specimen_map(fn, chunk: int, n_devices: int = 1):
 
 @functools.lru_cache(maxsize=16)
 def _batched_regularise(steps, beta, search, full_search_every, closest_point,
-                        reverse_samples=0, chunk=0, n_devices=1):
+                        reverse_samples=0, chunk=0, n_devices=1, shape_weight=0.0):
     return _specimen_map(lambda model, positions, nb, params: regularise(
         model, positions, nb, params, steps=steps, beta=beta, search=search,
         full_search_every=full_search_every, closest_point=closest_point,
-        reverse_samples=reverse_samples), chunk, n_devices)
+        reverse_samples=reverse_samples, shape_weight=shape_weight), chunk, n_devices)
 
 
 @functools.lru_cache(maxsize=16)
@@ -218,7 +219,8 @@ def _fit_batch(specimens, settings: SaiSettings, dome, search: str, spring: bool
     reg_compile = 0.0
     if steps_reg > 0:
         run_reg = _batched_regularise(steps_reg, beta_reg, search, settings.full_search_every,
-                                      settings.closest_point, reverse, chunk, n_devices)
+                                      settings.closest_point, reverse, chunk, n_devices,
+                                      settings.regularise_shape)
         reg_args = (fit_batch, sol.positions, args[2], params)
         t2 = time.perf_counter()
         reg_compiled = run_reg.lower(*reg_args).compile()

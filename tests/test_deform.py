@@ -146,6 +146,76 @@ def test_regularisation_phase_makes_the_fit_locally_regular_on_the_surface(max_h
     assert err_reg <= 1.1 * err_fit and err_reg <= 0.002, (err_fit, err_reg)
 
 
+def test_shape_force_restores_the_height_of_a_target_angle():
+    # Delingette's shape constraint (beyond SPEC 3.3): with its foot at the barycentre G, the
+    # node gets the height h* whose simplex angle is phi*; the force is (h* - t) N. The
+    # reference: circumcentre by a numpy linear solve, phi from SPEC 3.1's closed form.
+    from fowljax.core._vec import Vec3
+    from fowljax.core.forces import shape_force
+    from fowljax.core.simplex import simplex_node_vec
+
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        p1, p2, p3 = rng.normal(size=(3, 3))
+        n = np.cross(p2 - p1, p3 - p1)
+        n /= np.linalg.norm(n)
+        a = np.stack([p2 - p1, p3 - p1, n])
+        b = np.array([(p2 @ p2 - p1 @ p1) / 2, (p3 @ p3 - p1 @ p1) / 2, n @ p1])
+        c = np.linalg.solve(a, b)  # equidistant from the corners, in their plane
+        r, g = np.linalg.norm(c - p1), (p1 + p2 + p3) / 3
+        l_g = np.linalg.norm(g - c)
+        h_star, t_now = rng.uniform(-0.9, 0.9, size=2) * r
+        phi_star = np.arctan2(2 * r * h_star, r * r - l_g * l_g - h_star * h_star)
+        p = g + rng.normal(size=3) * 0.1 * r
+        p = p - ((p - p1) @ n - t_now) * n  # at height t_now, the foot off G
+        node = simplex_node_vec(*(Vec3.of(jnp.asarray(x)) for x in (p, p1, p2, p3)))
+        f = np.asarray(shape_force(node, jnp.asarray(phi_star)).stack())
+        np.testing.assert_allclose(f, (h_star - t_now) * n, atol=1e-10)
+    # flat and degenerate neighbourhoods: finite values and gradients
+    flat = [jnp.array([0.0, 0.0, 0.0]), jnp.array([1.0, 0.0, 0.0]), jnp.array([0.0, 1.0, 0.0])]
+    for corners in (flat, [flat[0], flat[1], 2.0 * flat[1]]):
+        def norm_of_force(z):
+            node = simplex_node_vec(Vec3.of(jnp.array([0.3, 0.3, z])),
+                                    *(Vec3.of(x) for x in corners))
+            return jnp.sum(shape_force(node, jnp.asarray(0.2)).stack() ** 2)
+        assert np.isfinite(float(norm_of_force(0.0)))
+        assert np.isfinite(float(jax.grad(norm_of_force)(0.0)))
+
+
+def test_shape_constraint_leaves_no_needle_node():
+    # With the shape constraint in the regularisation phase no node stands far off its
+    # neighbours' plane (|t| / r > 1: a "needle" the inverse mapping cannot rebuild), the
+    # fit stays on the surface and the mesh ends at least as regular (a cohort skull,
+    # level 3; measured 1.28 -> 0.42).
+    from fowljax.core.deform import regularise
+    from fowljax.core.simplex import simplex_angles
+    from fowljax.phantom import load_cohort_spec, phantom_skull, sample_skulls
+
+    spec = load_cohort_spec()
+    _, _, shape, _, _ = next(iter(sample_skulls(spec)))
+    skull = phantom_skull(shape, spec.voxel_size_mm)
+    dome = simplex_mesh(3)
+    model, _ = surface_model(skull.vertices, skull.triangles, rings=SAI.near_rings)
+    params = DeformParams.from_settings(SAI)
+    nb = jnp.asarray(dome.neighbours)
+    fit = jax.jit(deform, static_argnames=("max_steps",))(
+        model, jnp.asarray(dome.sphere), nb, params, max_steps=1000)
+    run = jax.jit(regularise, static_argnames=("steps", "shape_weight"))
+    plain = run(model, fit.positions, nb, params, steps=600)
+    shaped = run(model, fit.positions, nb, params, steps=600, shape_weight=0.3)
+
+    def needles(sol):
+        node = simplex_angles(sol.positions, nb)
+        return float(jnp.max(jnp.abs(node.t) / node.r))
+
+    assert needles(plain) > 1.0  # the plain phase leaves needles here
+    assert needles(shaped) < 0.8, needles(shaped)
+    err = _surface_error(skull, shaped)
+    assert np.isfinite(np.asarray(shaped.positions)).all() and err <= 0.002, err
+    assert (numpy_metric_deviation(np.asarray(shaped.positions), dome.neighbours)
+            <= numpy_metric_deviation(np.asarray(plain.positions), dome.neighbours))
+
+
 def test_reverse_force_matches_a_numpy_loop():
     from fowljax.core.deform import reverse_force
 

@@ -11,9 +11,9 @@ import pytest
 from fowljax.config import load_settings
 from fowljax.core._results import RESULTS
 from fowljax.core.dome import simplex_mesh
-from fowljax.core.inverse import (dome_edge_length, height_from_angle, inverse_least_squares,
-                                  inverse_map, inverse_thesis, multilevel_basis)
-from fowljax.core.simplex import simplex_angles
+from fowljax.core.inverse import (dome_edge_length, inverse_least_squares, inverse_map,
+                                  inverse_thesis, multilevel_basis)
+from fowljax.core.simplex import height_from_angle, simplex_angles
 
 
 def umeyama_aligned(x, y):
@@ -176,38 +176,41 @@ def real_fits(data_dir):
 
 
 _ERRORS = {}
+_WAYS = {"thesis": dict(method="thesis", max_steps=4000),
+         "least_squares": dict(method="least_squares", start="thesis"),  # the shipped way
+         "least_squares_dome": dict(method="least_squares", max_steps=100)}
 
 
-def _real_errors(fits, method):
-    """RMS % per fit, computed once per method for this module."""
-    if method in _ERRORS:
-        return _ERRORS[method]
-    out = _ERRORS[method] = {}
+def _real_errors(fits, way):
+    """RMS % per fit, computed once per way for this module."""
+    if way in _ERRORS:
+        return _ERRORS[way]
+    out = _ERRORS[way] = {}
     for fit in fits:
-        sol = inverse_map(fit.phi, fit.level, method=method,
-                          max_steps=2000 if method == "thesis" else 100)
+        sol = inverse_map(fit.phi, fit.level, **_WAYS[way])
         assert int(sol.result) in (RESULTS.successful, RESULTS.max_steps_reached)
         out[fit.name] = rms_percent(np.asarray(sol.positions), fit.positions)
     return out
 
 
 @pytest.mark.heavy
-def test_least_squares_reconstruction_of_real_fits_from_angles_alone(real_fits):
+def test_least_squares_from_the_dome_reconstructs_real_fits(real_fits):
     # Measured at level 4 (RMS node distance after Umeyama, % of the diagonal). Plain fits
     # (not locally regular: mean |e - 1/3| 0.06-0.12): bunny 8.2, Max Planck 3.5, skulls
-    # 8.6-8.8. With the regularisation phase (500 steps, mean |e - 1/3| 0.001-0.02): bunny
-    # 6.0, Max Planck 1.4, skulls 7.0-7.5 (experiments/reconstruction.py).
-    errors = _real_errors(real_fits, "least_squares")
+    # 8.6-8.8. With the session-6 regularisation phase (500 steps, metric only): bunny 6.0,
+    # Max Planck 1.4, skulls 7.0-7.5 (experiments/reconstruction.py). The solve from the
+    # sphere stops in local minima; from the thesis iteration's result it does not.
+    errors = _real_errors(real_fits, "least_squares_dome")
     assert max(errors.values()) < 10.0, errors
 
 
 @pytest.mark.heavy
-@pytest.mark.xfail(strict=True, reason="issue 6 asks <= 1 % of the diagonal; measured on the "
-                   "regularised level-4 fits 1.4-7.5 % (least squares) and 1.5-6.2 % (thesis, "
-                   "4000 steps); met at level 3 (test_regularised_fit_...)")
-@pytest.mark.parametrize("method", ["thesis", "least_squares"])
-def test_reconstruction_of_real_fits_meets_one_percent(real_fits, method):
-    errors = _real_errors(real_fits, method)
+@pytest.mark.parametrize("way", ["thesis", "least_squares"])
+def test_reconstruction_of_real_fits_meets_one_percent(real_fits, way):
+    # Issue 6: <= 1 % of the diagonal at level 4 (node to its own fitted node, after the
+    # similarity). The regularisation phase with the shape constraint (2000 steps) leaves
+    # no needle node; measured 0.15-0.46 % on the bunny, Max Planck and cohort skulls.
+    errors = _real_errors(real_fits, way)
     assert max(errors.values()) <= 1.0, errors
 
 

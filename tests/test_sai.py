@@ -144,7 +144,9 @@ def test_the_25_finch_skulls_of_the_five_species_cohort(data_dir):
     paths = [p for s in species for p in sorted((data_dir / "finch-skulls").glob(f"{s}?.stl"))]
     assert len(paths) == 25
     meshes = [(p.stem, load_mesh(p)) for p in paths]
-    fits = fit_sais(meshes, load_settings().sai)  # the thesis's settings: 5120 nodes, 1000 steps
+    # the thesis's fit (issue 3): 5120 nodes, 1000 steps, without the regularisation phase
+    # beyond it (tests/test_deform.py and tests/test_inverse.py cover that phase)
+    fits = fit_sais(meshes, load_settings().sai, regularise_steps=0)
     for (name, mesh), fit in zip(meshes, fits):
         assert fit.ok and np.isfinite(fit.positions).all() and fit.steps > 0, name
         d = surface_distances(mesh.vertices, mesh.triangles, fit.positions)

@@ -36,7 +36,7 @@ from .closest import (VertexFaces, closest_point_on_faces, near_sets, nearest_in
                       nearest_vertex, vertex_faces, with_sentinel)
 from ._safe import safe_div
 from ._vec import Vec3, dot3, norm3
-from .forces import external_force, internal_force, reverse_pull, spring_force
+from .forces import external_force, internal_force, reverse_pull, shape_force, spring_force
 from .simplex import simplex_node_vec
 
 __all__ = ["DeformParams", "SurfaceModel", "DeformSolution", "surface_model", "stack_models",
@@ -247,7 +247,7 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
            params: DeformParams, *, max_steps: int = 1000, search: str = "fast",
            full_search_every: int = 100, closest_point: str = "vertex",
            initial: Float[Array, "n 3"] | None = None,
-           reverse_samples: int = 0) -> DeformSolution:
+           reverse_samples: int = 0, shape_weight: float = 0.0) -> DeformSolution:
     """Fit the 2-simplex mesh (unit ``sphere`` positions, ``neighbours``) onto one ``model``
     by eq. 4.7 (see the module docstring). ``search`` is ``"exact"`` (a full nearest-vertex
     search every step, the thesis's conventional method) or ``"fast"`` (4.7.2);
@@ -257,7 +257,9 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
     from that many model vertices (:func:`reverse_samples_of`) to F_ext; their nearest
     nodes come from an exact search at every full search and, between, from a search of
     each previous nearest node's near set (:func:`node_near_sets`); ``search="exact"``
-    searches exactly every step.
+    searches exactly every step. ``shape_weight`` > 0 adds that times
+    :func:`~fowljax.core.forces.shape_force` toward the mean of the neighbours' simplex
+    angles (beyond the thesis; used by :func:`regularise`).
 
     Inside the loop positions are (3, n), coordinates first, and the per-node kernels run on
     their coordinate rows (:class:`~fowljax.core._vec.Vec3`), so every update is one
@@ -305,7 +307,11 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
         # force evens the edges out along the surface without pulling against F_ext.
         normal_part = (1.0 - params.spring_normal) * dot3(f_spring, node.normal)
         f_spring = f_spring - node.normal * normal_part
-        force = (f_ext * a + f_int * b + f_spring * c).stack()
+        force = f_ext * a + f_int * b + f_spring * c
+        if shape_weight:
+            mean_phi = sum(jnp.take(node.phi, j, mode="clip") for j in nb) / 3.0
+            force = force + shape_force(node, mean_phi) * shape_weight
+        force = force.stack()
         p_new = s.p + (1.0 - k) * (s.p - s.p_prev) + force
         finite = jnp.all(jnp.isfinite(p_new)) & jnp.isfinite(err_mean)
         converged = finite & (err_mean < params.stop_error)
@@ -361,7 +367,8 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
 def regularise(model: SurfaceModel, positions: Float[Array, "n 3"],
                neighbours: Int[Array, "n 3"], params: DeformParams, *, steps: int = 500,
                beta: float = 0.5, search: str = "fast", full_search_every: int = 100,
-               closest_point: str = "vertex", reverse_samples: int = 0) -> DeformSolution:
+               closest_point: str = "vertex", reverse_samples: int = 0,
+               shape_weight: float = 0.0) -> DeformSolution:
     """A final regularisation phase after a fit (beyond the thesis): ``steps`` steps of eq.
     4.7 from the fitted ``positions`` (model units) with the spring force off (gamma = 0),
     the internal force at ``beta`` and no stop rule.
@@ -373,9 +380,14 @@ def regularise(model: SurfaceModel, positions: Float[Array, "n 3"],
     evens the edge lengths instead, a different regularity that the angles do not encode.
     The result is ``max_steps_reached`` (or ``nonfinite``) by construction; the histories are
     those of the phase. ``reverse_samples``: as in :func:`deform` (the reverse force keeps
-    the nodes on protrusions while the internal force evens them out)."""
+    the nodes on protrusions while the internal force evens them out). ``shape_weight``:
+    Delingette's shape constraint (:func:`~fowljax.core.forces.shape_force` toward the mean
+    of the neighbours' simplex angles) at that weight: without it a few nodes stay as
+    needles far off their neighbours' plane (|t| / r up to 2.8 on the cohort skulls), which
+    no inverse mapping rebuilds; with 0.3 over 2000 steps, none above 0.8 and level-4
+    reconstructions within 0.5 % of the diagonal (experiments/README.md)."""
     reg = params._replace(beta=beta, gamma=0.0, stop_error=0.0)
     return deform(model, jnp.zeros_like(positions), neighbours, reg, max_steps=steps,
                   search=search, full_search_every=full_search_every,
                   closest_point=closest_point, initial=positions,
-                  reverse_samples=reverse_samples)
+                  reverse_samples=reverse_samples, shape_weight=shape_weight)

@@ -10,8 +10,10 @@ from jaxtyping import Array
 
 from ._safe import safe_div
 from ._vec import Vec3, dot3, norm3
+from .simplex import SimplexNode, height_from_angle
 
-__all__ = ["g_weight", "external_force", "internal_force", "spring_force", "reverse_pull"]
+__all__ = ["g_weight", "external_force", "internal_force", "shape_force", "spring_force",
+           "reverse_pull"]
 
 
 def g_weight(x: Array) -> Array:
@@ -30,6 +32,19 @@ def internal_force(foot: Vec3, barycentre: Vec3) -> Vec3:
     """Eq. 4.5: F_int = G - Q, which moves the foot Q of P toward the neighbours' barycentre
     G (metric parameters toward 1/3, local regularity)."""
     return barycentre - foot
+
+
+def shape_force(node: SimplexNode, phi_target) -> Vec3:
+    """Beyond SPEC's eq. 4.5 (which moves the foot only): Delingette's shape constraint along
+    the normal, F_shape = (t* - t) N, with t* the height that gives the node the simplex
+    angle ``phi_target`` once its foot sits at the barycentre G (:func:`~fowljax.core.
+    simplex.height_from_angle` for r and |G - C|, clipped to +/- r). With phi* the mean of
+    the neighbours' angles it evens the angles out (curvature continuity), so no node is
+    left standing far off its neighbours' plane, a "needle" that the inverse mapping cannot
+    rebuild (experiments/README.md)."""
+    l_bar = norm3(node.barycentre - node.circumcentre)
+    t_target = jnp.clip(height_from_angle(phi_target, node.r, l_bar), -node.r, node.r)
+    return node.normal * (t_target - node.t)
 
 
 def spring_force(p: Vec3, p1: Vec3, p2: Vec3, p3: Vec3, rest_length, stiffness) -> Vec3:

@@ -13,8 +13,8 @@ Two ways, both jitted, both starting from the dome (the unit sphere):
   that restores the height t of eq. 4.9 for its neighbours' current circumcircle (r, C) and
   foot-to-circumcentre distance l. The root of tan(phi) (r^2 - l^2 - t^2) = 2 r t in a
   stable form (Delingette's eq. 4.10 multiplied through by cos phi; no cancellation for any
-  phi) is :func:`height_from_angle`. The damped scheme of eq. 4.7 moves the nodes, a bounded
-  ``lax.while_loop`` with a stop rule on the node displacement.
+  phi) is :func:`~fowljax.core.simplex.height_from_angle`. The damped scheme of eq. 4.7
+  moves the nodes, a bounded ``lax.while_loop`` with a stop rule on the node displacement.
 - :func:`inverse_least_squares`, beyond the thesis: the nonlinear least-squares problem
   min sum_i (phi_i(P) - phi_i*)^2 + sum_i |e_i(P) - e_i*|^2 + gauge residuals, solved by
   optimistix Levenberg-Marquardt, matrix-free (the Gauss-Newton systems by conjugate
@@ -42,11 +42,10 @@ import optimistix as optx
 from jaxtyping import Array, Float, Int
 
 from ._results import RESULTS
-from ._safe import safe_div
 from .dome import simplex_mesh
-from .simplex import simplex_angles
+from .simplex import height_from_angle, simplex_angles
 
-__all__ = ["InverseSolution", "MultilevelBasis", "height_from_angle", "dome_edge_length",
+__all__ = ["InverseSolution", "MultilevelBasis", "dome_edge_length",
            "multilevel_basis", "inverse_thesis", "inverse_least_squares", "inverse_map",
            "METHODS", "STARTS"]
 
@@ -65,24 +64,6 @@ class InverseSolution(eqx.Module):
     steps: Int[Array, ""]
     phi_rms: Float[Array, ""]
     metric_rms: Float[Array, ""]
-
-
-def height_from_angle(phi: Array, r: Array, l: Array) -> Array:  # noqa: E741
-    """The height t above the neighbours' plane giving simplex angle ``phi`` for a
-    circumradius ``r`` and foot-to-circumcentre distance ``l < r`` (eq. 4.9-4.10).
-
-    The root of tan(phi) (r^2 - l^2 - t^2) = 2 r t continuous in phi: with
-    D = r^2 cos^2 phi + (r^2 - l^2) sin^2 phi,
-    t = (r^2 - l^2) sin phi / (r cos phi + sqrt D) for cos phi >= 0 and
-    t = (sqrt D - r cos phi) / sin phi otherwise (the same root, rationalised, so neither
-    form cancels); t = 0 at phi = 0, +/- sqrt(r^2 - l^2) at phi = +/- pi/2."""
-    s, c = jnp.sin(phi), jnp.cos(phi)
-    k = r * r - l * l
-    d = r * r * c * c + k * s * s  # < 0 only for an angle no height reaches (l > r)
-    root = jnp.sqrt(jnp.where(d > 0.0, d, 1.0)) * (d > 0.0)
-    front = safe_div(k * s, r * c + root)
-    back = safe_div(root - r * c, s)
-    return jnp.where(c >= 0.0, front, back)
 
 
 @functools.lru_cache(maxsize=8)

@@ -25,7 +25,8 @@ from jaxtyping import Array, Float, Int
 from ._safe import safe_div
 from ._vec import Vec3, cross3, dot3, norm3
 
-__all__ = ["SimplexNode", "simplex_node", "simplex_node_vec", "simplex_angles"]
+__all__ = ["SimplexNode", "simplex_node", "simplex_node_vec", "simplex_angles",
+           "height_from_angle"]
 
 
 class SimplexNode(NamedTuple):
@@ -92,3 +93,21 @@ def simplex_angles(positions: Float[Array, "n 3"], neighbours: Int[Array, "n 3"]
     cols = Vec3.of(positions.T)
     nb = [Vec3(*(jnp.take(c, neighbours[:, j], mode="clip") for c in cols)) for j in range(3)]
     return _stacked(jax.vmap(simplex_node_vec)(cols, *nb), axis=-1)
+
+
+def height_from_angle(phi: Array, r: Array, l: Array) -> Array:  # noqa: E741
+    """The height t above the neighbours' plane giving simplex angle ``phi`` for a
+    circumradius ``r`` and foot-to-circumcentre distance ``l < r`` (eq. 4.9-4.10).
+
+    The root of tan(phi) (r^2 - l^2 - t^2) = 2 r t continuous in phi: with
+    D = r^2 cos^2 phi + (r^2 - l^2) sin^2 phi,
+    t = (r^2 - l^2) sin phi / (r cos phi + sqrt D) for cos phi >= 0 and
+    t = (sqrt D - r cos phi) / sin phi otherwise (the same root, rationalised, so neither
+    form cancels); t = 0 at phi = 0, +/- sqrt(r^2 - l^2) at phi = +/- pi/2."""
+    s, c = jnp.sin(phi), jnp.cos(phi)
+    k = r * r - l * l
+    d = r * r * c * c + k * s * s  # < 0 only for an angle no height reaches (l > r)
+    root = jnp.sqrt(jnp.where(d > 0.0, d, 1.0)) * (d > 0.0)
+    front = safe_div(k * s, r * c + root)
+    back = safe_div(root - r * c, s)
+    return jnp.where(c >= 0.0, front, back)
