@@ -32,7 +32,7 @@ from .mesh import Mesh
 
 __all__ = ["Reconstruction", "read_sai", "reconstruct", "reconstruct_file", "match_files",
            "match_result", "match_all", "interpolate", "interpolate_files", "typical_sai",
-           "save_reconstruction"]
+           "FRAMES", "save_reconstruction"]
 
 
 @dataclass(frozen=True)
@@ -214,16 +214,34 @@ def match_all(phis, level: int, *, mirror: bool = False, batch: int = 24,
     return dist, trans
 
 
+FRAMES = ("nearer", "a")  # the node order an interpolated SAI is blended in
+
+
 def interpolate(phi_a: np.ndarray, phi_b: np.ndarray, level: int, s, *, mirror: bool = False,
-                match: dict | None = None, **kwargs) -> tuple[np.ndarray, dict]:
-    """Eq. 4.11: B matched to A (or ``match``, a :func:`match_result` dict), resampled into
-    A's node order and blended; returns phi_C ((n,) or (k, n) for k values of ``s``) and
-    the match."""
+                match: dict | None = None, frame: str = "nearer",
+                **kwargs) -> tuple[np.ndarray, dict]:
+    """Eq. 4.11: B matched to A (or ``match``, a :func:`match_result` dict) and blended;
+    returns phi_C ((n,) or (k, n) for k values of ``s``) and the match.
+
+    ``frame="a"`` blends in A's node order for every s, as the thesis does:
+    (1 - s) phi_A + s phi_B(T s_m). Its s = 1 end is B's SAI resampled onto A's nodes,
+    which rebuilds B only to 2.3-2.9 % of the diagonal (two cohort pairs, level 4: the
+    resampling smooths the SAI). ``"nearer"`` (beyond the thesis, the default) blends in
+    the node order of the nearer end: A's for s <= 1/2; beyond it, B's,
+    (1 - s) phi_A(T^T s_m) + s phi_B (T is orthogonal). So both ends are the inputs
+    themselves, and each rebuilds its specimen as well as the inverse mapping does."""
+    if frame not in FRAMES:
+        raise ValueError(f"frame must be one of {FRAMES}, got {frame!r}")
     if match is None:
         match = match_result(match_sais(phi_a, phi_b, level, mirror=mirror))
-    phi_c = interpolate_sais(jnp.asarray(phi_a), jnp.asarray(phi_b),
-                             jnp.asarray(match["transform"]), s, level)
-    return np.asarray(phi_c), match
+    t = jnp.asarray(match["transform"])
+    a, b = jnp.asarray(phi_a), jnp.asarray(phi_b)
+    s = np.asarray(s, dtype=float)
+    in_a = np.asarray(interpolate_sais(a, b, t, s, level))
+    if frame == "a":
+        return in_a, match
+    in_b = np.asarray(interpolate_sais(b, a, t.T, 1.0 - s, level))
+    return np.where((s <= 0.5)[..., None], in_a, in_b), match
 
 
 def interpolate_files(a: str | os.PathLike, b: str | os.PathLike, s: float,

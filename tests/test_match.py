@@ -169,6 +169,24 @@ def test_interpolation_ends_are_the_inputs_and_the_middle_their_mean(synthetic):
     np.testing.assert_allclose(group, c[1], atol=1e-12)
 
 
+def test_interpolation_in_the_nearer_end_s_frame_ends_at_both_inputs(synthetic):
+    # Beyond eq. 4.11 (which blends in A's node order, so its s = 1 end is B resampled):
+    # s <= 1/2 in A's node order, beyond it in B's, so both ends are the inputs exactly.
+    from fowljax.reconstruct import interpolate
+
+    fits, _ = synthetic
+    a, b = fits["bunny"].phi, fits["max"].phi
+    c, match = interpolate(a, b, LEVEL, [0.0, 0.5, 0.75, 1.0], mirror=True)
+    t = jnp.asarray(match["transform"])
+    in_a, _ = interpolate(a, b, LEVEL, [0.0, 0.5], match=match, frame="a")
+    np.testing.assert_allclose(c[:2], in_a, atol=1e-14)
+    np.testing.assert_allclose(c[3], b, atol=1e-14)
+    a_on_b = np.asarray(M.resample_sai(jnp.asarray(a), t.T, LEVEL))
+    np.testing.assert_allclose(c[2], 0.25 * a_on_b + 0.75 * b, atol=1e-12)
+    with pytest.raises(ValueError, match="frame"):
+        interpolate(a, b, LEVEL, 0.5, match=match, frame="b")
+
+
 def test_match_all_is_symmetric_and_equals_pairwise_matches(synthetic):
     from fowljax.reconstruct import match_all
 
