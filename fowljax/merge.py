@@ -39,7 +39,7 @@ from jaxtyping import ArrayLike
 from .config import MergeSettings
 from .core import tsdf
 from .errors import FowljaxError
-from .mesh import Mesh
+from .mesh import Mesh, face_areas
 from .rangeimage import RangeImage, check_pose
 
 __all__ = ["MergeError", "MergeStats", "MergeResult", "merge_views", "merge_directory",
@@ -420,14 +420,9 @@ def extract_surface(sdf: ArrayLike, weight: ArrayLike, coords: np.ndarray,
     ft = inverse[np.ascontiguousarray(faces.T)]  # (3, f)
     keep = (ft[0] != ft[1]) & (ft[1] != ft[2]) & (ft[2] != ft[0])
     ft = ft[:, keep]
-    a, b, c = vertices[:, ft[0]], vertices[:, ft[1]], vertices[:, ft[2]]
-    u, w = b - a, c - a
-    area2 = ((u[1] * w[2] - u[2] * w[1]) ** 2 + (u[2] * w[0] - u[0] * w[2]) ** 2
-             + (u[0] * w[1] - u[1] * w[0]) ** 2)  # (2 area)^2
     diag2 = float(np.sum(np.ptp(vertices, axis=1) ** 2))
-    ft = ft[:, area2 > 4e-24 * diag2**2]
-    return vertices.T, ft.T  # faces in Fortran order: the callers read its columns
-    return vertices, faces
+    ft = ft[:, face_areas(vertices.T, ft.T) > 1e-12 * diag2]
+    return vertices.T, ft.T  # both Fortran-ordered: the callers read their columns
 
 
 def merge_directory(directory: str | os.PathLike, conf: str | os.PathLike,

@@ -61,12 +61,15 @@ class Mesh:
 
 
 def face_areas(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    """Area of every triangle, (F,)."""
-    a = vertices[triangles[:, 0]]
-    u, v = vertices[triangles[:, 1]] - a, vertices[triangles[:, 2]] - a
-    cx = u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1]  # the cross product by components: np.cross
-    cy = u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2]  # costs 3x as much on (F, 3) arrays
-    cz = u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
+    """Area of every triangle, (F,). Computed on coordinate rows ((3, n) arrays: column
+    slices of (n, 3) ones are strided, and np.cross costs 3x as much); Fortran-ordered
+    inputs (their transposes are C-ordered) are not copied."""
+    vt, tt = np.ascontiguousarray(np.asarray(vertices).T), np.ascontiguousarray(triangles.T)
+    a = vt[:, tt[0]]
+    u, v = vt[:, tt[1]] - a, vt[:, tt[2]] - a
+    cx = u[1] * v[2] - u[2] * v[1]
+    cy = u[2] * v[0] - u[0] * v[2]
+    cz = u[0] * v[1] - u[1] * v[0]
     return 0.5 * np.sqrt(cx * cx + cy * cy + cz * cz)
 
 

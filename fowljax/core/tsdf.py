@@ -431,11 +431,11 @@ def block_tiles(sdf: Float[Array, "B 512"], weight: Float[Array, "B 512"],
                 coords: Int[Array, "B 3"], lookup: Int[Array, " C"],
                 coarse: tuple[int, int, int], eps: Float[Array, ""],
                 scale: Float[Array, ""] | float = 1.0):
-    """Each block's 8^3 fused values times ``scale`` and one voxel layer of its +x/+y/+z neighbours,
-    ``tiles`` (B, 9, 9, 9) float32 (0 where unseen, W = 0, or not allocated; values within
-    ``eps`` of 0 moved to +-eps), ``cubes`` (B, 8, 8, 8): the cubes whose eight corners
-    are seen and whose values change sign, i.e. those marching cubes must visit, and
-    ``active`` (B,): the blocks with such a cube."""
+    """Each block's 8^3 fused values and one voxel layer of its +x/+y/+z neighbours, times
+    ``scale``: ``tiles`` (B, 9, 9, 9) float32 (0 where unseen, W = 0, or not allocated;
+    values within ``eps`` of 0 moved to +-eps), ``cubes`` (B, 8, 8, 8): the cubes whose
+    eight corners are seen and whose values change sign, i.e. those marching cubes must
+    visit, and ``active`` (B,): the blocks with such a cube."""
     cx, cy, cz = (int(c) for c in coarse)
     b = sdf.shape[0]
     d = sdf * scale
