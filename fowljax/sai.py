@@ -80,44 +80,46 @@ def _angles(positions, neighbours):
 
 
 def _specimen_map(fn, chunk: int, n_devices: int = 1):
-    """``fn`` (one specimen) lifted over a leading specimen axis of its first two arguments:
-    ``vmap`` over chunks of ``chunk`` specimens, ``lax.map`` over the chunks (``chunk`` 0: one
-    ``vmap`` over all). On a CPU a small chunk keeps each step's arrays in cache: 24 built-in
-    skulls, 0.86 ms per specimen-step in one ``vmap``, 0.52 ms in chunks of 4
-    (docs/BENCHMARKS.md). Each chunk also stops when its own specimens have converged. With
+    """``fn(first, second, nb)`` (one specimen) lifted over a leading specimen axis of its
+    first two arguments: ``vmap`` over chunks of ``chunk`` specimens, ``lax.map`` over the
+    chunks (``chunk`` 0: one ``vmap`` over all). On a CPU small chunks keep each step's
+    arrays in cache (24 built-in skulls: 0.86 ms per specimen-step in one ``vmap``, 0.52 ms
+    in chunks of 4, 0.36 in chunks of 1 since the fast search's running minimum;
+    docs/BENCHMARKS.md). Each chunk also stops when its own specimens have converged. With
     ``n_devices`` > 1 the specimen axis is split across the devices (``shard_map``; the
     caller pads it to a multiple) and each device maps over its own chunks."""
-    lifted = jax.vmap(fn, in_axes=(0, 0, None, None))
+    lifted = jax.vmap(fn, in_axes=(0, 0, None))
 
-    def mapped(first, second, nb, params):
+    def mapped(first, second, nb):
         if chunk <= 0:
-            return lifted(first, second, nb, params)
-        return jax.lax.map(lambda xy: fn(xy[0], xy[1], nb, params), (first, second),
-                           batch_size=chunk)
+            return lifted(first, second, nb)
+        return jax.lax.map(lambda xy: fn(xy[0], xy[1], nb), (first, second), batch_size=chunk)
 
     if n_devices > 1:
         spec = jax.sharding.PartitionSpec("specimens")
         mapped = jax.shard_map(mapped, mesh=_device_mesh(n_devices),
-                               in_specs=(spec, spec, jax.sharding.PartitionSpec(),
-                                         jax.sharding.PartitionSpec()),
+                               in_specs=(spec, spec, jax.sharding.PartitionSpec()),
                                out_specs=spec, check_vma=False)
     return jax.jit(mapped)
 
 
+# The coefficients are compile-time constants (part of the cache key, a recompilation when
+# they change): XLA folds them, e.g. eq. 4.12's normal part at spring_normal = 1, which as
+# a traced value cost a third of a step (docs/BENCHMARKS.md).
 @functools.lru_cache(maxsize=16)
-def _batched_regularise(steps, beta, search, full_search_every, closest_point,
+def _batched_regularise(params, steps, beta, search, full_search_every, closest_point,
                         reverse_samples=0, chunk=0, n_devices=1, shape_weight=0.0):
-    return _specimen_map(lambda model, positions, nb, params: regularise(
+    return _specimen_map(lambda model, positions, nb: regularise(
         model, positions, nb, params, steps=steps, beta=beta, search=search,
         full_search_every=full_search_every, closest_point=closest_point,
         reverse_samples=reverse_samples, shape_weight=shape_weight), chunk, n_devices)
 
 
 @functools.lru_cache(maxsize=16)
-def _batched_deform(max_steps, search, full_search_every, closest_point, reverse_samples=0,
-                    chunk=0, n_devices=1):
+def _batched_deform(params, max_steps, search, full_search_every, closest_point,
+                    reverse_samples=0, chunk=0, n_devices=1):
     """The batched fit; the sphere is passed per specimen (broadcast by the caller)."""
-    return _specimen_map(lambda model, sphere, nb, params: deform(
+    return _specimen_map(lambda model, sphere, nb: deform(
         model, sphere, nb, params, max_steps=max_steps, search=search,
         full_search_every=full_search_every, closest_point=closest_point,
         reverse_samples=reverse_samples), chunk, n_devices)
@@ -204,13 +206,13 @@ def _fit_batch(specimens, settings: SaiSettings, dome, search: str, spring: bool
     # Beyond the thesis: the reverse (model -> mesh) external force, off with 0 samples.
     reverse = _reverse_samples(settings, params)
     chunk = settings.batch_chunk
-    run = _batched_deform(settings.max_steps, search, settings.full_search_every,
+    run = _batched_deform(params, settings.max_steps, search, settings.full_search_every,
                           settings.closest_point, reverse, chunk, n_devices)
     dtype = jnp.dtype(settings.precision) if jax.config.jax_enable_x64 else jnp.float32
     fit_batch = batch._replace(points=jnp.asarray(batch.points, dtype))
     spheres = jnp.broadcast_to(jnp.asarray(dome.sphere, dtype),
                                (len(batch.points), *dome.sphere.shape))
-    args = (fit_batch, spheres, jnp.asarray(dome.neighbours), params)
+    args = (fit_batch, spheres, jnp.asarray(dome.neighbours))
     t0 = time.perf_counter()
     compiled = run.lower(*args).compile()
     t1 = time.perf_counter()
@@ -218,10 +220,11 @@ def _fit_batch(specimens, settings: SaiSettings, dome, search: str, spring: bool
     steps_reg, beta_reg = reg
     reg_compile = 0.0
     if steps_reg > 0:
-        run_reg = _batched_regularise(steps_reg, beta_reg, search, settings.full_search_every,
+        run_reg = _batched_regularise(params, steps_reg, beta_reg, search,
+                                      settings.full_search_every,
                                       settings.closest_point, reverse, chunk, n_devices,
                                       settings.regularise_shape)
-        reg_args = (fit_batch, sol.positions, args[2], params)
+        reg_args = (fit_batch, sol.positions, args[2])
         t2 = time.perf_counter()
         reg_compiled = run_reg.lower(*reg_args).compile()
         reg_compile = time.perf_counter() - t2

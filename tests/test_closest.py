@@ -10,13 +10,16 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from fowljax.core.closest import (closest_point_on_faces, closest_point_on_triangle, near_sets,
-                                  nearest_vertex, nearest_vertex_local, vertex_faces)
+from fowljax.core.closest import (closest_point_on_faces, closest_point_on_triangle,
+                                  morton_order, near_sets, nearest_vertex,
+                                  nearest_vertex_bounded, nearest_vertex_local, spatial_order,
+                                  vertex_faces)
 from fowljax.io import load_mesh
 
 # Jitted once: eager JAX compiles every primitive on its own, which is what costs time here.
 nearest = jax.jit(nearest_vertex, static_argnames="chunk")
 local = jax.jit(nearest_vertex_local)
+bounded = jax.jit(nearest_vertex_bounded, static_argnames=("chunk", "block", "batch"))
 on_faces = jax.jit(closest_point_on_faces)
 MESHES = {"finch": ("finch-skulls", "G.FortisA.stl"), "bunny": ("meshes", "libigl_bunny.off")}
 
@@ -138,6 +141,118 @@ def test_nearest_vertex_shape_errors():
         nearest_vertex(np.zeros((4, 2)), np.zeros((5, 3)))
     with pytest.raises(ValueError, match="point_mask"):
         nearest_vertex(np.zeros((4, 3)), np.zeros((5, 3)), np.ones(4, bool))
+
+
+# ---------------------------------------------------------------------------------------
+# nearest_vertex_bounded, spatial_order, morton_order
+
+
+def _numpy_morton_keys(x):
+    """Morton keys by plain bit loops: 10 bits per axis of the box-normalised coordinates,
+    axis a's bit b at bit 3 b + a."""
+    lo, hi = x.min(axis=0), x.max(axis=0)
+    cell = np.clip((x - lo) / np.where(hi > lo, hi - lo, 1.0) * 1023.0, 0, 1023).astype(int)
+    keys = np.zeros(len(x), np.int64)
+    for a in range(3):
+        for b in range(10):
+            keys |= ((cell[:, a] >> b) & 1) << (3 * b + a)
+    return keys
+
+
+def test_spatial_order_is_a_permutation_of_compact_leaves(meshes):
+    v = meshes["bunny"].vertices
+    order = spatial_order(v, 64)
+    np.testing.assert_array_equal(np.sort(order), np.arange(len(v)))
+
+    def mean_leaf_extent(o):
+        runs = [v[o[i:i + 64]] for i in range(0, len(o), 64)]
+        return np.mean([np.linalg.norm(np.ptp(r, axis=0)) for r in runs])
+
+    random = np.random.default_rng(0).permutation(len(v))
+    assert mean_leaf_extent(order) < 0.3 * mean_leaf_extent(random)
+    assert len(spatial_order(v[:10], 64)) == 10 and len(spatial_order(np.zeros((0, 3)))) == 0
+    with pytest.raises(ValueError, match="must be"):
+        spatial_order(np.zeros((4, 2)))
+
+
+def test_morton_order_sorts_by_interleaved_bits():
+    x = np.random.default_rng(7).random((500, 3)) * [3.0, 1.0, 0.2]
+    keys = _numpy_morton_keys(x)
+    got = np.asarray(morton_order(jnp.asarray(x)))
+    np.testing.assert_array_equal(np.sort(got), np.arange(500))
+    assert np.all(np.diff(keys[got]) >= 0)
+
+
+@pytest.mark.parametrize("name", MESHES)
+@pytest.mark.parametrize("hints", ["true", "near", "random", "invalid"])
+def test_bounded_search_matches_kdtree(meshes, name, hints):
+    rng = np.random.default_rng(8)
+    v = meshes[name].vertices
+    v = v[spatial_order(v)]
+    q = _queries(v, 300, rng)
+    ref_dist, ref_index = cKDTree(v).query(q)
+    hint = {"true": ref_index, "near": cKDTree(v).query(q + 0.01 * np.ptp(v))[1],
+            "random": rng.integers(0, len(v), len(q)),
+            "invalid": rng.choice([-1, len(v), 10 * len(v)], len(q))}[hints]
+    index, sqdist = bounded(q, v, np.ones(len(v), bool), hint,
+                            query_order=morton_order(jnp.asarray(q)))
+    assert index.dtype == jnp.int32
+    _assert_nearest(q, v, index, sqdist, ref_index, ref_dist)
+
+
+def test_bounded_search_any_order_masks_and_sizes(meshes):
+    # The answer does not depend on the point or query order (only the cost does), masked
+    # points never win, and sizes that are no multiple of chunk, block or batch work.
+    rng = np.random.default_rng(9)
+    v = meshes["finch"].vertices[rng.permutation(meshes["finch"].n_vertices)][:4999]
+    mask = rng.random(len(v)) > 0.3
+    q = _queries(v, 211, rng)
+    ref_dist, ref_index = cKDTree(v[mask]).query(q)
+    ref_index = np.flatnonzero(mask)[ref_index]
+    hint = rng.integers(0, len(v), len(q))
+    for chunk, block, batch in [(64, 16, 128), (37, 5, 3), (5000, 300, 1)]:
+        index, sqdist = bounded(q, v, mask, hint, query_order=jnp.asarray(rng.permutation(len(q))),
+                                chunk=chunk, block=block, batch=batch)
+        _assert_nearest(q, v, index, sqdist, ref_index, ref_dist)
+
+
+def test_bounded_search_vmap_nan_and_no_point(finch_cohort):
+    rng = np.random.default_rng(10)
+    m = max(mesh.n_vertices for mesh in finch_cohort)
+    points, mask = np.zeros((3, m, 3)), np.zeros((3, m), bool)
+    queries = np.stack([_queries(mesh.vertices, 100, rng) for mesh in finch_cohort])
+    for k, mesh in enumerate(finch_cohort):
+        points[k, :mesh.n_vertices], mask[k, :mesh.n_vertices] = mesh.vertices, True
+        points[k, mesh.n_vertices:] = queries[k, 0]  # padding where it would win
+    hint = rng.integers(0, m, (3, len(queries[0])))
+    index, sqdist = jax.jit(jax.vmap(nearest_vertex_bounded))(queries, points, mask, hint)
+    for k, mesh in enumerate(finch_cohort):
+        ref_dist, ref_index = cKDTree(mesh.vertices).query(queries[k])
+        _assert_nearest(queries[k], points[k], index[k], sqdist[k], ref_index, ref_dist)
+    q = queries[0].copy()
+    q[3] = np.nan
+    index, sqdist = bounded(q, points[0], mask[0], hint[0])
+    assert int(index[3]) == m and np.isinf(sqdist[3]) and np.isfinite(sqdist[4:]).all()
+    index, sqdist = bounded(q[:5], q[:3], np.zeros(3, bool), np.zeros(5, int))
+    assert np.all(np.asarray(index) == 3) and np.all(np.isinf(np.asarray(sqdist)))
+
+
+def test_bounded_search_gradient_and_errors(meshes):
+    v = meshes["bunny"].vertices
+    q = _queries(v, 50, np.random.default_rng(11))
+    hint = np.zeros(len(q), int)
+    g = jax.jit(jax.grad(lambda a: jnp.sum(nearest_vertex_bounded(a, v, np.ones(len(v), bool),
+                                                                  hint)[1])))(q)
+    index = np.asarray(bounded(q, v, np.ones(len(v), bool), hint)[0])
+    np.testing.assert_allclose(g, 2 * (q - v[index]), rtol=1e-12, atol=1e-15)
+    with pytest.raises(ValueError, match="must be"):
+        nearest_vertex_bounded(np.zeros((4, 2)), v, np.ones(len(v), bool), np.zeros(4, int))
+    with pytest.raises(ValueError, match="empty"):
+        nearest_vertex_bounded(q, np.zeros((0, 3)), np.zeros(0, bool), hint)
+    with pytest.raises(ValueError, match=">= 1"):
+        nearest_vertex_bounded(q, v, np.ones(len(v), bool), hint, block=0)
+    with pytest.raises(ValueError, match="query_order"):
+        nearest_vertex_bounded(q, v, np.ones(len(v), bool), hint, query_order=np.arange(3))
 
 
 # ---------------------------------------------------------------------------------------

@@ -6,6 +6,11 @@ Three searches, all pure JAX (jit, vmap over a padded batch of specimens, grad):
 - :func:`nearest_vertex`: exact nearest model vertex, by brute force in chunks of model points
   (memory O(n x chunk), never O(n x m)); the thesis's "conventional" search (4.3.3, a k-d
   tree there).
+- :func:`nearest_vertex_bounded`: the same exact answer, given a hint per query (any model
+  vertex, e.g. the previous closest): only the model's chunks that lie within the hint's
+  distance are searched. With the model's points in a spatially coherent order
+  (:func:`spatial_order`, host) that is a few percent of them; the deformable surface's
+  periodic full search runs so.
 - :func:`nearest_vertex_local`: the thesis's fast search (4.7.2): each node looks only at the
   previous closest vertex and its near set, the vertices one or two edges away
   (:func:`near_sets`, built once on the host), with a full search every 100 steps.
@@ -30,13 +35,17 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-__all__ = ["NearSets", "VertexFaces", "near_sets", "vertex_faces", "nearest_vertex",
-           "nearest_vertex_local", "nearest_in_near_sets", "with_sentinel",
-           "closest_point_on_triangle", "closest_point_on_faces",
-           "DEFAULT_CHUNK"]
+__all__ = ["NearSets", "VertexFaces", "near_sets", "vertex_faces", "spatial_order",
+           "nearest_vertex", "nearest_vertex_bounded", "morton_order", "nearest_vertex_local",
+           "nearest_in_near_sets", "with_sentinel", "closest_point_on_triangle",
+           "closest_point_on_faces", "DEFAULT_CHUNK", "BOUNDED_CHUNK"]
 
 DEFAULT_CHUNK = 512
 """Model points per step of :func:`nearest_vertex` (measured: benchmarks/bench_closest.py)."""
+
+BOUNDED_CHUNK = 64
+"""Model points per chunk of :func:`nearest_vertex_bounded`, and the leaf size of
+:func:`spatial_order` that makes each chunk one compact leaf."""
 
 _REFINE_PAIRS = 1 << 18  # query x point pairs per block of the exact refinement
 
@@ -145,6 +154,30 @@ def vertex_faces(triangles: ArrayLike, n_vertices: int, *,
     return VertexFaces(idx, count, cap, overflow)
 
 
+def spatial_order(points: ArrayLike, leaf: int = BOUNDED_CHUNK) -> np.ndarray:
+    """A permutation of ``points`` (m, 3) that makes every run of ``leaf`` consecutive
+    points (from the first) one leaf of a median-split k-d tree: recursive splits along the
+    longest axis, each at a multiple of ``leaf`` points, so the runs are spatially compact
+    and :func:`nearest_vertex_bounded`'s chunk boxes tight (host, numpy)."""
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"points must be (m, 3), got {p.shape}")
+    if leaf < 1:
+        raise ValueError(f"leaf must be >= 1, got {leaf}")
+    done, todo = [], [np.arange(len(p))]
+    while todo:  # depth first, left before right
+        seg = todo.pop()
+        if len(seg) <= leaf:
+            done.append(seg)
+            continue
+        x = p[seg]
+        axis = int(np.argmax(np.ptp(x, axis=0)))
+        left = (-(-len(seg) // leaf) // 2) * leaf
+        o = np.argpartition(x[:, axis], left - 1)
+        todo += [seg[o[left:]], seg[o[:left]]]
+    return np.concatenate(done) if done else np.zeros(0, np.int64)
+
+
 # ----------------------------------------------------------------------------------------
 # JAX: nearest vertex.
 
@@ -163,6 +196,17 @@ def _sqdist(q: Float[Array, "*b 3"], p: Float[Array, "*b 3"]) -> Float[Array, "*
     """|q - p|^2, written per coordinate (fuses into one loop)."""
     return ((q[..., 0] - p[..., 0]) ** 2 + (q[..., 1] - p[..., 1]) ** 2
             + (q[..., 2] - p[..., 2]) ** 2)
+
+
+def _checked_queries_points(queries, points) -> tuple[Array, Array]:
+    """``queries`` (n, 3) and a non-empty ``points`` (m, 3) as arrays, else ValueError."""
+    queries, points = jnp.asarray(queries), jnp.asarray(points)
+    if queries.ndim != 2 or queries.shape[1] != 3 or points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"queries and points must be (n, 3) and (m, 3), got "
+                         f"{queries.shape} and {points.shape}")
+    if points.shape[0] == 0:
+        raise ValueError("points is empty")
+    return queries, points
 
 
 def nearest_vertex(queries: Float[Array, "n 3"], points: Float[Array, "m 3"],
@@ -184,13 +228,8 @@ def nearest_vertex(queries: Float[Array, "n 3"], points: Float[Array, "m 3"],
     which keeps the fused kernel (a batched matmul does not fuse on the CPU); a batch of
     query sets against one point set is searched as one.
     """
-    queries, points = jnp.asarray(queries), jnp.asarray(points)
-    if queries.ndim != 2 or queries.shape[1] != 3 or points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"queries and points must be (n, 3) and (m, 3), got "
-                         f"{queries.shape} and {points.shape}")
+    queries, points = _checked_queries_points(queries, points)
     n, m = queries.shape[0], points.shape[0]
-    if m == 0:
-        raise ValueError("points is empty")
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1, got {chunk}")
     dtype = jnp.result_type(queries, points, jnp.float32)
@@ -264,6 +303,114 @@ def _search(q: Float[Array, "n 3"], p: Float[Array, "m 3"], mask: Bool[Array, " 
     return jax.lax.map(refine, (q, which), batch_size=max(1, _REFINE_PAIRS // chunk))
 
 
+def morton_order(points: Float[Array, "n 3"]) -> Int[Array, " n"]:
+    """The permutation that sorts ``points`` along a Morton (Z-order) curve of 10 bits per
+    axis over their bounding box: consecutive points are mostly near each other (the query
+    order of :func:`nearest_vertex_bounded`)."""
+    lo, hi = jnp.min(points, axis=0), jnp.max(points, axis=0)
+    cell = jnp.clip((points - lo) / jnp.where(hi > lo, hi - lo, 1.0) * 1023.0, 0.0, 1023.0)
+    key = jnp.zeros(points.shape[0], jnp.uint32)
+    for a in range(3):  # spread 10 bits to every third bit
+        v = cell[:, a].astype(jnp.uint32)
+        v = (v | (v << 16)) & 0x030000FF
+        v = (v | (v << 8)) & 0x0300F00F
+        v = (v | (v << 4)) & 0x030C30C3
+        v = (v | (v << 2)) & 0x09249249
+        key = key | (v << a)
+    return jnp.argsort(key).astype(jnp.int32)
+
+
+def nearest_vertex_bounded(queries: Float[Array, "n 3"], points: Float[Array, "m 3"],
+                           point_mask: Bool[Array, " m"], hint: Int[Array, " n"], *,
+                           query_order: Int[Array, " n"] | None = None,
+                           chunk: int = BOUNDED_CHUNK, block: int = 16, batch: int = 128
+                           ) -> tuple[Int[Array, " n"], Float[Array, " n"]]:
+    """Exact nearest real point of every query, like :func:`nearest_vertex`, searching only
+    where it can be: ``(index, sqdist)``.
+
+    Each query's ``hint`` (any index; a real point's, e.g. the previous closest vertex)
+    bounds its nearest point's distance by u = |q - p_hint|. The points are cut into chunks
+    of ``chunk`` consecutive points and the queries, taken in ``query_order`` (default:
+    as given), into blocks of ``block``; a chunk can hold a block's nearest points only if
+    its bounding box lies within the block's largest u of the block's box. Those
+    (block, chunk) pairs, ``batch`` at a time in a bounded loop, give every query the chunk
+    of its nearest point (exact squared distances, first chunk on ties), which is then
+    searched for the index (the first on ties). The answer never depends on the orders,
+    only the cost does: with points in :func:`spatial_order` and queries in a coherent order
+    (:func:`morton_order`) near the surface, a few percent of the pairs remain. A query
+    with no finite distance gets index m and sqdist inf; an invalid hint (outside 0..m-1
+    or masked) bounds nothing (every chunk is searched for its block)."""
+    queries, points = _checked_queries_points(queries, points)
+    n, m = queries.shape[0], points.shape[0]
+    if min(chunk, block, batch) < 1:
+        raise ValueError(f"chunk, block and batch must be >= 1, got {chunk}, {block}, {batch}")
+    dtype = jnp.result_type(queries, points, jnp.float32)
+    q, p = jax.lax.stop_gradient(queries.astype(dtype)), jax.lax.stop_gradient(points.astype(dtype))
+    mask = jnp.asarray(point_mask, bool)
+    if n == 0:
+        return jnp.zeros(0, jnp.int32), jnp.zeros(0, dtype)
+
+    n_chunks = -(-m // chunk)
+    cp = jnp.pad(p, ((0, n_chunks * chunk - m), (0, 0))).reshape(n_chunks, chunk, 3)
+    cm = jnp.pad(mask, (0, n_chunks * chunk - m)).reshape(n_chunks, chunk)
+    big = jnp.asarray(jnp.finfo(dtype).max, dtype)
+    c_lo = jnp.min(jnp.where(cm[..., None], cp, big), axis=1)
+    c_hi = jnp.max(jnp.where(cm[..., None], cp, -big), axis=1)
+
+    h = jnp.clip(hint, 0, m - 1)
+    ok = (hint >= 0) & (hint < m) & mask[h]
+    u2 = jnp.where(ok, _sqdist(q, p[h]), jnp.inf)
+    if query_order is None:
+        order = jnp.arange(n, dtype=jnp.int32)
+    else:
+        order = jnp.asarray(query_order)
+        if order.shape != (n,):
+            raise ValueError(f"query_order must be ({n},), got {order.shape}")
+    n_blocks = -(-n // block)
+    order = jnp.pad(order, (0, n_blocks * block - n), mode="edge")  # padding repeats a query
+    bq = q[order].reshape(n_blocks, block, 3)
+    reach2 = jnp.max(u2[order].reshape(n_blocks, block), axis=1)
+    gap2 = 0.0
+    for a in range(3):  # box-to-box distance, one axis at a time
+        g = jnp.maximum(0.0, jnp.maximum(c_lo[None, :, a] - jnp.max(bq[:, :, a], axis=1)[:, None],
+                                         jnp.min(bq[:, :, a], axis=1)[:, None] - c_hi[None, :, a]))
+        gap2 = gap2 + g * g
+    near = (gap2 <= reach2[:, None]).reshape(-1)  # NaN reach: no pair
+    total = jnp.sum(near, dtype=jnp.int32)
+    n_pairs = n_blocks * n_chunks
+    length = -(-n_pairs // batch) * batch
+    slot = jnp.where(near, jnp.cumsum(near, dtype=jnp.int32) - 1, length)
+    pairs = jnp.zeros(length, jnp.int32).at[slot].set(
+        jnp.arange(n_pairs, dtype=jnp.int32), mode="drop")  # block-major, compacted
+
+    def body(carry):
+        t, best, which = carry
+        pair = jax.lax.dynamic_slice(pairs, (t * batch,), (batch,))
+        live = t * batch + jnp.arange(batch) < total
+        b, c = pair // n_chunks, pair % n_chunks
+        qb, pc, pm = bq[b], cp[c], cm[c] & live[:, None]
+        d = sum((qb[:, :, None, a] - pc[:, None, :, a]) ** 2 for a in range(3))
+        low = jnp.min(jnp.where(pm[:, None, :], d, jnp.inf), axis=2)  # (batch, block)
+        # Two scatter-mins per batch (several pairs of a batch may share a block): the new
+        # minima, then the first chunk attaining them (reset where the minimum fell).
+        new = best.at[b].min(low)
+        hit = jnp.where(low <= new[b], c[:, None], n_chunks)
+        return t + 1, new, jnp.where(new < best, n_chunks, which).at[b].min(hit)
+
+    init = (jnp.int32(0), jnp.full((n_blocks, block), jnp.inf, dtype),
+            jnp.full((n_blocks, block), n_chunks, jnp.int32))
+    _, best, which = jax.lax.while_loop(lambda c: c[0] * batch < total, body, init)
+    which = which.reshape(-1)
+    k = jnp.minimum(which, n_chunks - 1)
+    d = jnp.where(cm[k], _sqdist(bq.reshape(-1, 1, 3), cp[k]), jnp.inf)
+    j, low = _first_min(d)
+    found = (which < n_chunks) & jnp.isfinite(low)
+    index = jnp.full(n, m, jnp.int32).at[order].set(jnp.where(found, k * chunk + j, m))
+    has = index < m
+    sqdist = _sqdist(queries, points[jnp.where(has, index, 0)])
+    return index, jnp.where(has, sqdist, jnp.inf)
+
+
 def nearest_in_near_sets(points_t: Float[Array, "3 V1"], near_idx: Int[Array, "V K"],
                          queries_t: Float[Array, "3 n"], previous: Int[Array, " n"]
                          ) -> Int[Array, " n"]:
@@ -271,11 +418,19 @@ def nearest_in_near_sets(points_t: Float[Array, "3 V1"], near_idx: Int[Array, "V
     of ``near_idx[previous[i]]`` to query i. ``points_t`` (3, V + 1) ends with a far sentinel
     point that every padding entry of ``near_idx`` (value V) names, so no masks are needed;
     ``previous`` must lie in 0..V-1. Returns the indices, int32."""
-    cand = jnp.take(near_idx, previous, axis=0, mode="clip")  # (n, K)
-    d2 = sum((jnp.take(points_t[j], cand, mode="clip") - queries_t[j][:, None]) ** 2
-             for j in range(3))
-    best = jnp.argmin(d2, axis=1)
-    return jnp.take_along_axis(cand, best[:, None], axis=1)[:, 0].astype(jnp.int32)
+    # One elementwise pass per candidate column, keeping the first nearest: a running
+    # minimum over K columns fuses with the gathers and vectorises over the queries, where
+    # ``argmin`` over a short minor axis of an (n, K) block is a slow variadic reduction.
+    best_d = best = None
+    for k in range(near_idx.shape[1]):
+        c = jnp.take(near_idx[:, k], previous, mode="clip")
+        d = sum((jnp.take(points_t[j], c, mode="clip") - queries_t[j]) ** 2 for j in range(3))
+        if best is None:
+            best_d, best = d, c
+        else:
+            better = d < best_d
+            best_d, best = jnp.where(better, d, best_d), jnp.where(better, c, best)
+    return best.astype(jnp.int32)
 
 
 def with_sentinel(points: Float[Array, "V 3"]) -> Float[Array, "3 V1"]:

@@ -32,8 +32,9 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._results import RESULTS
-from .closest import (VertexFaces, closest_point_on_faces, near_sets, nearest_in_near_sets,
-                      nearest_vertex, vertex_faces, with_sentinel)
+from .closest import (BOUNDED_CHUNK, VertexFaces, _check_triangles, closest_point_on_faces,
+                      morton_order, near_sets, nearest_in_near_sets, nearest_vertex,
+                      nearest_vertex_bounded, spatial_order, vertex_faces, with_sentinel)
 from ._safe import safe_div
 from ._vec import Vec3, dot3, norm3
 from .forces import external_force, internal_force, reverse_pull, shape_force, spring_force
@@ -77,7 +78,8 @@ class DeformParams(NamedTuple):
 class SurfaceModel(NamedTuple):
     """A model surface prepared for fitting, in normalised units, padded to fixed sizes.
 
-    ``points`` (m, 3) vertices, ``(x - centre) / scale``; ``mask`` (m,) real vertices;
+    ``points`` (m, 3) vertices, ``(x - centre) / scale``, in :func:`~fowljax.core.closest.
+    spatial_order` (so the exact searches can skip far chunks); ``mask`` (m,) real vertices;
     ``near`` (m, K) each vertex's one- (and two-) ring (the thesis's near set), padded with m;
     ``triangles`` (f, 3), padding rows repeat a real face; ``faces`` (m, Kf) faces incident
     to each vertex, padded with f; ``centre`` (3,) and ``scale`` () map back to model units.
@@ -117,9 +119,16 @@ def surface_model(vertices: np.ndarray, triangles: np.ndarray, *, n_points: int 
     edges away) and vertex-face lists, pad to ``n_points`` / ``n_triangles`` / the
     capacities. Returns the model and an overflow flag (True if a given capacity was too
     small; the caller reallocates). ``with_faces=False`` leaves the vertex-face lists empty
-    (one padding column): only ``closest_point="triangle"`` reads them."""
+    (one padding column): only ``closest_point="triangle"`` reads them. The vertices are
+    stored in :func:`~fowljax.core.closest.spatial_order` (the triangles renumbered)."""
     v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(triangles, dtype=np.int64)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"vertices must be (m, 3), got {v.shape}")
+    f = _check_triangles(triangles, len(v))
+    order = spatial_order(v, BOUNDED_CHUNK)
+    rank = np.empty(len(v), np.int64)
+    rank[order] = np.arange(len(v))
+    v, f = v[order], rank[f]
     centre = v.mean(axis=0)
     scale = float(np.linalg.norm(np.ptp(v, axis=0)))
     # The sets never change during a fit, so the default capacity is their largest size
@@ -281,7 +290,16 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
     n_rev = max(int(reverse_samples), 1)
     samples = reverse_samples_of(model, n_rev) if reverse_samples else None
     node_near = node_near_sets(neighbours) if reverse_samples else None
-    init = _State(p0, p0, jnp.zeros(n_nodes, jnp.int32), jnp.zeros(n_rev, jnp.int32),
+    # Full searches after the first are bounded by the previous closest vertices, the nodes
+    # taken in Morton order of their sphere positions (compact blocks on the surface too).
+    node_order = morton_order(sphere) if initial is None else morton_order(p0.T)
+
+    def full_search(p, hint=None):
+        if hint is None:
+            return nearest_vertex(p.T, points, mask)[0]
+        return nearest_vertex_bounded(p.T, points, mask, hint, query_order=node_order)[0]
+
+    init = _State(p0, p0, full_search(p0), jnp.zeros(n_rev, jnp.int32),
                   jnp.asarray(0), jnp.asarray(False),
                   jnp.asarray(int(RESULTS.max_steps_reached)), zeros, zeros, zeros, zeros)
     a, b, c, k = params.alpha, params.beta, params.gamma, params.damping
@@ -305,8 +323,9 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
         f_spring = spring_force(pos, *q, rest, params.spring_constant)
         # Beyond the thesis: keep only the tangential part (spring_normal = 0), so the spring
         # force evens the edges out along the surface without pulling against F_ext.
-        normal_part = (1.0 - params.spring_normal) * dot3(f_spring, node.normal)
-        f_spring = f_spring - node.normal * normal_part
+        if not (isinstance(params.spring_normal, (int, float)) and params.spring_normal == 1):
+            normal_part = (1.0 - params.spring_normal) * dot3(f_spring, node.normal)
+            f_spring = f_spring - node.normal * normal_part
         force = f_ext * a + f_int * b + f_spring * c
         if shape_weight:
             mean_phi = sum(jnp.take(node.phi, j, mode="clip") for j in nb) / 3.0
@@ -329,21 +348,19 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
         active = ~s.done & (s.step < max_steps)
         return jax.tree.map(lambda x, y: jnp.where(active, x, y), new, s)
 
-    def full_search(p):
-        return nearest_vertex(p.T, points, mask)[0]
-
     def full_reverse_search(p):
         if not reverse_samples:
             return jnp.zeros(n_rev, jnp.int32)
         return jnp.minimum(nearest_vertex(samples.T, p.T)[0], n_nodes - 1)
 
     def epoch(s: _State) -> _State:
-        nearest, owner = full_search(s.p), full_reverse_search(s.p)
+        # s.nearest: the exact closest vertices of s.p (a full search, see below).
+        nearest, owner = s.nearest, full_reverse_search(s.p)
 
         def inner(_, carry):
             s, nearest, owner = carry
             if search == "exact":
-                nearest, owner = full_search(s.p), full_reverse_search(s.p)
+                nearest, owner = full_search(s.p, s.nearest), full_reverse_search(s.p)
             s = step(s, nearest, owner)
             if search == "fast":
                 nearest = nearest_in_near_sets(points_t, near, s.p, s.nearest)
@@ -352,12 +369,14 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
                                                  s.owner)
             return s, nearest, owner
 
-        s, _, _ = jax.lax.fori_loop(0, full_search_every, inner, (s, nearest, owner))
-        return s
+        s, nearest, _ = jax.lax.fori_loop(0, full_search_every, inner, (s, nearest, owner))
+        # The full search that opens the next epoch (and gives the final closest points):
+        # exact, bounded by the fast search's answers.
+        return s._replace(nearest=full_search(s.p, nearest))
 
     final = jax.lax.while_loop(lambda s: ~s.done & (s.step < max_steps), epoch, init)
     scale, centre = model.scale, model.centre
-    m = _closest_points(model, final.p, full_search(final.p), closest_point)
+    m = _closest_points(model, final.p, final.nearest, closest_point)
     return DeformSolution(
         positions=final.p.T * scale + centre, closest=m.T * scale + centre, steps=final.step,
         result=final.result, error_mean=final.error_mean, error_sum=final.error_sum,
