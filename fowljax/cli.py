@@ -7,6 +7,7 @@ with ``--debug``), 2 a usage error (argparse), 130 interrupted.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 import numpy as np
@@ -70,6 +71,23 @@ def _load_meshes(args) -> tuple[list, int]:
             _error(args, exc)
             failed += 1
     return specimens, failed
+
+
+def _use_every_core() -> None:
+    """One JAX CPU device per core the process may run on, so batched SAI fits split their
+    specimens across the cores (``fit_sais`` shards over the devices; every other stage runs
+    on the first). Left alone where ``XLA_FLAGS`` sets a device count, or once JAX has
+    started."""
+    if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+        return
+    import jax
+
+    cores = (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+             else os.cpu_count() or 1)
+    try:
+        jax.config.update("jax_num_cpu_devices", cores)
+    except RuntimeError:  # the backends are up: keep their devices
+        pass
 
 
 def _enable_x64() -> None:
@@ -500,6 +518,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _show_warning(message, category, filename, lineno, file=None, line=None):
     print(f"fowljax: warning: {message}", file=sys.stderr if file is None else file)
+
+
+def console() -> int:
+    """The ``fowljax`` command: :func:`main` in a process of its own, with every core a JAX
+    device (24 skulls fit 1.4x faster on two cores; docs/BENCHMARKS.md)."""
+    _use_every_core()
+    return main()
 
 
 def main(argv: list[str] | None = None) -> int:
