@@ -105,12 +105,12 @@ def test_report_is_self_contained_and_every_figure_loads_in_chromium(tmp_path):
     assert render_in_chromium(page, tmp_path) == {"errors": "1", "figures": "1/2"}
 
 
-def _mini_configs(tmp_path):
-    """A 10-specimen cohort (2 a breed) at a coarse voxel, small range images, quick SAI
-    settings."""
+def _mini_configs(tmp_path, count=2):
+    """A cohort of ``count`` specimens a breed (5 breeds) at a coarse voxel, small range
+    images, quick SAI settings."""
     import re
 
-    spec = re.sub(r"(?m)^count = \d+", "count = 2", config_path("cohort.toml").read_text())
+    spec = re.sub(r"(?m)^count = \d+", f"count = {count}", config_path("cohort.toml").read_text())
     spec = spec.replace("voxel_size_mm = 0.45", "voxel_size_mm = 0.9")
     (tmp_path / "cohort.toml").write_text(spec)
     (tmp_path / "mini.toml").write_text(
@@ -185,17 +185,18 @@ def test_killed_run_resumes_without_redoing_finished_specimens(tmp_path, float32
 def test_main_job_end_to_end_writes_every_stage_and_a_report_that_loads(tmp_path):
     from fowljax.cli import main
 
-    spec, config = _mini_configs(tmp_path)
+    # One specimen a breed: every stage runs, in half the time of two (the suite's longest).
+    spec, config = _mini_configs(tmp_path, count=1)
     out = tmp_path / "results"
     assert main(["run", "-o", str(out), "--config", str(config), "--cohort-spec", str(spec),
                  "--progress", "lines"]) == 0
-    assert len(list((out / "cohort").glob("*.ply"))) == 10
+    assert len(list((out / "cohort").glob("*.ply"))) == 5
     # The built-in cohort runs the whole thesis pipeline: virtual scans, alignment, merging.
     assert len(list((out / "scan" / "gifu01").glob("view*.ply"))) == 11
-    assert len(list((out / "merge").glob("*.ply"))) == 10
+    assert len(list((out / "merge").glob("*.ply"))) == 5
     with open(out / "scan.csv") as f:  # the alignment audited against the rig's true poses
         scan = list(csv.DictReader(f))
-    assert len(scan) == 10
+    assert len(scan) == 5
     for row in scan:
         assert float(row["align_nominal_error_max_deg"]) > 1.0, row  # the turntable error
         assert float(row["align_pose_error_max_deg"]) < 0.5, row
@@ -204,14 +205,14 @@ def test_main_job_end_to_end_writes_every_stage_and_a_report_that_loads(tmp_path
     for feature in ("heights", "curvatures"):
         for name in ("pca.csv", "variance.csv", "tree.nwk", "dendrogram.png"):
             assert (out / "section" / feature / name).is_file(), (feature, name)
-    assert len(list((out / "sai").glob("*.sai.npz"))) == 10
+    assert len(list((out / "sai").glob("*.sai.npz"))) == 5
     record = json.loads((out / "run.json").read_text())
     assert set(record["timings_s"]) >= {"cohort", "scan", "align", "merge", "section", "sai"}
     assert record["seeds"]["cohort"] == 2004 and record["versions"]["jax"]
     assert record["specimens"]["gifu01"]["sai"]["result"] in ("successful", "max_steps_reached")
     view = render_in_chromium(out / "report.html", tmp_path)
     loaded, total = map(int, view["figures"].split("/"))
-    assert view["errors"] == "0" and loaded == total and total >= 10 + 10 + 12
+    assert view["errors"] == "0" and loaded == total and total >= 5 + 5 + 12
 
 
 def test_a_later_run_of_some_stages_keeps_the_record_of_the_others(data_dir, tmp_path):
