@@ -198,6 +198,27 @@ def _sqdist(q: Float[Array, "*b 3"], p: Float[Array, "*b 3"]) -> Float[Array, "*
             + (q[..., 2] - p[..., 2]) ** 2)
 
 
+def _boxes(points: Float[Array, "*b k 3"], mask: Bool[Array, "*b k"]
+           ) -> tuple[Float[Array, "*b 3"], Float[Array, "*b 3"]]:
+    """Bounding box (lo, hi) of the real points of each set; an empty set gets lo = +max,
+    hi = -max (no box is near it)."""
+    big = jnp.asarray(jnp.finfo(points.dtype).max, points.dtype)
+    lo = jnp.min(jnp.where(mask[..., None], points, big), axis=-2)
+    hi = jnp.max(jnp.where(mask[..., None], points, -big), axis=-2)
+    return lo, hi
+
+
+def _box_gap2(qlo, qhi, tlo, thi):
+    """Squared distance between every query box (nq, 3) and every target box (nt, 3),
+    (nq, nt); a point is a box with lo = hi."""
+    gap2 = 0.0
+    for a in range(3):  # per axis: an (nq, nt, 3) layout is ~25x slower on the CPU
+        g = jnp.maximum(0.0, jnp.maximum(tlo[None, :, a] - qhi[:, None, a],
+                                         qlo[:, None, a] - thi[None, :, a]))
+        gap2 = gap2 + g * g
+    return gap2
+
+
 def _checked_queries_points(queries, points) -> tuple[Array, Array]:
     """``queries`` (n, 3) and a non-empty ``points`` (m, 3) as arrays, else ValueError."""
     queries, points = jnp.asarray(queries), jnp.asarray(points)
@@ -353,9 +374,6 @@ def nearest_vertex_bounded(queries: Float[Array, "n 3"], points: Float[Array, "m
     n_chunks = -(-m // chunk)
     cp = jnp.pad(p, ((0, n_chunks * chunk - m), (0, 0))).reshape(n_chunks, chunk, 3)
     cm = jnp.pad(mask, (0, n_chunks * chunk - m)).reshape(n_chunks, chunk)
-    big = jnp.asarray(jnp.finfo(dtype).max, dtype)
-    c_lo = jnp.min(jnp.where(cm[..., None], cp, big), axis=1)
-    c_hi = jnp.max(jnp.where(cm[..., None], cp, -big), axis=1)
 
     h = jnp.clip(hint, 0, m - 1)
     ok = (hint >= 0) & (hint < m) & mask[h]
@@ -370,11 +388,7 @@ def nearest_vertex_bounded(queries: Float[Array, "n 3"], points: Float[Array, "m
     order = jnp.pad(order, (0, n_blocks * block - n), mode="edge")  # padding repeats a query
     bq = q[order].reshape(n_blocks, block, 3)
     reach2 = jnp.max(u2[order].reshape(n_blocks, block), axis=1)
-    gap2 = 0.0
-    for a in range(3):  # box-to-box distance, one axis at a time
-        g = jnp.maximum(0.0, jnp.maximum(c_lo[None, :, a] - jnp.max(bq[:, :, a], axis=1)[:, None],
-                                         jnp.min(bq[:, :, a], axis=1)[:, None] - c_hi[None, :, a]))
-        gap2 = gap2 + g * g
+    gap2 = _box_gap2(*_boxes(bq, jnp.ones(bq.shape[:2], bool)), *_boxes(cp, cm))
     near = (gap2 <= reach2[:, None]).reshape(-1)  # NaN reach: no pair
     total = jnp.sum(near, dtype=jnp.int32)
     n_pairs = n_blocks * n_chunks

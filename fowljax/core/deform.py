@@ -291,8 +291,8 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
     samples = reverse_samples_of(model, n_rev) if reverse_samples else None
     node_near = node_near_sets(neighbours) if reverse_samples else None
     # Full searches after the first are bounded by the previous closest vertices, the nodes
-    # taken in Morton order of their sphere positions (compact blocks on the surface too).
-    node_order = morton_order(sphere) if initial is None else morton_order(p0.T)
+    # taken in Morton order of their starting positions (compact blocks on the surface too).
+    node_order = morton_order(p0.T)
 
     def full_search(p, hint=None):
         if hint is None:

@@ -51,7 +51,8 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 from ._results import RESULTS
 from ._rotation import rotation_from_vector
 from ._safe import safe_div
-from .closest import _first_min, _sqdist, nearest_in_near_sets, with_sentinel
+from .closest import (_box_gap2, _boxes, _first_min, _sqdist, nearest_in_near_sets,
+                      with_sentinel)
 
 __all__ = ["PointBlocks", "point_blocks", "block_capacity", "block_nearest",
            "partner_bound", "tight_capacities", "kabsch",
@@ -141,13 +142,6 @@ def point_blocks(points: ArrayLike, mask: ArrayLike | None = None, *, block: int
                        jnp.asarray(order.reshape(nb, block)), jnp.int32(len(p)))
 
 
-def _boxes(points, mask):
-    big = jnp.asarray(jnp.finfo(points.dtype).max, points.dtype)
-    lo = jnp.min(jnp.where(mask[..., None], points, big), axis=-2)
-    hi = jnp.max(jnp.where(mask[..., None], points, -big), axis=-2)
-    return lo, hi
-
-
 def _pow2_capacity(need: float, n_blocks: int) -> int:
     cap = 1 << int(np.ceil(np.log2(max(int(np.ceil(need)), 8))))  # few shapes, few compiles
     return int(min(n_blocks, cap))
@@ -183,17 +177,6 @@ def _n_big(n_query_blocks: int) -> int:
 def _block_counts(queries, target, max_distance, transform):
     q = transform_points(transform, queries.points.reshape(-1, 3)).reshape(queries.points.shape)
     return _near_blocks(q, queries.mask, target, max_distance)[1]
-
-
-def _box_gap2(qlo, qhi, tlo, thi):
-    """Squared distance between every query box (nq, 3) and every target box (nt, 3),
-    (nq, nt); a point is a box with lo = hi."""
-    gap2 = 0.0
-    for a in range(3):  # per axis: an (nq, nt, 3) layout is ~25x slower on the CPU
-        g = jnp.maximum(0.0, jnp.maximum(tlo[None, :, a] - qhi[:, None, a],
-                                         qlo[:, None, a] - thi[None, :, a]))
-        gap2 = gap2 + g * g
-    return gap2
 
 
 def _block_reach2(q, qmask, target, tlo, thi, max_distance, bound=None):
