@@ -321,7 +321,7 @@ def _drop_fragments(faces: np.ndarray, n_vertices: int, fraction: float
     n_dropped = int(np.count_nonzero(~keep))
     if n_dropped == 0:
         return faces, 0
-    return ft[:, keep[labels]].T, n_dropped
+    return np.compress(keep[labels], ft, axis=1).T, n_dropped
 
 
 def _surface_mesh(vertices: np.ndarray, faces: np.ndarray) -> Mesh:
@@ -401,7 +401,8 @@ def extract_surface(sdf: ArrayLike, weight: ArrayLike, coords: np.ndarray,
     d0 = tiles_flat[flat].astype(np.float64)
     d1 = tiles_flat[flat + along[0] * t * t + along[1] * t + along[2]].astype(np.float64)
     frac = np.where(on_edge, d0 / np.where(on_edge, d0 - d1, 1.0), 0.0)
-    g = coords[active].T[:, tid] * _E + base  # global base voxel, (3, n)
+    # np.take / np.compress along the rows: numpy's vt[:, idx] indexing is 3-4x slower
+    g = np.take(coords[active].T, tid, axis=1) * _E + base  # global base voxel, (3, n)
     dims = np.asarray(coarse, np.int64) * _E + 1
     key = ((g[0] * dims[1] + g[1]) * dims[2] + g[2]) * 3 + axis
     key = np.where(on_edge, key, -1 - np.arange(len(key)))  # inner vertices: never shared
@@ -412,16 +413,17 @@ def extract_surface(sdf: ArrayLike, weight: ArrayLike, coords: np.ndarray,
     inverse = np.empty(len(ks), np.int64)
     inverse[order] = np.cumsum(new) - 1
     first = order[new]
-    vertices = (g[:, first] + along[:, first] * frac[first]).astype(np.float64)
+    vertices = (np.take(g, first, axis=1) + np.take(along, first, axis=1) * frac[first]
+                ).astype(np.float64)
     inner = ~on_edge[first]
     vertices[:, inner] = g[:, first[inner]] - base[:, first[inner]] + local[:, first[inner]]
     # faces without a repeated corner, and of nonzero area (mesh_from_arrays's rule, against
     # the diagonal of all vertices: at least as strict), so that it has nothing to repair
     ft = inverse[np.ascontiguousarray(faces.T)]  # (3, f)
     keep = (ft[0] != ft[1]) & (ft[1] != ft[2]) & (ft[2] != ft[0])
-    ft = ft[:, keep]
+    ft = np.compress(keep, ft, axis=1)
     diag2 = float(np.sum(np.ptp(vertices, axis=1) ** 2))
-    ft = ft[:, face_areas(vertices.T, ft.T) > 1e-12 * diag2]
+    ft = np.compress(face_areas(vertices.T, ft.T) > 1e-12 * diag2, ft, axis=1)
     return vertices.T, ft.T  # both Fortran-ordered: the callers read their columns
 
 

@@ -63,10 +63,11 @@ class Mesh:
 def face_areas(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """Area of every triangle, (F,). Computed on coordinate rows ((3, n) arrays: column
     slices of (n, 3) ones are strided, and np.cross costs 3x as much); Fortran-ordered
-    inputs (their transposes are C-ordered) are not copied."""
+    inputs (their transposes are C-ordered) are not copied. ``np.take`` along the rows, not
+    ``vt[:, idx]`` (numpy's mixed slice-and-array indexing: 3-4x slower)."""
     vt, tt = np.ascontiguousarray(np.asarray(vertices).T), np.ascontiguousarray(triangles.T)
-    a = vt[:, tt[0]]
-    u, v = vt[:, tt[1]] - a, vt[:, tt[2]] - a
+    a = np.take(vt, tt[0], axis=1)
+    u, v = np.take(vt, tt[1], axis=1) - a, np.take(vt, tt[2], axis=1) - a
     cx = u[1] * v[2] - u[2] * v[1]
     cy = u[2] * v[0] - u[0] * v[2]
     cz = u[0] * v[1] - u[1] * v[0]

@@ -482,8 +482,9 @@ def _local_nearest(moved, targets_t, near, previous, size):
     = none): indices and squared distances."""
     q = moved.T
     idx = jnp.where(previous < size, previous, 0)
-    for _ in range(2):
-        idx = nearest_in_near_sets(targets_t, near, q, idx)
+    # A loop, not two unrolled calls: XLA would fuse the first hop's selection into each of
+    # the second hop's K gathers (measured: 11 ms instead of 2 on the bunny pair).
+    idx = jax.lax.fori_loop(0, 2, lambda _, i: nearest_in_near_sets(targets_t, near, q, i), idx)
     d2 = sum((jnp.take(targets_t[j], idx) - q[j]) ** 2 for j in range(3))
     return idx, d2
 
