@@ -35,7 +35,7 @@ import jax
 import numpy as np
 
 from .core._results import RESULTS
-from .core.icp import block_capacity, icp, point_blocks
+from .core.icp import icp, point_blocks
 from .core.multiview import multiview_refine
 from .core.projective import multiview_projective, projective_icp
 from .errors import FowljaxError
@@ -201,7 +201,6 @@ def _pairwise(prep: _Prepared, poses: np.ndarray, *, fixed, schedule, mm, method
     placed = [fixed]
     iters = np.zeros(k, np.int64)
     codes = np.zeros(k, np.int64)
-    capacity = {}
     d0, s0, t0 = schedule[0]
     # overlaps at the starting poses, at the coarsest stage's distance
     _, frac = overlapping_pairs(prep.views, poses, max_distance=d0 * mm, min_overlap=0.0,
@@ -218,13 +217,9 @@ def _pairwise(prep: _Prepared, poses: np.ndarray, *, fixed, schedule, mm, method
             n_tgt = sum(len(prep.target(j, t_step)[0]) for j in range(k))
             sb = point_blocks(src, **_block_shape(n_src, block))
             tb = point_blocks(tp, **_block_shape(n_tgt, block))
-            key = (dist, s_step, t_step)
-            if key not in capacity:  # one capacity per stage (ample), one compilation
-                capacity[key] = block_capacity(sb, tb, dist * mm, slack=3.0)
             sol = icp(src, tp, target_normals=tn, target_usable=tu, max_distance=dist * mm,
                       method=method, max_iterations=max_iterations, tolerance=tolerance,
-                      source_blocks=sb, target_blocks=tb, pad_to=n_tgt,
-                      capacity=capacity[key])
+                      source_blocks=sb, target_blocks=tb, pad_to=n_tgt)
             if int(sol.result) in (RESULTS.nonfinite, RESULTS.degenerate_input):
                 raise AlignError(f"{prep.views[i].name or f'view {i}'}: pairwise ICP failed "
                                  f"at {dist:g} mm: {RESULTS(int(sol.result)).message}")

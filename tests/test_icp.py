@@ -11,8 +11,8 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from fowljax.core._results import RESULTS
-from fowljax.core.icp import (PointBlocks, block_capacity, block_nearest, icp, point_blocks,
-                              robust_weights, rotation_from_vector)
+from fowljax.core.icp import (PointBlocks, block_nearest, icp, point_blocks, robust_weights,
+                              rotation_from_vector)
 from fowljax.core.icp import kabsch as _kabsch
 from fowljax.core.icp import point_to_plane_step as _p2plane
 from fowljax.io.rangefile import read_range_ply
@@ -123,32 +123,41 @@ def test_rotation_from_vector_and_robust_weights():
     np.testing.assert_allclose(robust_weights(r, "none", 1.0), 1.0)
 
 
+def _by_query(source, values, n, fill):
+    """Per-query values (caller's order) from a block-shaped result on ``source``'s layout."""
+    order = np.asarray(source.order).ravel()
+    real = order < n
+    out = np.full(n, fill, dtype=np.asarray(values).dtype)
+    out[order[real]] = np.asarray(values).ravel()[real]
+    return out
+
+
 def test_block_nearest_is_exact_within_the_distance(scan):
     pts, _, _ = scan
     rng = np.random.default_rng(3)
     queries = pts[::3] + 4e-4 * rng.normal(size=(len(pts[::3]), 3))
     target = point_blocks(pts, block=64)
     source = point_blocks(queries, block=32)
+    ref_d, ref_i = cKDTree(pts).query(queries)
     for dist in (5e-4, 2e-3):
-        cap = block_capacity(source, target, dist)
-        idx, d2, overflow = block_nearest(source.points, source.mask, target, dist, cap)
-        order = np.asarray(source.order).ravel()
-        real = order < len(queries)
-        got_i = np.full(len(queries), -1)
-        got_d = np.full(len(queries), np.inf)
-        got_i[order[real]] = np.asarray(idx).ravel()[real]
-        got_d[order[real]] = np.asarray(d2).ravel()[real]
-        ref_d, ref_i = cKDTree(pts).query(queries)
+        idx, d2 = block_nearest(source.points, source.mask, target, dist)
+        got_i = _by_query(source, idx, len(queries), -1)
+        got_d = _by_query(source, d2, len(queries), np.nan)
         within = ref_d <= dist
-        assert not bool(overflow) and within.mean() > 0.3
+        assert within.mean() > 0.3 and (dist > 1e-3 or not within.all())
         np.testing.assert_allclose(np.sqrt(got_d[within]), ref_d[within], rtol=0, atol=1e-12)
         assert (got_i[within] == ref_i[within]).mean() > 0.999  # exact ties aside
+        # none beyond the distance: index = the target's size, distance inf
+        assert (got_i[~within] == len(pts)).all() and np.isinf(got_d[~within]).all()
+        # padding queries (masked) get none
+        pad = ~np.asarray(source.mask)
+        assert pad.any() and (np.asarray(idx)[pad] == len(pts)).all()
 
 
-def test_block_nearest_second_tier_is_exact(scan):
-    """Queries on the surface need few target blocks; a patch of queries lifted to nearly the
-    distance above it needs many, more than the first tier holds: the second tier searches
-    those blocks, and every answer is the k-d tree's, as with one tier."""
+def test_block_nearest_wide_reach_in_any_block_order_is_exact(scan):
+    """Queries on the surface reach few target blocks; a patch lifted to nearly the distance
+    above it reaches many. With the target blocks in a random order (the pairs are listed
+    in block order), every answer is still the k-d tree's, in float64 and in float32."""
     from fowljax.core.icp import _near_blocks
 
     pts, normals, ok = scan
@@ -161,39 +170,29 @@ def test_block_nearest_second_tier_is_exact(scan):
     off = pts[patch] + 0.9 * dist * normals[patch]  # near the reach: blocks searching wide
     queries = np.concatenate([on, off])
     target = point_blocks(pts, block=32)
-    # blocks in a random order (candidates come in index order), one in which a first tier
-    # alone misses 13 of the lifted queries' nearest points (seeds 0-2 miss none)
     perm = np.random.default_rng(3).permutation(target.n_blocks)
     target = PointBlocks(target.points[perm], target.mask[perm], target.order[perm],
                          target.size)
     source = point_blocks(queries, block=32)
-    cap, first = block_capacity(source, target, dist, tiers=True)
-    assert first is not None and first < cap
     count = np.asarray(_near_blocks(source.points, source.mask, target, dist)[1])
-    assert 0 < (count > first).sum() <= source.n_blocks // 8, (cap, first)
-    ref_d, _ = cKDTree(pts).query(queries)
+    assert count.max() > 2.5 * np.median(count)  # the lifted blocks reach wider
+    ref_d, ref_i = cKDTree(pts).query(queries)
     assert (ref_d <= dist).all()
-    order = np.asarray(source.order).ravel()
-    real = order < len(queries)
-    for tier in (first, None):
-        idx, d2, overflow = block_nearest(source.points, source.mask, target, dist, cap, tier)
-        assert not bool(overflow)
-        got_d = np.full(len(queries), np.inf)
-        got_d[order[real]] = np.asarray(d2).ravel()[real]
-        np.testing.assert_allclose(np.sqrt(got_d), ref_d, rtol=0, atol=1e-12)
-    # the first tier alone misses some (flagged), so the second tier's answers are used
-    _, d2, overflow = block_nearest(source.points, source.mask, target, dist, first)
-    got_d[order[real]] = np.asarray(d2).ravel()[real]
-    assert bool(overflow) and (np.sqrt(got_d) > ref_d + 1e-12).any()
-    assert bool(block_nearest(source.points, source.mask, target, dist, cap, 8)[2])
+    for dtype, tol in ((jnp.float64, 1e-12), (jnp.float32, 1e-6)):
+        src = PointBlocks(source.points.astype(dtype), source.mask, source.order, source.size)
+        tgt = PointBlocks(target.points.astype(dtype), target.mask, target.order, target.size)
+        idx, d2 = block_nearest(src.points, src.mask, tgt, dist)
+        assert np.asarray(d2).dtype == dtype
+        got_d = _by_query(source, d2, len(queries), np.nan)
+        np.testing.assert_allclose(np.sqrt(got_d), ref_d, rtol=0, atol=tol)
+        assert (_by_query(source, idx, len(queries), -1) == ref_i).mean() > 0.999
 
 
 def test_block_nearest_bounded_by_partners_is_exact_and_smaller(scan):
     """With each query's distance to a known partner as a bound (ICP's previous partner,
-    here a k-d tree's second nearest), the near blocks shrink and the ``tight`` search
-    runs: the same answers as the k-d tree. Where the bounds are loose (none), the tight
-    search does not fit and the full one answers instead, again exactly."""
-    from fowljax.core.icp import _near_blocks, _tiers_fit
+    here a k-d tree's second nearest), fewer target blocks are near, and the answers
+    are the k-d tree's, as without the bound."""
+    from fowljax.core.icp import _near_blocks
 
     pts, _, _ = scan
     rng = np.random.default_rng(5)
@@ -201,27 +200,20 @@ def test_block_nearest_bounded_by_partners_is_exact_and_smaller(scan):
     target = point_blocks(pts, block=32)
     source = point_blocks(queries, block=32)
     dist = 1e-2
-    cap, first = block_capacity(source, target, dist, tiers=True)
-    tree_d, _ = cKDTree(pts).query(queries, k=2)
+    tree_d, tree_i = cKDTree(pts).query(queries, k=2)
     order = np.asarray(source.order)
     real = order < len(queries)
     bound = np.full(order.shape, np.inf)
     bound[real] = tree_d[order[real], 1] ** 2  # a partner, not the nearest point
     bound = jnp.asarray(bound, source.points.dtype)
     _, loose = _near_blocks(source.points, source.mask, target, dist)
-    _, tight_count = _near_blocks(source.points, source.mask, target, dist, bound)
-    assert np.asarray(tight_count).max() < 0.5 * np.asarray(loose).max()
-    tight = (24, 12)
-    n_blocks = source.n_blocks
-    assert bool(_tiers_fit(tight_count, n_blocks, *tight))
-    assert not bool(_tiers_fit(loose, n_blocks, *tight))
+    _, tight = _near_blocks(source.points, source.mask, target, dist, bound)
+    assert np.asarray(tight).sum() < 0.7 * np.asarray(loose).sum()
     for b in (bound, None):
-        idx, d2, overflow = block_nearest(source.points, source.mask, target, dist, cap, first,
-                                          bound=b, tight=tight)
-        got_d = np.full(len(queries), np.inf)
-        got_d[order[real]] = np.asarray(d2)[real]
-        assert not bool(overflow)
+        idx, d2 = block_nearest(source.points, source.mask, target, dist, bound=b)
+        got_d = _by_query(source, d2, len(queries), np.nan)
         np.testing.assert_allclose(np.sqrt(got_d), tree_d[:, 0], rtol=0, atol=1e-12)
+        assert (_by_query(source, idx, len(queries), -1) == tree_i[:, 0]).mean() > 0.999
 
 
 @pytest.mark.parametrize("method", ["point_to_point", "point_to_plane"])
@@ -235,7 +227,7 @@ def test_icp_recovers_a_known_motion_of_a_real_scan(scan, method):
     assert _angle_deg(err[:3, :3]) < 1e-5
     assert np.linalg.norm(err[:3, 3]) < 1e-8  # metres: 1e-5 mm
     assert int(sol.result) == RESULTS.successful and float(sol.rmse) < 1e-8
-    assert float(sol.fitness) > 0.97 and not bool(sol.overflow)
+    assert float(sol.fitness) > 0.97
     assert 1 < int(sol.iterations) < 200
 
 

@@ -21,13 +21,11 @@ correspondences than the step needs remain / the source has no extent (``degener
 
 Closest points come from :func:`block_nearest`: the target is split once into spatially
 compact blocks (the leaves of a median-split k-d tree, :func:`point_blocks`), and so is the
-source (which moves rigidly, so its blocks stay compact). Each source block is compared with
-the target blocks whose bounding boxes lie within ``max_distance`` of its own, by one dense
-distance matrix (a matmul: what the CPU and the GPU do fastest), so the nearest target point
-within ``max_distance`` is found exactly; memory O(B^2 x capacity) per block. After the
-first iteration each source point's distance to its previous partner bounds its search, so
-far fewer target blocks are near; a smaller search, compiled beside the full one, runs
-whenever they fit (``lax.cond``), with the same answers.
+source (which moves rigidly, so its blocks stay compact). Each source block is compared only
+with the target blocks whose bounding boxes lie within its reach (at most ``max_distance``),
+so the nearest target point within ``max_distance`` is found exactly, with no capacity to
+size or overflow. After the first iteration each source point's distance to its previous
+partner bounds its search, so far fewer block pairs remain.
 
 The thesis's fast search (4.7.2), as an option: with ``target_near`` (each target point's K
 nearest target points, the point-cloud analogue of a mesh vertex's near set), iterations
@@ -51,17 +49,15 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 from ._results import RESULTS
 from ._rotation import rotation_from_vector
 from ._safe import safe_div
-from .closest import (_box_gap2, _boxes, _first_min, _sqdist, nearest_in_near_sets,
-                      with_sentinel)
+from .closest import _box_gap2, _boxes, _sqdist, nearest_in_near_sets, with_sentinel
 
-__all__ = ["PointBlocks", "point_blocks", "block_capacity", "block_nearest",
-           "partner_bound", "tight_capacities", "kabsch",
+__all__ = ["PointBlocks", "point_blocks", "block_nearest", "partner_bound", "kabsch",
            "point_to_plane_step", "rotation_from_vector", "robust_weights", "ICPSolution",
            "icp", "transform_points", "LOSSES", "METHODS"]
 
 METHODS = ("point_to_point", "point_to_plane")
 LOSSES = ("none", "huber", "lorentzian", "tukey")
-_BATCH = 4  # query blocks per step of the block search (measured: larger is slower on CPU)
+PAIR_BATCH = 128  # block pairs per step of block_nearest (measured: 32-512 alike on CPU)
 
 
 # ----------------------------------------------------------------------------------------
@@ -142,43 +138,6 @@ def point_blocks(points: ArrayLike, mask: ArrayLike | None = None, *, block: int
                        jnp.asarray(order.reshape(nb, block)), jnp.int32(len(p)))
 
 
-def _pow2_capacity(need: float, n_blocks: int) -> int:
-    cap = 1 << int(np.ceil(np.log2(max(int(np.ceil(need)), 8))))  # few shapes, few compiles
-    return int(min(n_blocks, cap))
-
-
-def block_capacity(queries: PointBlocks, target: PointBlocks, max_distance: float,
-                   transform: ArrayLike | None = None, slack: float = 1.5, *,
-                   tiers: bool = False) -> int | tuple[int, int | None]:
-    """Target blocks a query block needs (those within its reach, :func:`_near_blocks`),
-    largest over the query blocks at ``transform``, times ``slack``, as a power of two
-    (host). ``tiers=True`` returns ``(capacity, first)`` for :func:`block_nearest`'s two
-    tiers: ``first`` from the count that all but 1/8 of the blocks stay within (times
-    ``slack``), or None where one tier searches less (the counts are even)."""
-    transform = jnp.eye(4) if transform is None else jnp.asarray(transform)
-    count = np.asarray(_block_counts(queries, target, max_distance, transform))
-    cap = _pow2_capacity(slack * count.max(), target.n_blocks)
-    if not tiers:
-        return cap
-    first = _pow2_capacity(slack * np.quantile(count, 1.0 - _BIG_FRACTION), target.n_blocks)
-    n_big = _n_big(len(count))
-    two_tier = len(count) * first + n_big * cap
-    return cap, (first if first < cap and two_tier < 0.75 * len(count) * cap else None)
-
-
-_BIG_FRACTION = 1 / 8  # at most this share of query blocks take the second tier
-
-
-def _n_big(n_query_blocks: int) -> int:
-    return max(1, int(n_query_blocks * _BIG_FRACTION))
-
-
-@jax.jit
-def _block_counts(queries, target, max_distance, transform):
-    q = transform_points(transform, queries.points.reshape(-1, 3)).reshape(queries.points.shape)
-    return _near_blocks(q, queries.mask, target, max_distance)[1]
-
-
 def _block_reach2(q, qmask, target, tlo, thi, max_distance, bound=None):
     """Squared search radius of each query block: the largest distance of its real queries
     to the points of one "home" target block (the block whose box lies nearest the query
@@ -186,8 +145,7 @@ def _block_reach2(q, qmask, target, tlo, thi, max_distance, bound=None):
     within that distance, so a target block whose box is farther from the query block's
     box cannot hold it. ``bound`` (nq, B), optional: a squared distance each query is known
     to have a target point within (e.g. its previous partner's), which tightens its radius."""
-    centre = jnp.sum(jnp.where(qmask[..., None], q, 0.0), axis=1) / jnp.maximum(
-        jnp.sum(qmask, axis=1), 1)[:, None]
+    centre = _centroids(q, qmask)
     home = jnp.argmin(_box_gap2(centre, centre, tlo, thi), axis=1)
     p, pm = target.points[home], target.mask[home]  # (nq, B, 3), (nq, B)
     d2 = jnp.where(pm[:, None, :], _sqdist(q[:, :, None, :], p[:, None, :, :]), jnp.inf)
@@ -196,6 +154,11 @@ def _block_reach2(q, qmask, target, tlo, thi, max_distance, bound=None):
         d2 = jnp.minimum(d2, bound)
     reach = jnp.max(jnp.where(qmask, d2, 0.0), axis=1)
     return jnp.minimum(reach, max_distance**2)
+
+
+def _centroids(q, qmask):
+    return jnp.sum(jnp.where(qmask[..., None], q, 0.0), axis=1) / jnp.maximum(
+        jnp.sum(qmask, axis=1), 1)[:, None]
 
 
 def _near_blocks(q, qmask, target, max_distance, bound=None):
@@ -208,19 +171,6 @@ def _near_blocks(q, qmask, target, max_distance, bound=None):
     return near, jnp.sum(near, axis=1, dtype=jnp.int32)
 
 
-def _select(near, capacity):
-    """The first ``capacity`` near target blocks of each query block (in index order),
-    padded, with validity flags: a cumulative sum and one scatter (``top_k`` and sorts are
-    slow on the CPU)."""
-    pos = jnp.cumsum(near, axis=1, dtype=jnp.int32) - 1
-    nq, nt = near.shape
-    slot = jnp.where(near & (pos < capacity), pos, capacity)
-    rows = jnp.broadcast_to(jnp.arange(nq)[:, None], (nq, nt))
-    cols = jnp.broadcast_to(jnp.arange(nt, dtype=jnp.int32)[None, :], (nq, nt))
-    sel = jnp.zeros((nq, capacity + 1), jnp.int32).at[rows, slot].set(cols, mode="drop")
-    return sel[:, :capacity], jnp.arange(capacity)[None, :] < (pos[:, -1] + 1)[:, None]
-
-
 def partner_bound(queries: Float[Array, "n 3"], target_points: Float[Array, "m 3"],
                   previous: Int[Array, " n"], size) -> Float[Array, " n"]:
     """Squared distance of each query to its previous partner ``target_points[previous]``,
@@ -230,108 +180,77 @@ def partner_bound(queries: Float[Array, "n 3"], target_points: Float[Array, "m 3
     return jnp.where(has, jnp.sum(d * d, axis=1), jnp.inf)
 
 
-def _tiers_fit(count, n_query_blocks: int, capacity: int, first: int | None):
-    """Whether a search at (``capacity``, ``first``) covers every near block."""
-    ok = jnp.max(count) <= capacity
-    if first is not None and first < capacity:
-        ok = ok & (jnp.sum(count > first) <= _n_big(n_query_blocks))
-    return ok
-
-
 def block_nearest(queries: Float[Array, "nq B 3"], query_mask: Bool[Array, "nq B"],
-                  target: PointBlocks, max_distance: float, capacity: int,
-                  first_capacity: int | None = None, *,
-                  bound: Float[Array, "nq B"] | None = None,
-                  tight: tuple[int, int | None] | None = None,
-                  ) -> tuple[Int[Array, "nq B"], Float[Array, "nq B"], Bool[Array, ""]]:
-    """Nearest target point of every query, exact whenever it lies within
-    ``max_distance``: ``(index, sqdist, overflow)``, ``index`` into the caller's target
-    array (``target.size`` and sqdist inf where no target point lies within reach).
+                  target: PointBlocks, max_distance: float, *,
+                  bound: Float[Array, "nq B"] | None = None, batch: int = PAIR_BATCH
+                  ) -> tuple[Int[Array, "nq B"], Float[Array, "nq B"]]:
+    """Nearest target point of every real query within ``max_distance``: ``(index,
+    sqdist)``, ``index`` into the caller's target array (``target.size``, sqdist inf, where
+    none lies within ``max_distance`` or the query is masked).
 
     Queries come in spatially compact blocks (a :class:`PointBlocks` layout, moved rigidly).
-    Each query block is compared with the ``capacity`` target blocks whose bounding boxes
-    are nearest its own (a box-to-box distance, so every target point within
-    ``max_distance`` of a query is in one of them unless more than ``capacity`` boxes are
-    that near: then ``overflow``) by one dense B x (capacity B) matrix of
-    ``|p|^2 - 2 q.p`` about the block's centre in float32, which picks the target block of
-    each query's nearest point; that block is then searched exactly in the input precision
-    (so a near-tie across blocks at float32 rounding, ~1e-7 of the block's extent squared,
-    may pick the second nearest). Memory O(B^2 x capacity) per block; blocks run in small
-    batches. The target blocks searched are those within the query block's reach
-    (:func:`_block_reach2`, often far less than ``max_distance``). With ``first_capacity``
-    (< ``capacity``; :func:`block_capacity` with ``tiers=True``) in two tiers: every block
-    searches its first ``first_capacity``, and the at most 1/8 of blocks that need more
-    are searched again with all ``capacity`` (more of them: ``overflow``).
+    Each query block's reach (:func:`_block_reach2`: the distances to one nearby target
+    block, or ``bound``, capped at ``max_distance``) limits the target blocks that can hold
+    its queries' nearest points to those whose boxes lie within it; these (query block,
+    target block) pairs are listed once (compacted, in a fixed-size array: no capacity to
+    overflow) and searched ``batch`` at a time in a bounded ``while_loop``. Each pair's
+    distances are taken in float32 about the query block's centroid, as a running minimum
+    over the target block's points (unrolled: it fuses into one loop, where XLA splits a
+    minimum over a short minor axis into slow reduce-windows); two scatter-mins per step
+    keep each query's least distance and, among the pairs attaining it, the least target
+    position. Exact up to float32 rounding (a near-tie within ~1e-7 of the block's extent
+    squared may pick the second nearest); ``sqdist`` is recomputed in the input precision.
 
     ``bound`` (nq, B): squared distances within which each query is known to have a target
     point (its previous partner's, in ICP; inf where none), so the reach shrinks to the
-    queries' own scale. ``tight`` = (capacity, first_capacity): a smaller search, run
-    instead where the near blocks fit in it (checked at run time, ``lax.cond``; the answers
-    are the same, only cheaper).
+    queries' own scale (on the aligned bunny pair 2,900 pairs remain of 262,144, instead of
+    7,000 from a 5 degree start without bounds).
     """
-    nq = queries.shape[0]
-    near, count = _near_blocks(queries, query_mask, target, max_distance, bound)
+    nq, bq = queries.shape[:2]
+    nt, bt = target.points.shape[:2]
+    if batch < 1:
+        raise ValueError(f"batch must be >= 1, got {batch}")
+    near, _ = _near_blocks(queries, query_mask, target, max_distance, bound)
+    near = near.reshape(-1)
+    total = jnp.sum(near, dtype=jnp.int32)
+    n_pairs = nq * nt
+    length = -(-n_pairs // batch) * batch
+    slot = jnp.where(near, jnp.cumsum(near, dtype=jnp.int32) - 1, length)
+    pairs = jnp.zeros(length, jnp.int32).at[slot].set(
+        jnp.arange(n_pairs, dtype=jnp.int32), mode="drop")  # query-block-major, compacted
+    centre = _centroids(queries, query_mask)
+    q32 = (queries - centre[:, None, :]).astype(jnp.float32)
+    far = jnp.float32(jnp.inf)
+    none = jnp.int32(nt * bt)
 
-    def run(cap, first):
-        return _tiered_search(queries, query_mask, target, near, count, cap, first)
+    def body(carry):
+        t, best, which = carry
+        pair = jax.lax.dynamic_slice(pairs, (t * batch,), (batch,))
+        live = t * batch + jnp.arange(batch) < total
+        b, c = pair // nt, pair % nt
+        qb = q32[b]  # (batch, bq, 3)
+        pc = (target.points[c] - centre[b][:, None, :]).astype(jnp.float32)
+        pc = jnp.where((target.mask[c] & live[:, None])[..., None], pc, far)
+        low = j = None
+        for k in range(bt):  # running minimum over the target block's points
+            dk = sum((qb[:, :, a] - pc[:, k, None, a]) ** 2 for a in range(3))
+            if low is None:
+                low, j = dk, jnp.zeros(dk.shape, jnp.int32)
+            else:
+                better = dk < low
+                low, j = jnp.where(better, dk, low), jnp.where(better, k, j)
+        flat = jnp.where(jnp.isfinite(low), c[:, None] * bt + j, none)
+        new = best.at[b].min(low)
+        hit = jnp.where(low <= new[b], flat, none)
+        return t + 1, new, jnp.where(new < best, none, which).at[b].min(hit)
 
-    if tight is None:
-        return run(capacity, first_capacity)
-    t_cap, t_first = min(int(tight[0]), capacity), tight[1]
-    return jax.lax.cond(_tiers_fit(count, nq, t_cap, t_first), lambda: run(t_cap, t_first),
-                        lambda: run(capacity, first_capacity))
-
-
-def _tiered_search(queries, query_mask, target, near, count, capacity, first_capacity):
-    """:func:`block_nearest` over the near blocks at one (capacity, first tier)."""
-    sel, sel_ok = _select(near, capacity)
-    b = target.block
-    nq = queries.shape[0]
-    # Two tiers: every query block searches its first `small` target blocks; the few that
-    # need more (at most `n_big` of them, else `overflow`) are searched again with all
-    # `capacity`. At a capacity of every target block, one tier: that search is complete.
-    small, n_big = capacity, 0
-    if first_capacity is not None and first_capacity < capacity < target.n_blocks:
-        small, n_big = int(first_capacity), _n_big(nq)
-
-    def one(args):
-        q, qm, s, ok = args  # (B, 3), (B,), (cap,), (cap,)
-        p = target.points[s]  # (cap, B, 3)
-        pm = target.mask[s] & ok[:, None]
-        c = jnp.mean(q, axis=0)
-        qc, pc = q - c, p - c
-        # coarse pass in float32: the block holding each query's nearest point
-        pp = jnp.where(pm, _sqdist(pc, 0.0 * pc), 1e30)
-        n_q = q.shape[0]
-        q4 = jnp.concatenate([-2.0 * qc, jnp.ones((n_q, 1), qc.dtype)], axis=1)
-        p4 = jnp.concatenate([pc, pp[..., None]], axis=-1).reshape(-1, 4)
-        d = (q4.astype(jnp.float32) @ p4.astype(jnp.float32).T).reshape(n_q, s.shape[0], b)
-        k, _ = _first_min(jnp.min(d, axis=2))
-        # exact pass inside that block
-        pk, pmk = p[k], pm[k]  # (Bq, B, 3), (Bq, B)
-        dd = jnp.where(pmk, _sqdist(q[:, None, :], pk), jnp.inf)
-        j, low = _first_min(dd)
-        hit = jnp.isfinite(low) & qm
-        idx = target.order[s[k], j]
-        return jnp.where(hit, idx, target.size), jnp.where(hit, low, jnp.inf)
-
-    idx, d2 = jax.lax.map(one, (queries, query_mask, sel[:, :small], sel_ok[:, :small]),
-                          batch_size=_BATCH)
-    big = count > small
-    overflow = jnp.any(count > capacity) | (jnp.sum(big) > n_big)
-    if n_big:
-        # the blocks that need more than `small`, in index order (padding: block nq, dropped)
-        pos = jnp.cumsum(big, dtype=jnp.int32) - 1
-        slot = jnp.where(big & (pos < n_big), pos, n_big)
-        rows = jnp.full(n_big + 1, nq, jnp.int32).at[slot].set(
-            jnp.arange(nq, dtype=jnp.int32))[:n_big]
-        take = jnp.minimum(rows, nq - 1)
-        real = query_mask[take] & (rows < nq)[:, None]
-        idx_big, d2_big = jax.lax.map(one, (queries[take], real, sel[take], sel_ok[take]),
-                                      batch_size=_BATCH)
-        idx = idx.at[rows].set(idx_big, mode="drop")
-        d2 = d2.at[rows].set(d2_big, mode="drop")
-    return idx, d2, overflow
+    init = (jnp.int32(0), jnp.full((nq, bq), far), jnp.full((nq, bq), none))
+    _, _, which = jax.lax.while_loop(lambda s: s[0] * batch < total, body, init)
+    flat = jnp.minimum(which, nt * bt - 1)
+    d2 = _sqdist(queries, target.points.reshape(-1, 3)[flat])
+    found = (which < none) & query_mask & (d2 <= max_distance**2)
+    index = target.order.reshape(-1)[flat]
+    return jnp.where(found, index, target.size), jnp.where(found, d2, jnp.inf)
 
 
 # ----------------------------------------------------------------------------------------
@@ -426,9 +345,7 @@ class ICPSolution(eqx.Module):
     (``q ~ R p + t``); at the final transform, by an exact search: ``rmse`` of the inlier
     correspondence distances, ``plane_rmse`` of their point-to-plane residuals (NaN-free;
     equal to ``rmse`` without normals), ``fitness`` the inlier fraction of the real source
-    points, ``n_inliers``; ``iterations`` taken; ``result`` a :class:`RESULTS` code;
-    ``overflow``: the closest-point search's capacity was exceeded at some iteration (its
-    answers may then miss a nearer point)."""
+    points, ``n_inliers``; ``iterations`` taken; ``result`` a :class:`RESULTS` code."""
 
     transform: Array
     rmse: Array
@@ -437,7 +354,6 @@ class ICPSolution(eqx.Module):
     n_inliers: Array
     iterations: Array
     result: Array
-    overflow: Array
 
 
 class _Params(NamedTuple):
@@ -445,18 +361,7 @@ class _Params(NamedTuple):
     max_iterations: int
     trim: float
     loss: str
-    capacity: int
     full_search_every: int  # 0: every iteration exact (no near sets)
-    first_capacity: int | None = None  # block_nearest's first tier (None: one tier)
-    tight: tuple[int, int | None] | None = None  # block_nearest's search near the partners
-
-
-def tight_capacities(capacity: int, first: int | None = None) -> tuple[int, int]:
-    """:func:`block_nearest`'s ``tight`` search for the iterations after the first (ICP,
-    multi-view): near the previous partners the reach shrinks to the scan's own scale (on
-    the bunny pair the near blocks fall from 17 to 8 at the 7/8 quantile, from 74 to 33 at
-    most). Half the capacity, a quarter of the first tier (of ``capacity`` / 4 for one)."""
-    return max(8, capacity // 2), max(4, (first or capacity // 4) // 4)
 
 
 def _moved(source: PointBlocks, transform):
@@ -464,17 +369,15 @@ def _moved(source: PointBlocks, transform):
 
 
 def _exact_nearest(source: PointBlocks, target: PointBlocks, moved, max_distance,
-                   params: "_Params", target_points, previous):
-    """Flat (block order) nearest target indices (``target.size`` where none is in reach),
-    squared distances and the overflow flag, by :func:`block_nearest`. The distances to
-    the ``previous`` partners (``target.size``: none) bound the search (its ``tight``
-    configuration, where they are close)."""
+                   target_points, previous):
+    """Flat (block order) nearest target indices (``target.size`` where none is within
+    ``max_distance``) and squared distances, by :func:`block_nearest`, bounded by the
+    distances to the ``previous`` partners (``target.size``: none)."""
     bound = partner_bound(moved, target_points, previous, target.size)
     shape = source.points.shape
-    idx, d2, overflow = block_nearest(moved.reshape(shape), source.mask, target, max_distance,
-                                      params.capacity, params.first_capacity,
-                                      bound=bound.reshape(shape[:2]), tight=params.tight)
-    return idx.reshape(-1), d2.reshape(-1), overflow
+    idx, d2 = block_nearest(moved.reshape(shape), source.mask, target, max_distance,
+                            bound=bound.reshape(shape[:2]))
+    return idx.reshape(-1), d2.reshape(-1)
 
 
 def _local_nearest(moved, targets_t, near, previous, size):
@@ -513,22 +416,21 @@ def _icp_run(source: PointBlocks, target: PointBlocks, target_points, normals, u
     def nearest(transform, it, previous):
         moved = _moved(source, transform)
         if every == 0:
-            return moved, *_exact_nearest(source, target, moved, max_distance, params,
-                                          target_points, previous)
+            return moved, *_exact_nearest(source, target, moved, max_distance, target_points,
+                                          previous)
 
         def exact(_):
-            return _exact_nearest(source, target, moved, max_distance, params, target_points,
+            return _exact_nearest(source, target, moved, max_distance, target_points,
                                   previous)
 
         def local(_):
-            idx, d2 = _local_nearest(moved, targets_t, near, previous, size)
-            return idx, d2, jnp.asarray(False)
+            return _local_nearest(moved, targets_t, near, previous, size)
 
         return moved, *jax.lax.cond(it % every == 0, exact, local, None)
 
     def body(state):
-        transform, it, mse_prev, result, overflow, previous = state
-        moved, idx, d2, over = nearest(transform, it, previous)
+        transform, it, mse_prev, result, previous = state
+        moved, idx, d2 = nearest(transform, it, previous)
         safe, inlier = _inliers(source, usable, idx, d2, size, max_distance, params.trim)
         q, nq = target_points[safe], normals[safe]
         res = jnp.sum((moved - q) * nq, axis=1)
@@ -552,23 +454,22 @@ def _icp_run(source: PointBlocks, target: PointBlocks, target_points, normals, u
                            jnp.where(~ok, RESULTS.degenerate_input,
                                      jnp.where(converged, RESULTS.successful, result)))
         new = jnp.where(finite & ok, new, transform)
-        return new, it + 1, mse, result.astype(jnp.int32), overflow | over, idx
+        return new, it + 1, mse, result.astype(jnp.int32), idx
 
     def cond(state):
-        _, it, _, result, _, _ = state
+        _, it, _, result, _ = state
         return (result == RESULTS.max_steps_reached) & (it < params.max_iterations)
 
     finite_in = jnp.all(jnp.isfinite(jnp.where(source.mask[..., None], source.points, 0.0)))
     start = jnp.where(finite_in, RESULTS.max_steps_reached, RESULTS.degenerate_input)
     previous = jnp.full(source.mask.size, size, jnp.int32)
     init_state = (init, jnp.int32(0), jnp.asarray(jnp.inf, init.dtype), start.astype(jnp.int32),
-                  jnp.asarray(False), previous)
-    transform, it, _, result, overflow, previous = jax.lax.while_loop(cond, body, init_state)
+                  previous)
+    transform, it, _, result, previous = jax.lax.while_loop(cond, body, init_state)
 
     # quality at the final transform, all inliers, by an exact search
     moved = _moved(source, transform)
-    idx, d2, over = _exact_nearest(source, target, moved, max_distance, params, target_points,
-                                   previous)
+    idx, d2 = _exact_nearest(source, target, moved, max_distance, target_points, previous)
     safe, inlier = _inliers(source, usable, idx, d2, size, max_distance, 1.0)
     count = jnp.sum(inlier)
     res = jnp.sum((moved - target_points[safe]) * normals[safe], axis=1)
@@ -576,7 +477,7 @@ def _icp_run(source: PointBlocks, target: PointBlocks, target_points, normals, u
     rmse = jnp.sqrt(safe_div(jnp.sum(jnp.where(inlier, d2, 0.0)), n))
     prmse = jnp.sqrt(safe_div(jnp.sum(jnp.where(inlier, res**2, 0.0)), n))
     fitness = safe_div(n, jnp.sum(source.mask).astype(d2.dtype))
-    return ICPSolution(transform, rmse, prmse, fitness, count, it, result, overflow | over)
+    return ICPSolution(transform, rmse, prmse, fitness, count, it, result)
 
 
 def icp(source: ArrayLike, target: ArrayLike, *, max_distance: float,
@@ -584,10 +485,10 @@ def icp(source: ArrayLike, target: ArrayLike, *, max_distance: float,
         target_usable: ArrayLike | None = None, init: ArrayLike | None = None,
         method: str = "point_to_plane", max_iterations: int = 50, tolerance: float = 1e-6,
         trim: float = 1.0, robust_loss: str = "none", robust_scale: float = 1.0,
-        block: int = 64, capacity: int | None = None,
-        source_blocks: PointBlocks | None = None, target_blocks: PointBlocks | None = None,
-        pad_to: int | None = None, target_near: ArrayLike | None = None,
-        full_search_every: int = 5, throw: bool = False) -> ICPSolution:
+        block: int = 64, source_blocks: PointBlocks | None = None,
+        target_blocks: PointBlocks | None = None, pad_to: int | None = None,
+        target_near: ArrayLike | None = None, full_search_every: int = 5,
+        throw: bool = False) -> ICPSolution:
     """Align ``source`` (n, 3) to ``target`` (m, 3) by ICP; returns :class:`ICPSolution`.
 
     ``max_distance``: correspondences farther apart are rejected. ``target_normals`` (m, 3)
@@ -598,9 +499,8 @@ def icp(source: ArrayLike, target: ArrayLike, *, max_distance: float,
     ``method``: ``point_to_point`` or ``point_to_plane``. ``tolerance``: stop when the
     relative change of the mean squared error is at most this. ``trim`` in (0, 1]: keep that
     fraction of the closest inliers. ``robust_loss`` / ``robust_scale``: IRLS weights
-    (:func:`robust_weights`). ``block``, ``capacity``: the closest-point search's block size
-    and target blocks per query block (default from the initial pose, x 1.5; on overflow
-    the solve is rerun once with the capacity doubled). ``source_blocks`` /
+    (:func:`robust_weights`). ``block``: the closest-point search's block size
+    (:func:`point_blocks`). ``source_blocks`` /
     ``target_blocks``: prebuilt :func:`point_blocks` (to reuse across calls, or padded to
     common sizes); ``pad_to``: pad the per-point target arrays to this length (with the
     blocks' sizes, calls on different data then share one compilation). ``target_near``
@@ -651,16 +551,12 @@ def icp(source: ArrayLike, target: ArrayLike, *, max_distance: float,
         # not run: non-finite source points (mask them out to ignore them) or start
         zero = jnp.asarray(0.0, dtype)
         sol = ICPSolution(jnp.asarray(np.nan_to_num(init), dtype), zero, zero, zero,
-                          jnp.asarray(0), jnp.int32(0), jnp.int32(RESULTS.degenerate_input),
-                          jnp.asarray(False))
+                          jnp.asarray(0), jnp.int32(0), jnp.int32(RESULTS.degenerate_input))
         if throw:
             raise RuntimeError(f"icp: {RESULTS.degenerate_input.message}")
         return sol
     sblocks = point_blocks(src, smask, block=block) if source_blocks is None else source_blocks
     tblocks = point_blocks(tgt, block=block) if target_blocks is None else target_blocks
-    first = None
-    if capacity is None:
-        capacity, first = block_capacity(sblocks, tblocks, max_distance, init, tiers=True)
     # pad the per-point target arrays to the blocks' size (shapes from few values)
     size = max(len(tgt), tblocks.n_blocks * tblocks.block, pad_to or 0)
     pad = size - len(tgt)
@@ -679,14 +575,8 @@ def icp(source: ArrayLike, target: ArrayLike, *, max_distance: float,
     args = (jnp.asarray(tgt_p, dtype), jnp.asarray(nrm_p, dtype), jnp.asarray(use_p),
             jnp.asarray(near), jnp.asarray(init, dtype), jnp.asarray(max_distance, dtype),
             jnp.asarray(tolerance, dtype), jnp.asarray(robust_scale, dtype))
-    for attempt in range(2):
-        params = _Params(method, int(max_iterations), float(trim), robust_loss, int(capacity),
-                         every, first, tight_capacities(capacity, first))
-        sol = _icp_run(sblocks, tblocks, *args, params=params)
-        if not bool(sol.overflow) or capacity >= tblocks.n_blocks:
-            break
-        capacity = min(tblocks.n_blocks, 2 * capacity)
-        first = None if first is None else min(capacity, 2 * first)
+    params = _Params(method, int(max_iterations), float(trim), robust_loss, every)
+    sol = _icp_run(sblocks, tblocks, *args, params=params)
     if throw and int(sol.result) != RESULTS.successful:
         raise RuntimeError(f"icp: {RESULTS(int(sol.result)).message}")
     return sol

@@ -23,9 +23,8 @@ small damping makes its block regular). The iterations run in one jitted, bounde
 
 Closest points use :func:`fowljax.core.icp.block_nearest` in the target view's own frame
 (its blocks are built once): the source points are moved by ``T_j^-1 T_i``. From the
-second iteration on, each pair's previous closest points bound its search (its ``tight``
-configuration where the near blocks fit; the same answers): the heavy bunny test runs in
-75 s instead of 102 s, with the same poses.
+second iteration on, each pair's previous closest points bound its search (the same
+answers, from far fewer block pairs).
 """
 
 from __future__ import annotations
@@ -42,9 +41,9 @@ from jaxtyping import Array, ArrayLike
 from ._results import RESULTS
 from ._safe import safe_div
 from .icp import (LOSSES, PointBlocks, block_nearest, partner_bound, robust_weights,
-                  rotation_from_vector, tight_capacities, transform_points, _near_blocks)
+                  rotation_from_vector, transform_points)
 
-__all__ = ["MultiviewSolution", "multiview_refine", "pair_capacity", "relative_transforms"]
+__all__ = ["MultiviewSolution", "multiview_refine", "relative_transforms"]
 
 
 class MultiviewSolution(eqx.Module):
@@ -52,7 +51,7 @@ class MultiviewSolution(eqx.Module):
     poses, per view as the source of its pairs: ``residual`` (k,) RMS point-to-plane
     residual of the inliers, ``n_inliers`` (k,); per pair: ``pair_residual`` (P,) mean
     absolute point-to-plane residual, ``pair_inliers`` (P,); ``iterations``; ``result`` a
-    :class:`RESULTS` code; ``overflow``: the closest-point search's capacity was exceeded."""
+    :class:`RESULTS` code."""
 
     poses: Array
     residual: Array
@@ -61,13 +60,11 @@ class MultiviewSolution(eqx.Module):
     pair_inliers: Array
     iterations: Array
     result: Array
-    overflow: Array
 
 
 class _Params(NamedTuple):
     max_iterations: int
     loss: str
-    capacity: int
     fixed: int
 
 
@@ -87,9 +84,8 @@ def _take(blocks: PointBlocks, i) -> PointBlocks:
 
 def _pair_terms(sources, targets, tpoints, tnormals, tusable, poses, pair, previous, centre,
                 max_distance, scale, params: _Params):
-    """One pair's 6 x 6 normal matrix, right-hand side, statistics, overflow flag and
-    closest points (which bound the next iteration's search: ``previous``, ``tgt.size``
-    where none)."""
+    """One pair's 6 x 6 normal matrix, right-hand side, statistics and closest points
+    (which bound the next iteration's search: ``previous``, ``tgt.size`` where none)."""
     i, j = pair[0], pair[1]
     src, tgt = _take(sources, i), _take(targets, j)
     ti, tj = poses[i], poses[j]
@@ -97,9 +93,8 @@ def _pair_terms(sources, targets, tpoints, tnormals, tusable, poses, pair, previ
     flat = transform_points(rel, src.points.reshape(-1, 3))
     local = flat.reshape(src.points.shape)
     bound = partner_bound(flat, tpoints[j], previous, tgt.size)
-    idx, d2, overflow = block_nearest(local, src.mask, tgt, max_distance, params.capacity,
-                                      bound=bound.reshape(src.mask.shape),
-                                      tight=tight_capacities(params.capacity))
+    idx, d2 = block_nearest(local, src.mask, tgt, max_distance,
+                            bound=bound.reshape(src.mask.shape))
     idx, d2 = idx.reshape(-1), d2.reshape(-1)
     found = idx < tgt.size
     safe = jnp.where(found, idx, 0)
@@ -109,7 +104,7 @@ def _pair_terms(sources, targets, tpoints, tnormals, tusable, poses, pair, previ
     n_world = tnormals[j][safe] @ tj[:3, :3].T
     s, g, stats = plane_terms(p_world, q_world, n_world, inlier, centre,
                               lambda r: robust_weights(r, params.loss, scale))
-    return s, g, stats, overflow, idx
+    return s, g, stats, idx
 
 
 def plane_terms(p, q, n, inlier, centre, weights):
@@ -176,8 +171,8 @@ def _refine(sources, targets, tpoints, tnormals, tusable, poses, pairs, centre, 
             max_distance, scale, params), (pairs, previous))
 
     def body(state):
-        poses, it, err_prev, result, overflow, previous = state
-        s, g, stats, over, previous = terms(poses, previous)
+        poses, it, err_prev, result, previous = state
+        s, g, stats, previous = terms(poses, previous)
         new, werr, finite, no_data = _pose_step(s, g, stats, poses, pairs, centre, col,
                                                 params.fixed)
         converged = jnp.abs(err_prev - werr) <= tolerance * werr
@@ -185,25 +180,24 @@ def _refine(sources, targets, tpoints, tnormals, tusable, poses, pairs, centre, 
                            jnp.where(no_data, RESULTS.degenerate_input,
                                      jnp.where(converged, RESULTS.successful, result)))
         new = jnp.where(finite & ~no_data, new, poses)
-        return new, it + 1, werr, result.astype(jnp.int32), overflow | jnp.any(over), previous
+        return new, it + 1, werr, result.astype(jnp.int32), previous
 
     def cond(state):
-        _, it, _, result, _, _ = state
+        _, it, _, result, _ = state
         return (result == RESULTS.max_steps_reached) & (it < params.max_iterations)
 
     none = jnp.full((pairs.shape[0], sources.mask[0].size), jnp.max(targets.size), jnp.int32)
     init = (poses, jnp.int32(0), jnp.asarray(jnp.inf, dtype),
-            jnp.int32(RESULTS.max_steps_reached), jnp.asarray(False), none)
+            jnp.int32(RESULTS.max_steps_reached), none)
     if params.max_iterations > 0:
-        poses, it, _, result, overflow, previous = jax.lax.while_loop(cond, body, init)
+        poses, it, _, result, previous = jax.lax.while_loop(cond, body, init)
     else:
-        poses, it, _, result, overflow, previous = init
-    _, _, stats, over, _ = terms(poses, previous)
-    return multiview_solution(poses, stats, pairs, k, it, result, overflow | jnp.any(over))
+        poses, it, _, result, previous = init
+    _, _, stats, _ = terms(poses, previous)
+    return multiview_solution(poses, stats, pairs, k, it, result)
 
 
-def multiview_solution(poses, stats, pairs, k: int, steps, result, overflow
-                       ) -> "MultiviewSolution":
+def multiview_solution(poses, stats, pairs, k: int, steps, result) -> "MultiviewSolution":
     """The :class:`MultiviewSolution` from the final per-pair statistics ``stats`` =
     (_, squared residual sum, mean |residual|, pair count) of ``pairs`` over ``k`` views:
     per-view RMS residuals over the pairs a view is the source of."""
@@ -214,36 +208,15 @@ def multiview_solution(poses, stats, pairs, k: int, steps, result, overflow
     view_n = jnp.zeros(k, jnp.int32).at[src].add(count.astype(jnp.int32))
     residual = jnp.sqrt(safe_div(view_sq, view_n.astype(dtype)))
     return MultiviewSolution(poses, residual, view_n, safe_div(ab, count.astype(dtype)), count,
-                             steps, result, overflow)
-
-
-@jax.jit
-def _pair_counts(sources, targets, poses, pairs, max_distance):
-    def one(pair):
-        src, tgt = _take(sources, pair[0]), _take(targets, pair[1])
-        rel = relative_transforms(poses, pair[None])[0]
-        local = transform_points(rel, src.points.reshape(-1, 3)).reshape(src.points.shape)
-        return jnp.max(_near_blocks(local, src.mask, tgt, max_distance)[1])
-
-    return jax.lax.map(one, pairs)
-
-
-def pair_capacity(sources: PointBlocks, targets: PointBlocks, poses: ArrayLike,
-                  pairs: ArrayLike, max_distance: float, slack: float = 1.5) -> int:
-    """Target blocks per source block the pairs need at ``poses`` (largest, x ``slack``,
-    rounded up to a multiple of 8)."""
-    best = int(jnp.max(_pair_counts(sources, targets, jnp.asarray(poses),
-                                    jnp.asarray(pairs, jnp.int32), max_distance)))
-    need = int(np.ceil(slack * max(best, 1)))
-    return int(min(targets.n_blocks, 8 * max(1, -(-need // 8))))
+                             steps, result)
 
 
 def multiview_refine(sources: PointBlocks, targets: PointBlocks, target_points: ArrayLike,
                      target_normals: ArrayLike, target_usable: ArrayLike, poses: ArrayLike,
                      pairs: ArrayLike, *, max_distance: float, fixed: int = 0,
                      max_iterations: int = 30, tolerance: float = 1e-6,
-                     robust_loss: str = "lorentzian", robust_scale: float = 1.0,
-                     capacity: int | None = None) -> MultiviewSolution:
+                     robust_loss: str = "lorentzian", robust_scale: float = 1.0
+                     ) -> MultiviewSolution:
     """Refine the poses (k, 4, 4) of k views together; returns :class:`MultiviewSolution`.
 
     ``sources``: stacked :class:`PointBlocks` (k views, sensor frames, common sizes) of the
@@ -253,9 +226,8 @@ def multiview_refine(sources: PointBlocks, targets: PointBlocks, target_points: 
     points). ``pairs`` (P, 2): ordered (source view, target view) pairs to use, typically the
     overlapping ones both ways. ``max_distance``: correspondences farther apart are
     rejected. ``fixed``: the gauge view. ``robust_loss`` / ``robust_scale`` (in the data's
-    units): IRLS weights (:func:`fowljax.core.icp.robust_weights`). ``capacity``: target
-    blocks per source block (default from the initial poses, x 1.5; rerun once, doubled, on
-    overflow). ``max_iterations`` 0 only evaluates the residuals at ``poses``.
+    units): IRLS weights (:func:`fowljax.core.icp.robust_weights`). ``max_iterations`` 0
+    only evaluates the residuals at ``poses``.
     """
     if robust_loss not in LOSSES:
         raise ValueError(f"robust_loss must be one of {LOSSES}, got {robust_loss!r}")
@@ -283,15 +255,7 @@ def multiview_refine(sources: PointBlocks, targets: PointBlocks, target_points: 
     extent = jnp.sqrt(jnp.sum(jnp.where(m, jnp.sum((world - centre) ** 2, -1), 0.0))
                       / jnp.sum(m))
     extent = jnp.where(extent > 0, extent, 1.0)
-    if capacity is None:
-        capacity = pair_capacity(sources, targets, poses, pairs_np, max_distance)
-    pairs_j = jnp.asarray(pairs_np)
-    for _ in range(2):
-        params = _Params(int(max_iterations), robust_loss, int(capacity), int(fixed))
-        sol = _refine(sources, targets, tp, tn, tu, poses, pairs_j, centre, extent,
-                      jnp.asarray(max_distance, poses.dtype), jnp.asarray(tolerance, poses.dtype),
-                      jnp.asarray(robust_scale, poses.dtype), params=params)
-        if not bool(sol.overflow) or capacity >= targets.n_blocks:
-            break
-        capacity = min(targets.n_blocks, 2 * capacity)
-    return sol
+    params = _Params(int(max_iterations), robust_loss, int(fixed))
+    return _refine(sources, targets, tp, tn, tu, poses, jnp.asarray(pairs_np), centre, extent,
+                   jnp.asarray(max_distance, poses.dtype), jnp.asarray(tolerance, poses.dtype),
+                   jnp.asarray(robust_scale, poses.dtype), params=params)

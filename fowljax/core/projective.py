@@ -209,7 +209,7 @@ def _icp_run(points, normals, mask, target: _Targets, target_poses, active, init
     # fitness: source points with a partner in at least one target view
     any_pair = jnp.any(inlier.reshape(k, -1), axis=0)
     fitness = safe_div(jnp.sum(any_pair).astype(d2.dtype), jnp.sum(mask).astype(d2.dtype))
-    return ICPSolution(transform, rmse, prmse, fitness, count, it, result, jnp.asarray(False))
+    return ICPSolution(transform, rmse, prmse, fitness, count, it, result)
 
 
 def projective_icp(points: ArrayLike, normals: ArrayLike, mask: ArrayLike, grids: ArrayLike,
@@ -222,7 +222,7 @@ def projective_icp(points: ArrayLike, normals: ArrayLike, mask: ArrayLike, grids
                    ) -> ICPSolution:
     """Point-to-plane ICP of one view against k pinhole target views by projective
     association; returns :class:`fowljax.core.icp.ICPSolution` (``transform`` a world-frame
-    motion: the source's world points ``p`` go to ``R p + t``; ``overflow`` always False).
+    motion: the source's world points ``p`` go to ``R p + t``).
 
     ``points`` (n, 3) and unit ``normals`` (n, 3) of the source in the world frame, ``mask``
     (n,) real ones. Targets: ``grids`` (k, H*W, 3) sensor-frame points of each view's grid
@@ -322,7 +322,7 @@ def _mv_run(points, normals, masks, target: _Targets, poses, pairs, pair_use, ce
             jnp.int32(RESULTS.max_steps_reached))
     poses, it, _, result = jax.lax.while_loop(cond, body, init)
     _, _, stats = terms(poses)
-    return multiview_solution(poses, stats, pairs, k, it, result, jnp.asarray(False))
+    return multiview_solution(poses, stats, pairs, k, it, result)
 
 
 def multiview_projective(points: ArrayLike, normals: ArrayLike, masks: ArrayLike,
@@ -336,7 +336,7 @@ def multiview_projective(points: ArrayLike, normals: ArrayLike, masks: ArrayLike
                          ) -> MultiviewSolution:
     """Refine the poses (k, 4, 4) of k pinhole views together (Nishino & Ikeuchi's
     objective, :mod:`fowljax.core.multiview`) with projective pairs; returns
-    :class:`fowljax.core.multiview.MultiviewSolution` (``overflow`` always False).
+    :class:`fowljax.core.multiview.MultiviewSolution`.
 
     Sources: ``points`` (k, n, 3), unit ``normals`` (k, n, 3) in each view's sensor frame,
     ``masks`` (k, n). Targets: each view's full grid (see :func:`projective_icp`).
