@@ -70,11 +70,11 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from ._results import RESULTS
-from ._safe import safe_div, safe_normalize
-from ._vec import Vec3, cross3, dot3
+from ._safe import safe_div
+from ._vec import Vec3, cross3, dot3, norm3
 
 __all__ = ["BLOCK_EDGE", "FusionViews", "PlaneImages", "BlockAllocation", "FusionSolution",
-           "lateral_coordinates", "plane_images", "allocate_blocks",
+           "plane_images", "allocate_blocks",
            "fuse_blocks", "fusion_weight", "block_corners", "grid_geometry", "block_tiles"]
 
 BLOCK_EDGE = 8
@@ -143,55 +143,41 @@ class FusionSolution(eqx.Module):
     result: Int[Array, ""]
 
 
-def lateral_coordinates(x: Float[Array, "3"], to_sight: Float[Array, "3 3"],
-                        centre: Float[Array, "3"], focal: Float[Array, ""]
-                        ) -> tuple[Float[Array, "2"], Bool[Array, ""]]:
-    """Lateral position of one sensor-frame point and whether it is in front of a
-    perspective sensor: ``y = S (x - c)``; ``y_12`` (orthographic, focal = 0) or
-    ``focal y_12 / -y_3`` (perspective)."""
-    y = to_sight @ (x - centre)
-    persp = focal > 0
-    depth = -y[2]
-    scale = jnp.where(persp, safe_div(focal, depth), 1.0)
-    return y[:2] * scale, jnp.logical_or(~persp, depth > 0)
-
-
-def _sight_direction(x, to_sight, centre, focal):
-    """Unit vector from a sensor-frame point toward the sensor."""
-    return jnp.where(focal > 0, safe_normalize(centre - x), to_sight[2])
-
-
 def _plane_image(points, normals, valid, pose, to_sight, centre, focal, origin, cell, *,
                  dims, sigma_cells, layer_cells):
     """The plane image of one view (see the module docstring), (Gu*Gv, 5), by splatting:
     every point reaches the 2 x 2 nodes nearest to it (so a node sees the points within one
     cell of it along each lateral axis). Pass 1 finds each node's laterally
-    nearest point (scatter-min), pass 2 adds the Gaussian-weighted points on its layer."""
+    nearest point (scatter-min), pass 2 adds the Gaussian-weighted points on its layer.
+    By components (:class:`Vec3`): sums over a length-2 or 3 minor axis become slow
+    reductions on the CPU (YNNPACK calls, 4 ms each here)."""
     n = points.shape[0]
     gu, gv = dims
     g = gu * gv
-    q, front = jax.vmap(lateral_coordinates, in_axes=(0, None, None, None))(
-        points, to_sight, centre, focal)
-    ok_pt = valid & front
-    t = (q - origin) / cell
-    ij = jnp.floor(t).astype(jnp.int32)
-    side = jnp.where(t - ij < 0.5, -1, 1)  # toward the nearer neighbour, per axis
-    off = jnp.array([(0, 0), (0, 1), (1, 0), (1, 1)], dtype=jnp.int32)
-    nij = ij[:, None, :] + off[None] * side[:, None, :]  # (N, 4, 2): the 2 x 2 nearest nodes
-    inside = (ok_pt[:, None] & (nij[..., 0] >= 0) & (nij[..., 0] < gu) & (nij[..., 1] >= 0)
-              & (nij[..., 1] < gv))
-    node = jnp.where(inside, nij[..., 0] * gv + nij[..., 1], g)  # (N, 4), g = none
-    centre_q = origin + (nij.astype(q.dtype) + 0.5) * cell
-    l2 = jnp.sum((q[:, None, :] - centre_q) ** 2, axis=-1)
-    l2 = jnp.where(inside, l2, jnp.inf)
-    best = jnp.full(g, jnp.inf, q.dtype).at[node].min(l2, mode="drop")
+    pv, nv = Vec3.of(points.T), Vec3.of(normals.T)
+    d = pv - Vec3.of(centre)  # lateral coordinates: y = S (x - c), then y_12 [* focal / -y_3]
+    y0, y1, y2 = (to_sight[i, 0] * d.x + to_sight[i, 1] * d.y + to_sight[i, 2] * d.z
+                  for i in range(3))
+    persp = focal > 0
+    scale = jnp.where(persp, safe_div(focal, -y2), 1.0)
+    ok_pt = valid & (~persp | (y2 < 0))
+    tu, tv = (y0 * scale - origin[0]) / cell, (y1 * scale - origin[1]) / cell
+    iu, iv = jnp.floor(tu).astype(jnp.int32), jnp.floor(tv).astype(jnp.int32)
+    su = jnp.where(tu - iu < 0.5, -1, 1)  # toward the nearer neighbour, per axis
+    sv = jnp.where(tv - iv < 0.5, -1, 1)
+    nu = iu[:, None] + jnp.array([0, 0, 1, 1], jnp.int32)[None] * su[:, None]  # (N, 4): the
+    nv_ = iv[:, None] + jnp.array([0, 1, 0, 1], jnp.int32)[None] * sv[:, None]  # 2 x 2 nodes
+    inside = ok_pt[:, None] & (nu >= 0) & (nu < gu) & (nv_ >= 0) & (nv_ < gv)
+    node = jnp.where(inside, nu * gv + nv_, g)  # (N, 4), g = none
+    du = tu[:, None] - (nu.astype(tu.dtype) + 0.5)
+    dv = tv[:, None] - (nv_.astype(tv.dtype) + 0.5)
+    l2 = jnp.where(inside, (du * du + dv * dv) * cell * cell, jnp.inf)
+    best = jnp.full(g, jnp.inf, l2.dtype).at[node].min(l2, mode="drop")
     pid = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[:, None], node.shape)
     is_best = inside & (l2 <= best[jnp.minimum(node, g - 1)])
     ref = jnp.full(g, n, jnp.int32).at[jnp.where(is_best, node, g)].min(pid, mode="drop")
-    ref_safe = jnp.minimum(ref, n - 1)
-    p_ref, n_ref = points[ref_safe], normals[ref_safe]  # (G, 3)
-    nn = jnp.minimum(node, g - 1)
-    offset = jnp.sum((points[:, None, :] - p_ref[nn]) * n_ref[nn], axis=-1)  # (N, 4)
+    r = jnp.minimum(ref, n - 1)[jnp.minimum(node, g - 1)]  # (N, 4) each node's nearest point
+    offset = sum((pc[:, None] - pc[r]) * nc[r] for pc, nc in zip(pv, nv))  # along its normal
     same = inside & (jnp.abs(offset) <= layer_cells * cell)
     sigma2 = (sigma_cells * cell) ** 2
     w = jnp.where(same, jnp.exp(-jnp.where(same, l2, 0.0) / (2.0 * sigma2)), 0.0)
@@ -199,16 +185,23 @@ def _plane_image(points, normals, valid, pose, to_sight, centre, focal, origin, 
                            w[..., None]], axis=-1)  # (N, 4, 7)
     acc = jnp.zeros((g, 7), points.dtype).at[node].add(acc, mode="drop")
     wsum = acc[:, 6]
-    p_node = safe_div(acc[:, :3], wsum[:, None])
-    n_node = safe_normalize(acc[:, 3:6])
+    p_node = Vec3(*(safe_div(acc[:, i], wsum) for i in range(3)))
+    n_sum = Vec3(acc[:, 3], acc[:, 4], acc[:, 5])
+    length = norm3(n_sum)
+    n_node = n_sum / jnp.where(length > 0, length, 1.0)
     ok = (best <= cell * cell) & (wsum > 0)
-    sight = jax.vmap(_sight_direction, in_axes=(0, None, None, None))(p_node, to_sight,
-                                                                      centre, focal)
-    cos = jnp.where(ok, jnp.sum(n_node * sight, axis=-1), 0.0)
+    toward = Vec3.of(centre) - p_node  # toward a perspective sensor
+    reach = norm3(toward)
+    sight_cos = jnp.where(persp, dot3(n_node, toward) / jnp.where(reach > 0, reach, 1.0),
+                          dot3(n_node, Vec3.of(to_sight[2])))
+    cos = jnp.where(ok, sight_cos, 0.0)
     rot, trans = pose[:3, :3].astype(points.dtype), pose[:3, 3].astype(points.dtype)
-    n_world = n_node @ rot.T
-    offset = jnp.sum(n_world * (p_node @ rot.T + trans), axis=-1)
-    return jnp.concatenate([n_world, offset[:, None], cos[:, None]], axis=-1)
+    n_world = [rot[i, 0] * n_node.x + rot[i, 1] * n_node.y + rot[i, 2] * n_node.z
+               for i in range(3)]
+    p_world = [rot[i, 0] * p_node.x + rot[i, 1] * p_node.y + rot[i, 2] * p_node.z + trans[i]
+               for i in range(3)]
+    offset = sum(a * b for a, b in zip(n_world, p_world))
+    return jnp.stack([*n_world, offset, cos], axis=-1)
 
 
 @eqx.filter_jit
@@ -410,7 +403,7 @@ def grid_geometry(points: Float[Array, "V H W 3"], mask: Bool[Array, "V H W"],
         n = n * scale
         normals = jnp.zeros_like(p).at[1:-1, 1:-1].set(jnp.stack([n.x, n.y, n.z], axis=-1))
         ok = jnp.zeros(m.shape, bool).at[1:-1, 1:-1].set(inner)
-        d = pv - centre_v  # lateral_coordinates, by components
+        d = pv - centre_v  # lateral coordinates (see _plane_image), by components
         y0, y1, y2 = (s[i, 0] * d.x + s[i, 1] * d.y + s[i, 2] * d.z for i in range(3))
         lateral = jnp.where(persp, safe_div(f, -y2), 1.0)
         q0, q1 = y0 * lateral, y1 * lateral
