@@ -385,7 +385,41 @@ def extract_surface(sdf: ArrayLike, weight: ArrayLike, coords: np.ndarray,
 
     verts, faces, _, _ = marching_cubes(mosaic(tiles), 0.0, mask=mosaic(mask),
                                         gradient_direction="ascent")
-    # Per coordinate (rows of (3, n) arrays: column slices of (n, 3) ones are strided).
+    tiles_flat = tiles.reshape(-1)
+    corner = coords[active].T * _E  # (3, n_active) each tile's first global voxel
+    dims = np.asarray(coarse, np.int64) * _E + 1
+    parts = [_edge_vertices(verts[i:i + _CHUNK], i, tiles_flat, corner, t, ny, nz, dims)
+             for i in range(0, len(verts), _CHUNK)]  # in chunks: the temporaries stay cached
+    key = np.concatenate([k for k, _ in parts])
+    position = np.concatenate([p for _, p in parts], axis=1)
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    new = np.ones(len(ks), bool)
+    new[1:] = ks[1:] != ks[:-1]
+    inverse = np.empty(len(ks), np.int64)
+    inverse[order] = np.cumsum(new) - 1
+    vertices = np.take(position, order[new], axis=1)
+    # faces without a repeated corner, and of nonzero area (mesh_from_arrays's rule, against
+    # the diagonal of all vertices: at least as strict), so that it has nothing to repair
+    ft = inverse[np.ascontiguousarray(faces.T)]  # (3, f)
+    keep = (ft[0] != ft[1]) & (ft[1] != ft[2]) & (ft[2] != ft[0])
+    ft = np.compress(keep, ft, axis=1)
+    diag2 = float(np.sum(np.ptp(vertices, axis=1) ** 2))
+    area = np.concatenate([face_areas(vertices.T, ft[:, i:i + _CHUNK].T)
+                           for i in range(0, ft.shape[1], _CHUNK)])
+    ft = np.compress(area > 1e-12 * diag2, ft, axis=1)
+    return vertices.T, ft.T  # both Fortran-ordered: the callers read their columns
+
+
+_CHUNK = 1 << 14  # vertices or faces per step of extract_surface's array work (L2-sized)
+
+
+def _edge_vertices(verts, start, tiles_flat, corner, t, ny, nz, dims):
+    """Keys and float64 positions (3, n), in global voxel-index coordinates, of marching
+    cubes vertices ``verts`` (mosaic coordinates; ``start`` the first one's index): a vertex
+    on a cube edge is recomputed on its edge and keyed by (base voxel, axis); one inside a
+    cube (Lewiner's cases) keeps its position and a key of its own, -1 - its index.
+    Per coordinate (rows of (3, n) arrays: column slices of (n, 3) ones are strided)."""
     vt = verts.T.astype(np.float64)
     tile3 = np.floor((vt + 0.5) / t).astype(np.int64)
     local = vt - tile3 * t
@@ -397,34 +431,15 @@ def extract_surface(sdf: ArrayLike, weight: ArrayLike, coords: np.ndarray,
     axis = np.where(along[1], 1, 0) + np.where(along[2], 2, 0)
     base = np.where(along, np.floor(local), rounded).astype(np.int64)
     flat = ((tid * t + base[0]) * t + base[1]) * t + base[2]
-    tiles_flat = tiles.reshape(-1)
     d0 = tiles_flat[flat].astype(np.float64)
     d1 = tiles_flat[flat + along[0] * t * t + along[1] * t + along[2]].astype(np.float64)
     frac = np.where(on_edge, d0 / np.where(on_edge, d0 - d1, 1.0), 0.0)
-    # np.take / np.compress along the rows: numpy's vt[:, idx] indexing is 3-4x slower
-    g = np.take(coords[active].T, tid, axis=1) * _E + base  # global base voxel, (3, n)
-    dims = np.asarray(coarse, np.int64) * _E + 1
+    # np.take along the rows: numpy's a[:, idx] indexing is 3-4x slower
+    g = np.take(corner, tid, axis=1) + base  # global base voxel
     key = ((g[0] * dims[1] + g[1]) * dims[2] + g[2]) * 3 + axis
-    key = np.where(on_edge, key, -1 - np.arange(len(key)))  # inner vertices: never shared
-    order = np.argsort(key, kind="stable")
-    ks = key[order]
-    new = np.ones(len(ks), bool)
-    new[1:] = ks[1:] != ks[:-1]
-    inverse = np.empty(len(ks), np.int64)
-    inverse[order] = np.cumsum(new) - 1
-    first = order[new]
-    vertices = (np.take(g, first, axis=1) + np.take(along, first, axis=1) * frac[first]
-                ).astype(np.float64)
-    inner = ~on_edge[first]
-    vertices[:, inner] = g[:, first[inner]] - base[:, first[inner]] + local[:, first[inner]]
-    # faces without a repeated corner, and of nonzero area (mesh_from_arrays's rule, against
-    # the diagonal of all vertices: at least as strict), so that it has nothing to repair
-    ft = inverse[np.ascontiguousarray(faces.T)]  # (3, f)
-    keep = (ft[0] != ft[1]) & (ft[1] != ft[2]) & (ft[2] != ft[0])
-    ft = np.compress(keep, ft, axis=1)
-    diag2 = float(np.sum(np.ptp(vertices, axis=1) ** 2))
-    ft = np.compress(face_areas(vertices.T, ft.T) > 1e-12 * diag2, ft, axis=1)
-    return vertices.T, ft.T  # both Fortran-ordered: the callers read their columns
+    key = np.where(on_edge, key, -1 - start - np.arange(len(key)))  # inner: never shared
+    position = np.where(on_edge, g + along * frac, g - base + local)
+    return key, position
 
 
 def merge_directory(directory: str | os.PathLike, conf: str | os.PathLike,
