@@ -118,7 +118,8 @@ def _median_step(steps: np.ndarray) -> float:
 
 
 def _prepare(views: list[RangeImage], poses: np.ndarray):
-    """The padded float32 :class:`tsdf.FusionViews` and the common lateral grid size.
+    """The padded float32 :class:`tsdf.FusionViews`, the common lateral grid size and the
+    world bounds (lo, hi) of the valid points.
 
     Normals, lateral coordinates and grid steps come from :func:`tsdf.grid_geometry` on the
     padded grids; each view's lateral cell is sqrt(median column step x median row step)."""
@@ -136,8 +137,8 @@ def _prepare(views: list[RangeImage], poses: np.ndarray):
         gmask[i, :hh, :ww] = view.mask
         if view.n_points:
             to_sight[i], centre[i], focal[i] = _sight_frame(view)
-    normals, ok, q, step_c, step_r = (np.asarray(a) for a in tsdf.grid_geometry(
-        grid, gmask, to_sight, centre, focal))
+    normals, ok, step_c, step_r, lateral, world = (np.asarray(a) for a in tsdf.grid_geometry(
+        grid, gmask, to_sight, centre, focal, poses))
     n_max = _size_bucket(max(v.n_points for v in views), 1024, half_steps=True)
     pts = np.zeros((k, n_max, 3), np.float32)
     nrm = np.zeros((k, n_max, 3), np.float32)
@@ -150,20 +151,21 @@ def _prepare(views: list[RangeImage], poses: np.ndarray):
         n = int(m.sum())
         pts[i, :n], nrm[i, :n], valid[i, :n] = grid[i][m], normals[i][m], ok[i][m]
         steps = [x for x in (_median_step(step_c[i]), _median_step(step_r[i])) if x > 0]
-        qv = q[i][ok[i]]
-        qv = qv[np.isfinite(qv).all(axis=1)]
-        if not steps or qv.size == 0:
+        if not steps or not np.isfinite(lateral[i]).all():
             valid[i] = False
             continue
         cell[i] = float(np.sqrt(np.prod(steps))) if len(steps) == 2 else steps[0]
-        lo, hi = qv.min(axis=0) - cell[i], qv.max(axis=0) + cell[i]
+        lo, hi = lateral[i, 0] - cell[i], lateral[i, 1] + cell[i]
         lat_origin[i] = lo
         dims[i] = np.ceil((hi - lo) / cell[i]).astype(np.int64) + 1
     side = _size_bucket(dims.max(), 16, half_steps=True)  # square: any view orientation
     lateral_dims = (side, side)
     fv = tsdf.FusionViews(pts, nrm, valid, poses.astype(np.float32), to_sight, centre, focal,
                           lat_origin, cell)
-    return fv, lateral_dims
+    seen = valid.any(axis=1)
+    bounds = (world[seen, 0].min(axis=0, initial=np.inf).astype(np.float64),
+              world[seen, 1].max(axis=0, initial=-np.inf).astype(np.float64))
+    return fv, lateral_dims, bounds
 
 
 def merge_views(views: list[RangeImage], poses=None, settings: MergeSettings | None = None,
@@ -210,14 +212,11 @@ def merge_views(views: list[RangeImage], poses=None, settings: MergeSettings | N
         names = ", ".join(v.name or "?" for v in views)
         raise MergeError(f"no valid points in any of the {len(views)} views ({names})")
 
-    fv, lateral_dims = _prepare(views, poses)
+    fv, lateral_dims, (lo, hi) = _prepare(views, poses)
     n_points = int(fv.valid.sum())
     if n_points == 0:
         raise MergeError(f"none of the {len(views)} views has a valid point with a grid "
                          f"normal (a pixel needs its four grid neighbours)")
-    wv = np.concatenate([fv.points[i][fv.valid[i]] @ poses[i, :3, :3].T + poses[i, :3, 3]
-                         for i in range(len(views))])
-    lo, hi = wv.min(axis=0), wv.max(axis=0)
     extent = float(np.max(hi - lo))
     if voxel > 0.25 * max(extent, 1e-300):
         raise MergeError(f"voxel size {voxel:g} is more than a quarter of the data's extent "

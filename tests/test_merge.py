@@ -205,7 +205,7 @@ def test_block_overflow_flag_and_reallocation():
     # numpy count of the blocks that the cubes [p - T, p + T] of the valid points touch.
     import jax.numpy as jnp
     from fowljax.merge import _dev
-    fv, _ = _prepare(views, np.stack([v.pose for v in views]))
+    fv, _, _ = _prepare(views, np.stack([v.pose for v in views]))
     origin = np.array([-20.0, -20.0, -20.0])
     alloc = tsdf.allocate_blocks(_dev(fv), jnp.asarray(origin, jnp.float32), jnp.float32(1.0),
                                  jnp.float32(4.0), (8, 8, 8), 16, 32, tsdf.block_corners(4.0))

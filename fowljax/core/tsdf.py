@@ -369,18 +369,25 @@ def block_corners(radius_voxels: float) -> int:
 @eqx.filter_jit
 def grid_geometry(points: Float[Array, "V H W 3"], mask: Bool[Array, "V H W"],
                   to_sight: Float[Array, "V 3 3"], centre: Float[Array, "V 3"],
-                  focal: Float[Array, " V"]):
-    """Per-pixel normals, lateral coordinates and grid spacings of padded range grids.
+                  focal: Float[Array, " V"], pose: Float[Array, "V 4 4"]):
+    """Per-pixel normals and grid spacings of padded range grids, and bounds of their
+    points.
 
     Normals as :func:`fowljax.rangeimage.grid_normals`: ``n = (P[r, c+1] - P[r, c-1]) x
     (P[r+1, c] - P[r-1, c])`` normalised, flipped toward the sensor (the sight frame's +z for
     an orthographic view, ``c - p`` for a perspective one), valid where the pixel and its four
     neighbours are valid and n != 0. Returns ``normals`` (V, H, W, 3), ``normal_ok``
-    (V, H, W), lateral ``q`` (V, H, W, 2), and the lateral lengths of the valid row and
-    column grid steps, ``step_c`` (V, H, W-1) and ``step_r`` (V, H-1, W), NaN where either
-    end is invalid."""
+    (V, H, W) (valid and in front of a perspective sensor), the lateral lengths of the valid
+    row and column grid steps, ``step_c`` (V, H, W-1) and ``step_r`` (V, H-1, W), NaN where
+    either end is invalid, and the bounds (lo, hi) of the ``normal_ok`` points: lateral
+    ``lateral`` (V, 2, 2) (of those with finite lateral coordinates) and in the world frame
+    ``world`` (V, 2, 3) (``pose``: sensor to world), +-inf where there are none."""
 
-    def one(p, m, s, c, f):
+    def bounds(values, where):
+        return jnp.stack([jnp.stack([jnp.min(jnp.where(where, v, jnp.inf)) for v in values]),
+                          jnp.stack([jnp.max(jnp.where(where, v, -jnp.inf)) for v in values])])
+
+    def one(p, m, s, c, f, t):
         # By components (Vec3): a vmapped cross product and 3 x 3 matmul per pixel cost 2.5x.
         pv = Vec3(p[..., 0], p[..., 1], p[..., 2])
 
@@ -414,9 +421,12 @@ def grid_geometry(points: Float[Array, "V H W 3"], mask: Bool[Array, "V H W"],
                                     + (q1[:, 1:] - q1[:, :-1]) ** 2), jnp.nan)
         step_r = jnp.where(good[1:] & good[:-1],
                            jnp.sqrt((q0[1:] - q0[:-1]) ** 2 + (q1[1:] - q1[:-1]) ** 2), jnp.nan)
-        return normals, ok & front, jnp.stack([q0, q1], axis=-1), step_c, step_r
+        use = ok & front
+        world = [t[i, 0] * pv.x + t[i, 1] * pv.y + t[i, 2] * pv.z + t[i, 3] for i in range(3)]
+        lateral = bounds((q0, q1), use & jnp.isfinite(q0) & jnp.isfinite(q1))
+        return normals, use, step_c, step_r, lateral, bounds(world, use)
 
-    return jax.vmap(one)(points, mask, to_sight, centre, focal)
+    return jax.vmap(one)(points, mask, to_sight, centre, focal, pose)
 
 
 @eqx.filter_jit
