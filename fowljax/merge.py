@@ -121,8 +121,9 @@ def _prepare(views: list[RangeImage], poses: np.ndarray):
     """The padded float32 :class:`tsdf.FusionViews`, the common lateral grid size and the
     world bounds (lo, hi) of the valid points.
 
-    Normals, lateral coordinates and grid steps come from :func:`tsdf.grid_geometry` on the
-    padded grids; each view's lateral cell is sqrt(median column step x median row step)."""
+    Normals, grid steps and the lateral and world bounds come from
+    :func:`tsdf.grid_geometry` on the padded grids; each view's lateral cell is
+    sqrt(median column step x median row step)."""
     k = len(views)
     h = max(v.shape[0] for v in views)
     w = max(v.shape[1] for v in views)
@@ -404,13 +405,11 @@ def extract_surface(sdf: ArrayLike, weight: ArrayLike, coords: np.ndarray,
     keep = (ft[0] != ft[1]) & (ft[1] != ft[2]) & (ft[2] != ft[0])
     ft = np.compress(keep, ft, axis=1)
     diag2 = float(np.sum(np.ptp(vertices, axis=1) ** 2))
-    area = np.concatenate([face_areas(vertices.T, ft[:, i:i + _CHUNK].T)
-                           for i in range(0, ft.shape[1], _CHUNK)])
-    ft = np.compress(area > 1e-12 * diag2, ft, axis=1)
+    ft = np.compress(face_areas(vertices.T, ft.T) > 1e-12 * diag2, ft, axis=1)
     return vertices.T, ft.T  # both Fortran-ordered: the callers read their columns
 
 
-_CHUNK = 1 << 14  # vertices or faces per step of extract_surface's array work (L2-sized)
+_CHUNK = 1 << 14  # vertices per step of extract_surface's array work (L2-sized)
 
 
 def _edge_vertices(verts, start, tiles_flat, corner, t, ny, nz, dims):

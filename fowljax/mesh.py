@@ -64,14 +64,22 @@ def face_areas(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """Area of every triangle, (F,). Computed on coordinate rows ((3, n) arrays: column
     slices of (n, 3) ones are strided, and np.cross costs 3x as much); Fortran-ordered
     inputs (their transposes are C-ordered) are not copied. ``np.take`` along the rows, not
-    ``vt[:, idx]`` (numpy's mixed slice-and-array indexing: 3-4x slower)."""
-    vt, tt = np.ascontiguousarray(np.asarray(vertices).T), np.ascontiguousarray(triangles.T)
-    a = np.take(vt, tt[0], axis=1)
-    u, v = np.take(vt, tt[1], axis=1) - a, np.take(vt, tt[2], axis=1) - a
-    cx = u[1] * v[2] - u[2] * v[1]
-    cy = u[2] * v[0] - u[0] * v[2]
-    cz = u[0] * v[1] - u[1] * v[0]
-    return 0.5 * np.sqrt(cx * cx + cy * cy + cz * cz)
+    ``vt[:, idx]`` (numpy's mixed slice-and-array indexing: 3-4x slower), in chunks of
+    ``_AREA_CHUNK`` faces, so the temporaries stay in cache (700k faces: 45 -> 20 ms)."""
+    vt, tt = np.ascontiguousarray(np.asarray(vertices).T), np.asarray(triangles).T
+    out = np.empty(tt.shape[1])
+    for i in range(0, tt.shape[1], _AREA_CHUNK):
+        t = np.ascontiguousarray(tt[:, i:i + _AREA_CHUNK])
+        a = np.take(vt, t[0], axis=1)
+        u, v = np.take(vt, t[1], axis=1) - a, np.take(vt, t[2], axis=1) - a
+        cx = u[1] * v[2] - u[2] * v[1]
+        cy = u[2] * v[0] - u[0] * v[2]
+        cz = u[0] * v[1] - u[1] * v[0]
+        out[i:i + _AREA_CHUNK] = 0.5 * np.sqrt(cx * cx + cy * cy + cz * cz)
+    return out
+
+
+_AREA_CHUNK = 1 << 14
 
 
 def surface_samples(vertices: np.ndarray, triangles: np.ndarray, n_samples: int, *,

@@ -230,6 +230,36 @@ def _checked_queries_points(queries, points) -> tuple[Array, Array]:
     return queries, points
 
 
+def _search_pairs(near: Bool[Array, " P"], batch: int, visit, best, which, none):
+    """Visit the True entries of ``near`` (flat pair indices), listed once in order (a
+    cumulative sum and one scatter: sorts are slow on the CPU) and taken ``batch`` at a time
+    in a bounded ``while_loop``. ``visit(pair, live)`` (``live``: False on the padding of the
+    last batch) returns ``(rows, low, index)``, (batch,), (batch, k), (batch, k): candidate
+    squared distances for rows ``rows`` of ``best`` (r, k) and their indices. Returns
+    ``(best, which)``: per entry the least distance and, among the candidates attaining it,
+    the least index (``none`` where there is none). Two scatter-mins a batch, since several
+    pairs of a batch may share a row: the new minima, then the least index attaining them
+    (reset where the minimum fell)."""
+    n_pairs = near.shape[0]
+    length = -(-n_pairs // batch) * batch
+    slot = jnp.where(near, jnp.cumsum(near, dtype=jnp.int32) - 1, length)
+    pairs = jnp.zeros(length, jnp.int32).at[slot].set(
+        jnp.arange(n_pairs, dtype=jnp.int32), mode="drop")
+    total = jnp.sum(near, dtype=jnp.int32)
+
+    def body(carry):
+        t, best, which = carry
+        pair = jax.lax.dynamic_slice(pairs, (t * batch,), (batch,))
+        rows, low, index = visit(pair, t * batch + jnp.arange(batch) < total)
+        new = best.at[rows].min(low)
+        hit = jnp.where(low <= new[rows], index, none)
+        return t + 1, new, jnp.where(new < best, none, which).at[rows].min(hit)
+
+    _, best, which = jax.lax.while_loop(lambda c: c[0] * batch < total, body,
+                                        (jnp.int32(0), best, which))
+    return best, which
+
+
 def nearest_vertex(queries: Float[Array, "n 3"], points: Float[Array, "m 3"],
                    point_mask: Bool[Array, " m"] | None = None, *,
                    chunk: int = DEFAULT_CHUNK) -> tuple[Int[Array, " n"], Float[Array, " n"]]:
@@ -390,30 +420,16 @@ def nearest_vertex_bounded(queries: Float[Array, "n 3"], points: Float[Array, "m
     reach2 = jnp.max(u2[order].reshape(n_blocks, block), axis=1)
     gap2 = _box_gap2(*_boxes(bq, jnp.ones(bq.shape[:2], bool)), *_boxes(cp, cm))
     near = (gap2 <= reach2[:, None]).reshape(-1)  # NaN reach: no pair
-    total = jnp.sum(near, dtype=jnp.int32)
-    n_pairs = n_blocks * n_chunks
-    length = -(-n_pairs // batch) * batch
-    slot = jnp.where(near, jnp.cumsum(near, dtype=jnp.int32) - 1, length)
-    pairs = jnp.zeros(length, jnp.int32).at[slot].set(
-        jnp.arange(n_pairs, dtype=jnp.int32), mode="drop")  # block-major, compacted
 
-    def body(carry):
-        t, best, which = carry
-        pair = jax.lax.dynamic_slice(pairs, (t * batch,), (batch,))
-        live = t * batch + jnp.arange(batch) < total
+    def visit(pair, live):  # (block, chunk) pairs: each query's least distance to the chunk
         b, c = pair // n_chunks, pair % n_chunks
         qb, pc, pm = bq[b], cp[c], cm[c] & live[:, None]
         d = sum((qb[:, :, None, a] - pc[:, None, :, a]) ** 2 for a in range(3))
         low = jnp.min(jnp.where(pm[:, None, :], d, jnp.inf), axis=2)  # (batch, block)
-        # Two scatter-mins per batch (several pairs of a batch may share a block): the new
-        # minima, then the first chunk attaining them (reset where the minimum fell).
-        new = best.at[b].min(low)
-        hit = jnp.where(low <= new[b], c[:, None], n_chunks)
-        return t + 1, new, jnp.where(new < best, n_chunks, which).at[b].min(hit)
+        return b, low, jnp.broadcast_to(c[:, None], low.shape)
 
-    init = (jnp.int32(0), jnp.full((n_blocks, block), jnp.inf, dtype),
-            jnp.full((n_blocks, block), n_chunks, jnp.int32))
-    _, best, which = jax.lax.while_loop(lambda c: c[0] * batch < total, body, init)
+    _, which = _search_pairs(near, batch, visit, jnp.full((n_blocks, block), jnp.inf, dtype),
+                             jnp.full((n_blocks, block), n_chunks, jnp.int32), n_chunks)
     which = which.reshape(-1)
     k = jnp.minimum(which, n_chunks - 1)
     d = jnp.where(cm[k], _sqdist(bq.reshape(-1, 1, 3), cp[k]), jnp.inf)

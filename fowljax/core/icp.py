@@ -49,7 +49,8 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int
 from ._results import RESULTS
 from ._rotation import rotation_from_vector
 from ._safe import safe_div
-from .closest import _box_gap2, _boxes, _sqdist, nearest_in_near_sets, with_sentinel
+from .closest import (_box_gap2, _boxes, _search_pairs, _sqdist, nearest_in_near_sets,
+                      with_sentinel)
 
 __all__ = ["PointBlocks", "point_blocks", "block_nearest", "partner_bound", "kabsch",
            "point_to_plane_step", "rotation_from_vector", "robust_weights", "ICPSolution",
@@ -193,13 +194,15 @@ def block_nearest(queries: Float[Array, "nq B 3"], query_mask: Bool[Array, "nq B
     block, or ``bound``, capped at ``max_distance``) limits the target blocks that can hold
     its queries' nearest points to those whose boxes lie within it; these (query block,
     target block) pairs are listed once (compacted, in a fixed-size array: no capacity to
-    overflow) and searched ``batch`` at a time in a bounded ``while_loop``. Each pair's
+    overflow) and searched ``batch`` at a time in a bounded ``while_loop``
+    (:func:`fowljax.core.closest._search_pairs`, shared with the deformable surface's
+    bounded search). Each pair's
     distances are taken in float32 about the query block's centroid, as a running minimum
     over the target block's points (unrolled: it fuses into one loop, where XLA splits a
-    minimum over a short minor axis into slow reduce-windows); two scatter-mins per step
-    keep each query's least distance and, among the pairs attaining it, the least target
-    position. Exact up to float32 rounding (a near-tie within ~1e-7 of the block's extent
-    squared may pick the second nearest); ``sqdist`` is recomputed in the input precision.
+    minimum over a short minor axis into slow reduce-windows); each query keeps its least
+    distance and, among the pairs attaining it, the least target position. Exact up to
+    float32 rounding (a near-tie within ~1e-7 of the block's extent squared may pick the
+    second nearest); ``sqdist`` is recomputed in the input precision.
 
     ``bound`` (nq, B): squared distances within which each query is known to have a target
     point (its previous partner's, in ICP; inf where none), so the reach shrinks to the
@@ -211,22 +214,12 @@ def block_nearest(queries: Float[Array, "nq B 3"], query_mask: Bool[Array, "nq B
     if batch < 1:
         raise ValueError(f"batch must be >= 1, got {batch}")
     near, _ = _near_blocks(queries, query_mask, target, max_distance, bound)
-    near = near.reshape(-1)
-    total = jnp.sum(near, dtype=jnp.int32)
-    n_pairs = nq * nt
-    length = -(-n_pairs // batch) * batch
-    slot = jnp.where(near, jnp.cumsum(near, dtype=jnp.int32) - 1, length)
-    pairs = jnp.zeros(length, jnp.int32).at[slot].set(
-        jnp.arange(n_pairs, dtype=jnp.int32), mode="drop")  # query-block-major, compacted
     centre = _centroids(queries, query_mask)
     q32 = (queries - centre[:, None, :]).astype(jnp.float32)
     far = jnp.float32(jnp.inf)
     none = jnp.int32(nt * bt)
 
-    def body(carry):
-        t, best, which = carry
-        pair = jax.lax.dynamic_slice(pairs, (t * batch,), (batch,))
-        live = t * batch + jnp.arange(batch) < total
+    def visit(pair, live):
         b, c = pair // nt, pair % nt
         qb = q32[b]  # (batch, bq, 3)
         pc = (target.points[c] - centre[b][:, None, :]).astype(jnp.float32)
@@ -239,13 +232,10 @@ def block_nearest(queries: Float[Array, "nq B 3"], query_mask: Bool[Array, "nq B
             else:
                 better = dk < low
                 low, j = jnp.where(better, dk, low), jnp.where(better, k, j)
-        flat = jnp.where(jnp.isfinite(low), c[:, None] * bt + j, none)
-        new = best.at[b].min(low)
-        hit = jnp.where(low <= new[b], flat, none)
-        return t + 1, new, jnp.where(new < best, none, which).at[b].min(hit)
+        return b, low, jnp.where(jnp.isfinite(low), c[:, None] * bt + j, none)
 
-    init = (jnp.int32(0), jnp.full((nq, bq), far), jnp.full((nq, bq), none))
-    _, _, which = jax.lax.while_loop(lambda s: s[0] * batch < total, body, init)
+    _, which = _search_pairs(near.reshape(-1), batch, visit, jnp.full((nq, bq), far),
+                             jnp.full((nq, bq), none), none)
     flat = jnp.minimum(which, nt * bt - 1)
     d2 = _sqdist(queries, target.points.reshape(-1, 3)[flat])
     found = (which < none) & query_mask & (d2 <= max_distance**2)

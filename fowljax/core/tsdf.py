@@ -143,6 +143,18 @@ class FusionSolution(eqx.Module):
     result: Int[Array, ""]
 
 
+def _lateral(x: Vec3, to_sight, centre, focal):
+    """Lateral coordinates (q_1, q_2) of sensor-frame points and whether each lies in front
+    of a perspective sensor: ``y = S (x - c)``; ``y_12`` (orthographic, focal = 0) or
+    ``focal y_12 / -y_3`` (perspective). By components (:class:`Vec3`)."""
+    d = x - Vec3.of(centre)
+    y0, y1, y2 = (to_sight[i, 0] * d.x + to_sight[i, 1] * d.y + to_sight[i, 2] * d.z
+                  for i in range(3))
+    persp = focal > 0
+    scale = jnp.where(persp, safe_div(focal, -y2), 1.0)
+    return y0 * scale, y1 * scale, ~persp | (y2 < 0)
+
+
 def _plane_image(points, normals, valid, pose, to_sight, centre, focal, origin, cell, *,
                  dims, sigma_cells, layer_cells):
     """The plane image of one view (see the module docstring), (Gu*Gv, 5), by splatting:
@@ -155,13 +167,10 @@ def _plane_image(points, normals, valid, pose, to_sight, centre, focal, origin, 
     gu, gv = dims
     g = gu * gv
     pv, nv = Vec3.of(points.T), Vec3.of(normals.T)
-    d = pv - Vec3.of(centre)  # lateral coordinates: y = S (x - c), then y_12 [* focal / -y_3]
-    y0, y1, y2 = (to_sight[i, 0] * d.x + to_sight[i, 1] * d.y + to_sight[i, 2] * d.z
-                  for i in range(3))
+    q0, q1, front = _lateral(pv, to_sight, centre, focal)
+    ok_pt = valid & front
     persp = focal > 0
-    scale = jnp.where(persp, safe_div(focal, -y2), 1.0)
-    ok_pt = valid & (~persp | (y2 < 0))
-    tu, tv = (y0 * scale - origin[0]) / cell, (y1 * scale - origin[1]) / cell
+    tu, tv = (q0 - origin[0]) / cell, (q1 - origin[1]) / cell
     iu, iv = jnp.floor(tu).astype(jnp.int32), jnp.floor(tv).astype(jnp.int32)
     su = jnp.where(tu - iu < 0.5, -1, 1)  # toward the nearer neighbour, per axis
     sv = jnp.where(tv - iv < 0.5, -1, 1)
@@ -410,11 +419,7 @@ def grid_geometry(points: Float[Array, "V H W 3"], mask: Bool[Array, "V H W"],
         n = n * scale
         normals = jnp.zeros_like(p).at[1:-1, 1:-1].set(jnp.stack([n.x, n.y, n.z], axis=-1))
         ok = jnp.zeros(m.shape, bool).at[1:-1, 1:-1].set(inner)
-        d = pv - centre_v  # lateral coordinates (see _plane_image), by components
-        y0, y1, y2 = (s[i, 0] * d.x + s[i, 1] * d.y + s[i, 2] * d.z for i in range(3))
-        lateral = jnp.where(persp, safe_div(f, -y2), 1.0)
-        q0, q1 = y0 * lateral, y1 * lateral
-        front = ~persp | (y2 < 0)
+        q0, q1, front = _lateral(pv, s, c, f)
         good = m & front
         step_c = jnp.where(good[:, 1:] & good[:, :-1],
                            jnp.sqrt((q0[:, 1:] - q0[:, :-1]) ** 2
