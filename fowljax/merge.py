@@ -6,14 +6,15 @@ runs plane images -> block allocation -> fusion, reallocating a fixed-capacity s
 when its overflow flag is raised (jax-md style: the kernels return the true counts), and
 extracts the zero level set of the fused distance D with scikit-image's marching cubes:
 
-- per allocated block, a 9^3 tile (the block and one voxel layer of its +x/+y/+z
-  neighbours), so every cube of the sparse band belongs to exactly one tile; all tiles go
-  through one ``marching_cubes`` call as a mosaic whose mask skips the cubes that straddle
-  two tiles and every cube with an unseen corner (W = 0), so no surface comes from empty or
-  unseen space;
+- per block with seen values of both signs near it, a 9^3 tile (the block and one voxel
+  layer of its +x/+y/+z neighbours), so every cube of the sparse band belongs to exactly
+  one tile; the tiles, packed on the device as a mosaic, go through one ``marching_cubes``
+  call whose mask skips the cubes that straddle two tiles and every cube with an unseen
+  corner (W = 0), so no surface comes from empty or unseen space;
 - vertices are identified by the global voxel edge they lie on (or the voxel they sit on),
   which makes the pieces of neighbouring tiles one consistent, deduplicated mesh;
-- edge-connected pieces with fewer than ``min_fragment_fraction`` of the faces are dropped;
+- edge-connected pieces with fewer than ``min_fragment_fraction`` of the faces are dropped
+  (found as vertex-connected pieces once the vertices where two pieces touch are split);
   surfaces seen by a single view are kept (a voxel needs only one view's weight).
 
 Lengths are in the data's units; ``settings.voxel_size_mm`` is converted with
@@ -266,7 +267,6 @@ def merge_views(views: list[RangeImage], poses=None, settings: MergeSettings | N
     sol = tsdf.fuse_blocks(images, planes, alloc, jnp.asarray(origin, jnp.float32),
                            jnp.float32(voxel), jnp.float32(truncation), lateral_dims,
                            chunk=chunk, behind=behind)
-    # Full capacity (padding blocks have W = 0), so block_tiles compiles once per bucket.
     sdf, weight = jax.block_until_ready((sol.sdf, sol.weight))
     timings["fuse"] = time.perf_counter() - t
     result = int(sol.result)
@@ -275,14 +275,13 @@ def merge_views(views: list[RangeImage], poses=None, settings: MergeSettings | N
         raise MergeError(f"fusion failed: {RESULTS(result).message}")
 
     t = time.perf_counter()
-    coords = np.asarray(alloc.coords)
-    lookup = np.asarray(alloc.lookup)
-    vertices, faces = extract_surface(sdf, weight, coords, lookup, coarse, voxel, truncation)
+    vertices, faces, fans = extract_surface(sdf, weight, alloc.coords, alloc.lookup, coarse,
+                                            voxel, truncation)
     if len(faces) == 0:
         raise MergeError("the fused field has no zero crossing in the seen voxels "
                          "(no surface); check the poses and the voxel size")
     vertices = origin + (vertices + 0.5) * voxel
-    faces, dropped = _drop_fragments(faces, len(vertices), settings.min_fragment_fraction)
+    faces, dropped = _drop_fragments(faces, fans, settings.min_fragment_fraction)
     mesh = _surface_mesh(vertices, faces)
     timings["extract"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t_start
@@ -300,28 +299,26 @@ def _dev(fv: tsdf.FusionViews) -> tsdf.FusionViews:
     return tsdf.FusionViews(*(jnp.asarray(a) for a in fv))
 
 
-def _drop_fragments(faces: np.ndarray, n_vertices: int, fraction: float
+def _drop_fragments(faces: np.ndarray, fans: np.ndarray, fraction: float
                     ) -> tuple[np.ndarray, int]:
     """Faces without the edge-connected pieces (faces meeting only at a vertex are apart,
     as in :func:`fowljax.mesh.face_components`) holding fewer than ``fraction`` x all faces;
-    and how many pieces were dropped."""
+    and how many pieces were dropped. ``fans`` (f, 3) from :func:`extract_surface`: with the
+    vertices where two separate fans meet split, pieces joined through a vertex are joined
+    through an edge, so the components of the (cheaper) vertex graph are the pieces."""
     f = len(faces)
-    ft = np.ascontiguousarray(faces.T)  # a view of faces in Fortran order (extract_surface)
-    a0 = ft.reshape(-1)  # edge i of face j is row i f + j: (v_i, v_i+1)
-    a1 = ft[[1, 2, 0]].reshape(-1)
-    key = np.minimum(a0, a1).astype(np.int64) * n_vertices + np.maximum(a0, a1)
-    order = np.argsort(key)
-    ks = key[order]
-    same = ks[1:] == ks[:-1]  # consecutive copies of one edge
-    a, b = order[:-1][same] % f, order[1:][same] % f
-    graph = scipy.sparse.csr_matrix((np.ones(len(a), np.int8), (a, b)), shape=(f, f))
-    n, labels = scipy.sparse.csgraph.connected_components(graph, directed=False)
-    sizes = np.bincount(labels, minlength=n)
-    keep = sizes >= fraction * f
-    n_dropped = int(np.count_nonzero(~keep))
+    ft = np.ascontiguousarray(fans.T)  # fans (and faces) are Fortran-ordered
+    n = int(ft.max()) + 1
+    rows, cols = np.concatenate([ft[0], ft[1]]), np.concatenate([ft[1], ft[2]])
+    graph = scipy.sparse.csr_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(n, n))
+    k, labels = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    labels = labels[ft[0]]
+    sizes = np.bincount(labels, minlength=k)
+    keep = sizes[labels] >= fraction * f
+    n_dropped = int(np.count_nonzero((sizes > 0) & (sizes < fraction * f)))
     if n_dropped == 0:
         return faces, 0
-    return np.compress(keep[labels], ft, axis=1).T, n_dropped
+    return np.compress(keep, np.ascontiguousarray(faces.T), axis=1).T, n_dropped
 
 
 def _surface_mesh(vertices: np.ndarray, faces: np.ndarray) -> Mesh:
@@ -339,59 +336,60 @@ def _surface_mesh(vertices: np.ndarray, faces: np.ndarray) -> Mesh:
     return Mesh(vertices[used], np.ascontiguousarray(remap[faces]))
 
 
-def extract_surface(sdf: ArrayLike, weight: ArrayLike, coords: np.ndarray,
-                    lookup: np.ndarray, coarse, voxel: float, truncation: float
-                    ) -> tuple[np.ndarray, np.ndarray]:
+def extract_surface(sdf: ArrayLike, weight: ArrayLike, coords: ArrayLike, lookup: ArrayLike,
+                    coarse, voxel: float, truncation: float
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Zero level set of the fused field on the allocated blocks, by scikit-image's marching
     cubes, as one deduplicated mesh: vertices (n, 3) in global voxel-index coordinates
     (voxel (i, j, k) at (i, j, k)), faces (f, 3) with outward normals (D > 0 outside), in
     Fortran order, none with a repeated corner or of zero area under
     :func:`fowljax.mesh.mesh_from_arrays`'s rule. Only cubes whose eight corners have W > 0
-    are used.
+    are used. Also ``fans`` (f, 3): the faces with each *pinch* vertex split, one id per fan
+    of faces around it (ids >= n for the copies).
 
-    The active tiles go through one ``marching_cubes`` call, packed as a 3-D mosaic (small
-    coordinates, so its float32 vertices locate their edge unambiguously). Values within
-    1e-3 voxel of 0 are moved to +-1e-3 voxel, so no vertex falls on a voxel; each vertex is
-    then recomputed in float64 on its edge, ``base + t e_axis`` with ``t = D0 / (D0 - D1)``,
-    and keyed by (base voxel, axis), which merges the copies of neighbouring tiles. The few
-    vertices Lewiner's method puts inside a cube (to resolve ambiguous cases) belong to that
-    cube alone and keep scikit-image's position."""
+    Pinch vertices. Around the voxel edge of a vertex lie four cubes; each one that runs
+    holds one fan of faces through the vertex, and two that share a face are joined along an
+    edge on it. Only where the two diagonally opposite cubes run and the two between them do
+    not (an unseen corner) do two fans meet at the vertex alone; the faces of the cube
+    further back along the edge's next axis then get the copy.
+
+    The tiles of the blocks :func:`tsdf.surface_blocks` finds go through one
+    ``marching_cubes`` call, packed on the device as a 3-D mosaic
+    (:func:`tsdf.surface_mosaic`; small coordinates, so its float32 vertices locate their
+    edge unambiguously). Values within 1e-3 voxel of 0 are moved to +-1e-3 voxel, so no
+    vertex falls on a voxel; each vertex is then recomputed in float64 on its edge,
+    ``base + t e_axis`` with ``t = D0 / (D0 - D1)``, and keyed by (base voxel, axis), which
+    merges the copies of neighbouring tiles. The few vertices Lewiner's method puts inside a
+    cube (to resolve ambiguous cases) belong to that cube alone and keep scikit-image's
+    position."""
     from skimage.measure import marching_cubes
 
     eps = 1e-3 * max(1.0, truncation / voxel / 4.0)
-    tiles_all, cubes, active = tsdf.block_tiles(jnp.asarray(sdf), jnp.asarray(weight),
-                                                jnp.asarray(coords, jnp.int32),
-                                                jnp.asarray(lookup, jnp.int32), tuple(coarse),
-                                                jnp.float32(eps), jnp.float32(1.0 / voxel))
-    active = np.flatnonzero(np.asarray(active))
-    if active.size == 0:
-        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
-    d, ok = np.asarray(tiles_all)[active], np.asarray(cubes)[active]
-    t = _E + 1
-    side = int(np.ceil(len(active) ** (1 / 3)))
-    ny = side
-    nz = side
-    nx = -(-len(active) // (ny * nz))
-    n_pad = nx * ny * nz
-    tiles = np.zeros((n_pad, t, t, t), np.float32)
-    tiles[:len(active)] = d
-    mask = np.zeros((n_pad, t, t, t), bool)
-    mask[:len(active), 1:, 1:, 1:] = ok  # skimage runs the cube whose upper corner
-    # is masked True (checked in tests/test_merge.py through the sphere's closed surface)
-
-    def mosaic(a):
-        return a.reshape(nx, ny, nz, t, t, t).transpose(0, 3, 1, 4, 2, 5).reshape(
-            nx * t, ny * t, nz * t)
-
-    verts, faces, _, _ = marching_cubes(mosaic(tiles), 0.0, mask=mosaic(mask),
-                                        gradient_direction="ascent")
-    tiles_flat = tiles.reshape(-1)
-    corner = coords[active].T * _E  # (3, n_active) each tile's first global voxel
+    field = (jnp.asarray(sdf), jnp.asarray(weight), jnp.asarray(coords, jnp.int32),
+             jnp.asarray(lookup, jnp.int32), tuple(int(c) for c in coarse))
+    ids, count = tsdf.surface_blocks(*field)
+    n = int(count)
+    slabs = -(-n // _SIDE**2)
+    if n:
+        size = _size_bucket(slabs, 1, half_steps=True) * _SIDE**2  # few shapes to compile
+        block = np.full(size, len(sdf), np.int32)  # padded with B: no block
+        block[:n] = np.asarray(ids)[:n]
+        mosaic, mask = tsdf.surface_mosaic(*field, jnp.asarray(block), _SIDE, jnp.float32(eps),
+                                           jnp.float32(1.0 / voxel))
+        depth = slabs * (_E + 1)  # the tile slabs that hold blocks; its Cython wants copies
+        mosaic, mask = np.array(np.asarray(mosaic)[:depth]), np.array(np.asarray(mask)[:depth])
+    if n == 0 or not mask.any():
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros((0, 3), np.int64)
+    verts, faces, _, _ = marching_cubes(mosaic, 0.0, mask=mask, gradient_direction="ascent")
+    corner = np.take(np.asarray(coords, np.int64), np.minimum(block, len(sdf) - 1),
+                     axis=0).T * _E  # (3, tiles) each tile's first global voxel
     dims = np.asarray(coarse, np.int64) * _E + 1
-    parts = [_edge_vertices(verts[i:i + _CHUNK], i, tiles_flat, corner, t, ny, nz, dims)
+    parts = [_edge_vertices(verts[i:i + _CHUNK], i, mosaic.reshape(-1), mask.reshape(-1),
+                            corner, dims)
              for i in range(0, len(verts), _CHUNK)]  # in chunks: the temporaries stay cached
-    key = np.concatenate([k for k, _ in parts])
-    position = np.concatenate([p for _, p in parts], axis=1)
+    key = np.concatenate([k for k, _, _ in parts])
+    position = np.concatenate([p for _, p, _ in parts], axis=1)
+    cubes = np.concatenate([c for _, _, c in parts])
     order = np.argsort(key, kind="stable")
     ks = key[order]
     new = np.ones(len(ks), bool)
@@ -399,6 +397,10 @@ def extract_surface(sdf: ArrayLike, weight: ArrayLike, coords: np.ndarray,
     inverse = np.empty(len(ks), np.int64)
     inverse[order] = np.cumsum(new) - 1
     vertices = np.take(position, order[new], axis=1)
+    first = np.flatnonzero(new)
+    runs = np.bitwise_or.reduceat(cubes[order], first)  # the cubes each vertex's copies saw
+    pinch = (runs == 0b0101) | (runs == 0b1010)
+    axis = ks[first] % 3
     # faces without a repeated corner, and of nonzero area (mesh_from_arrays's rule, against
     # the diagonal of all vertices: at least as strict), so that it has nothing to repair
     ft = inverse[np.ascontiguousarray(faces.T)]  # (3, f)
@@ -406,38 +408,80 @@ def extract_surface(sdf: ArrayLike, weight: ArrayLike, coords: np.ndarray,
     ft = np.compress(keep, ft, axis=1)
     diag2 = float(np.sum(np.ptp(vertices, axis=1) ** 2))
     ft = np.compress(face_areas(vertices.T, ft.T) > 1e-12 * diag2, ft, axis=1)
-    return vertices.T, ft.T  # both Fortran-ordered: the callers read their columns
+    return vertices.T, ft.T, _split_pinches(vertices, ft, pinch, axis).T  # Fortran-ordered
 
 
+def _split_pinches(vertices, ft, pinch, axis):
+    """``ft`` (3, f) with the pinch vertices (``pinch`` (n,), on voxel edges along ``axis``)
+    of the faces in the cube behind them along the next axis renumbered n, n+1, ...: the
+    cube of a face is the floor of its corners' minimum (its corners lie on the cube's edges
+    or inside it)."""
+    at = pinch[ft]  # (3, f)
+    touched = np.flatnonzero(at.any(axis=0))
+    if touched.size == 0:
+        return ft
+    sub = ft[:, touched]
+    low = np.floor(np.take(vertices, sub, axis=1).min(axis=1))  # (3, k): each cube's corner
+    copy = np.cumsum(pinch) - 1 + vertices.shape[1]
+    fans = ft.copy()
+    for j in range(3):
+        v = sub[j]
+        nxt = (axis[v] + 1) % 3
+        behind = np.floor(vertices[nxt, v]) - low[nxt, np.arange(len(v))] == 1
+        fans[j, touched] = np.where(at[j, touched] & behind, copy[v], v)
+    return fans
+
+
+_SIDE = 16  # tiles along the mosaic's last two axes: it grows in slabs of 256 tiles
 _CHUNK = 1 << 14  # vertices per step of extract_surface's array work (L2-sized)
 
 
-def _edge_vertices(verts, start, tiles_flat, corner, t, ny, nz, dims):
-    """Keys and float64 positions (3, n), in global voxel-index coordinates, of marching
-    cubes vertices ``verts`` (mosaic coordinates; ``start`` the first one's index): a vertex
-    on a cube edge is recomputed on its edge and keyed by (base voxel, axis); one inside a
-    cube (Lewiner's cases) keeps its position and a key of its own, -1 - its index.
-    Per coordinate (rows of (3, n) arrays: column slices of (n, 3) ones are strided)."""
+def _edge_vertices(verts, start, mosaic_flat, mask_flat, corner, dims):
+    """Keys, float64 positions (3, n) in global voxel-index coordinates, and run cubes of
+    marching cubes vertices ``verts`` (mosaic coordinates; ``start`` the first one's index):
+    a vertex on a cube edge is recomputed on its edge and keyed by (base voxel g, axis);
+    one inside a cube (Lewiner's cases) keeps its position and a key of its own, -1 - its
+    index. The cubes: bit i set where the i-th cube around the edge, in turn (lower corner
+    g, g - e_b, g - e_b - e_c, g - e_c; b, c the next two axes), lies in this vertex's tile
+    and runs (``mask_flat``). Per coordinate (rows of (3, n) arrays: column slices of
+    (n, 3) ones are strided)."""
+    t = _E + 1
+    row = _SIDE * t  # the mosaic's last two dimensions
     vt = verts.T.astype(np.float64)
     tile3 = np.floor((vt + 0.5) / t).astype(np.int64)
     local = vt - tile3 * t
-    tid = (tile3[0] * ny + tile3[1]) * nz + tile3[2]
+    tid = (tile3[0] * _SIDE + tile3[1]) * _SIDE + tile3[2]
     rounded = np.round(local)
     off = np.abs(local - rounded) > 5e-5  # the axis a vertex moves along
     on_edge = off.sum(axis=0) == 1  # else a vertex inside a cube (Lewiner's cases)
     along = off & on_edge
     axis = np.where(along[1], 1, 0) + np.where(along[2], 2, 0)
     base = np.where(along, np.floor(local), rounded).astype(np.int64)
-    flat = ((tid * t + base[0]) * t + base[1]) * t + base[2]
-    d0 = tiles_flat[flat].astype(np.float64)
-    d1 = tiles_flat[flat + along[0] * t * t + along[1] * t + along[2]].astype(np.float64)
+    m = tile3 * t + base  # the base voxel in the mosaic
+    flat = (m[0] * row + m[1]) * row + m[2]
+    d0 = mosaic_flat[flat].astype(np.float64)
+    d1 = mosaic_flat[flat + (along[0] * row + along[1]) * row + along[2]].astype(np.float64)
     frac = np.where(on_edge, d0 / np.where(on_edge, d0 - d1, 1.0), 0.0)
     # np.take along the rows: numpy's a[:, idx] indexing is 3-4x slower
     g = np.take(corner, tid, axis=1) + base  # global base voxel
     key = ((g[0] * dims[1] + g[1]) * dims[2] + g[2]) * 3 + axis
     key = np.where(on_edge, key, -1 - start - np.arange(len(key)))  # inner: never shared
-    position = np.where(on_edge, g + along * frac, g - base + local)
-    return key, position
+    position = g + along * frac
+    inner = np.flatnonzero(~on_edge)
+    position[:, inner] = (g - base + local)[:, inner]
+    nb, nc = (axis + 1) % 3, (axis + 2) % 3
+    b_b = np.take_along_axis(base, nb[None], axis=0)[0]  # the base voxel along them
+    b_c = np.take_along_axis(base, nc[None], axis=0)[0]
+    stride = np.array([row * row, row, 1])
+    s_b, s_c = stride[nb], stride[nc]
+    u = tile3 * t + base + 1  # scikit-image marks a cube at its upper corner
+    upper = (u[0] * row + u[1]) * row + u[2]
+    cubes = np.zeros(len(key), np.uint8)
+    for bit, (db, dc) in enumerate(((0, 0), (1, 0), (1, 1), (0, 1))):
+        inside = on_edge & (b_b >= db) & (b_b < _E + db) & (b_c >= dc) & (b_c < _E + dc)
+        run = np.take(mask_flat, upper - db * s_b - dc * s_c, mode="clip")
+        cubes |= (inside & run).astype(np.uint8) << bit
+    return key, position, cubes
 
 
 def merge_directory(directory: str | os.PathLike, conf: str | os.PathLike,

@@ -10,8 +10,8 @@ import trimesh
 
 from fowljax.config import MergeSettings, load_settings
 from fowljax.core import tsdf
-from fowljax.mesh import mesh_from_arrays, mesh_info
-from fowljax.merge import MergeError, _prepare, merge_views
+from fowljax.mesh import face_components, mesh_from_arrays, mesh_info
+from fowljax.merge import MergeError, _drop_fragments, _prepare, extract_surface, merge_views
 from fowljax.rangeimage import RangeImage
 
 from helpers import surface_distances
@@ -235,6 +235,37 @@ def test_small_fragments_are_dropped():
     res = merge_views(big + [tiny], None, keep_all, voxel=1.0)
     assert res.stats.fragments_dropped == 0
     assert np.linalg.norm(res.mesh.vertices, axis=1).max() > 37.0
+
+
+def test_fragments_match_edge_connected_pieces_at_pinch_vertices():
+    """A sphere's field with 12 % of its voxels unseen: marching cubes skips every cube
+    with an unseen corner, so many pieces touch only at a vertex (a pinch). The pieces found
+    from the split fans are the edge-connected ones of fowljax.mesh.face_components (a sort
+    of the half-edges), and differ from the plain vertex-connected ones."""
+    import scipy.sparse
+    import scipy.sparse.csgraph
+
+    rng = np.random.default_rng(3)
+    c = np.stack(np.meshgrid(*[np.arange(4)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    voxel = (c[:, None, :] * 8 + np.stack(np.meshgrid(*[np.arange(8)] * 3, indexing="ij"),
+                                          -1).reshape(1, -1, 3))  # (64 blocks, 512, 3)
+    sdf = (np.linalg.norm(voxel - 15.3, axis=-1) - 11.0).astype(np.float32)
+    weight = (rng.random(sdf.shape) > 0.12).astype(np.float32)
+    lookup = np.arange(64, dtype=np.int32)  # block (i, j, k) at cell (i 4 + j) 4 + k
+    vertices, faces, fans = extract_surface(sdf, weight, c.astype(np.int32), lookup, (4, 4, 4),
+                                            1.0, 4.0)
+    n_edge, labels = face_components(faces)
+    graph = scipy.sparse.coo_matrix((np.ones(2 * len(faces)), (
+        np.r_[faces[:, 0], faces[:, 1]], np.r_[faces[:, 1], faces[:, 2]])),
+        shape=(len(vertices),) * 2)
+    n_vertex, _ = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    assert n_vertex < n_edge - 10 and fans.max() >= len(vertices)  # pinches were split
+    sizes = np.bincount(labels)
+    for fraction in (0.0005, 0.01, 0.2):
+        kept, dropped = _drop_fragments(faces, fans, fraction)
+        expect = sizes[labels] >= fraction * len(faces)
+        assert dropped == np.count_nonzero(sizes < fraction * len(faces))
+        np.testing.assert_array_equal(kept, faces[expect])
 
 
 def test_bad_input_errors():

@@ -55,8 +55,9 @@ lies within T of it (per point, the blocks that its cube ``[p - T, p + T]`` touc
 (view, block) pair is fused only there. Block and pair lists have fixed capacities with
 overflow flags and true counts (jax-md style: the host reallocates with the counts); fusion is
 a bounded loop over chunks of pairs, so memory is O(blocks x 512 + chunk x 512).
-:func:`grid_geometry` (normals, lateral coordinates) and :func:`block_tiles` (the 9^3 tiles
-marching cubes reads) are the host stage's array work, jitted.
+:func:`grid_geometry` (normals, lateral coordinates), :func:`surface_blocks` and
+:func:`surface_mosaic` (the 9^3 tiles marching cubes reads) are the host stage's array work,
+jitted.
 """
 
 from __future__ import annotations
@@ -67,6 +68,7 @@ from typing import NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
 from ._results import RESULTS
@@ -75,7 +77,8 @@ from ._vec import Vec3, cross3, dot3, norm3
 
 __all__ = ["BLOCK_EDGE", "FusionViews", "PlaneImages", "BlockAllocation", "FusionSolution",
            "plane_images", "allocate_blocks",
-           "fuse_blocks", "fusion_weight", "block_corners", "grid_geometry", "block_tiles"]
+           "fuse_blocks", "fusion_weight", "block_corners", "grid_geometry",
+           "surface_blocks", "surface_mosaic"]
 
 BLOCK_EDGE = 8
 """Voxels along each edge of a block (512 voxels a block)."""
@@ -434,51 +437,90 @@ def grid_geometry(points: Float[Array, "V H W 3"], mask: Bool[Array, "V H W"],
     return jax.vmap(one)(points, mask, to_sight, centre, focal, pose)
 
 
+_OFFSETS = tuple((a, b, c) for a in (0, 1) for b in (0, 1) for c in (0, 1))
+"""The block and its +x/+y/+z neighbours whose voxels a tile holds, ``(a, b, c)`` in
+{0, 1}^3, as index ``4a + 2b + c``."""
+
+
+def _tile_index() -> tuple[np.ndarray, np.ndarray]:
+    """For each of a 9^3 tile's voxels (C order): the offset index of the block it comes
+    from and its voxel's index in that block (numpy: constants of the kernel)."""
+    e = BLOCK_EDGE
+    u, v, w = (a.reshape(-1) for a in np.indices((e + 1,) * 3))
+    return (u // e) * 4 + (v // e) * 2 + w // e, ((u % e) * e + v % e) * e + w % e
+
+
+def _neighbour_blocks(coords, lookup, coarse, ids):
+    """(S, 8) ids of the blocks at :data:`_OFFSETS` from blocks ``ids`` (S,), B (the
+    capacity, "none") where not allocated, off the grid, or ``ids`` is B."""
+    cx, cy, cz = coarse
+    b = coords.shape[0]
+    n = coords[jnp.minimum(ids, b - 1)][:, None, :] + jnp.array(_OFFSETS, jnp.int32)[None]
+    inside = jnp.all((n >= 0) & (n < jnp.array([cx, cy, cz])), axis=-1) & (ids < b)[:, None]
+    flat = (n[..., 0] * cy + n[..., 1]) * cz + n[..., 2]
+    nid = jnp.where(inside, lookup[jnp.clip(flat, 0, cx * cy * cz - 1)], -1)
+    return jnp.where(nid >= 0, nid, b).astype(jnp.int32)
+
+
 @eqx.filter_jit
-def block_tiles(sdf: Float[Array, "B 512"], weight: Float[Array, "B 512"],
-                coords: Int[Array, "B 3"], lookup: Int[Array, " C"],
-                coarse: tuple[int, int, int], eps: Float[Array, ""],
-                scale: Float[Array, ""] | float = 1.0):
-    """Each block's 8^3 fused values and one voxel layer of its +x/+y/+z neighbours, times
-    ``scale``: ``tiles`` (B, 9, 9, 9) float32 (0 where unseen, W = 0, or not allocated;
-    values within ``eps`` of 0 moved to +-eps), ``cubes`` (B, 8, 8, 8): the cubes whose
-    eight corners are seen and whose values change sign, i.e. those marching cubes must
-    visit, and ``active`` (B,): the blocks with such a cube."""
-    cx, cy, cz = (int(c) for c in coarse)
+def surface_blocks(sdf: Float[Array, "B 512"], weight: Float[Array, "B 512"],
+                   coords: Int[Array, "B 3"], lookup: Int[Array, " C"],
+                   coarse: tuple[int, int, int]) -> tuple[Int[Array, " B"], Int[Array, ""]]:
+    """The blocks whose tile (the block and one voxel layer of its +x/+y/+z neighbours,
+    the cubes marching cubes visits for it) holds seen voxels (W > 0) of both signs of D:
+    their ids in order, padded with B, and their count. Each block's lower faces, edges and
+    corner are summarised by two flags (any seen D < 0, any seen D >= 0), so no tile is
+    built; the set holds every block with a sign-changing cube (and very few more)."""
     b = sdf.shape[0]
+    seen = (weight > 0).reshape(b, BLOCK_EDGE, BLOCK_EDGE, BLOCK_EDGE)
+    d = sdf.reshape(seen.shape)
+
+    def parts(m):  # (B + 1, 8): flag of the part of each block that tiles at offset o read
+        flags = [jnp.any(m[(slice(None),) + tuple(slice(0, 1) if a else slice(None)
+                                                  for a in off)], axis=(1, 2, 3))
+                 for off in _OFFSETS]
+        return jnp.concatenate([jnp.stack(flags, 1), jnp.zeros((1, 8), bool)])
+
+    neg, pos = parts(seen & (d < 0)), parts(seen & (d >= 0))
+    nb = _neighbour_blocks(coords, lookup, coarse, jnp.arange(b, dtype=jnp.int32))
+    o = jnp.arange(8)[None]
+    keep = jnp.any(neg[nb, o], axis=1) & jnp.any(pos[nb, o], axis=1) & (nb[:, 0] < b)
+    (ids,) = jnp.nonzero(keep, size=b, fill_value=b)
+    return ids.astype(jnp.int32), jnp.sum(keep, dtype=jnp.int32)
+
+
+@eqx.filter_jit
+def surface_mosaic(sdf: Float[Array, "B 512"], weight: Float[Array, "B 512"],
+                   coords: Int[Array, "B 3"], lookup: Int[Array, " C"],
+                   coarse: tuple[int, int, int], ids: Int[Array, " S"], side: int,
+                   eps: Float[Array, ""], scale: Float[Array, ""] | float = 1.0
+                   ) -> tuple[Float[Array, "X Y Z"], Bool[Array, "X Y Z"]]:
+    """The tiles of blocks ``ids`` (S = n side^2; B pads) packed as one volume for
+    marching cubes: tile t (its 9^3 voxels, D times ``scale``; 0 where unseen, W = 0, or
+    not allocated; values within ``eps`` of 0 moved to +-eps) at tile position
+    ``(t // side^2, t // side % side, t % side)`` of a (9n, 9 side, 9 side) mosaic, and
+    the mask of the cubes to run, marked at their upper corner (scikit-image's rule): the
+    cubes inside one tile whose eight corners are seen and whose values change sign. Each
+    block's 8^3 voxels are in exactly one tile's lower 8^3, so every cube of the sparse
+    band is run once."""
+    t = BLOCK_EDGE + 1
+    n = ids.shape[0] // (side * side)
     d = sdf * scale
     d = jnp.where(jnp.abs(d) < eps, jnp.where(d < 0, -eps, eps), d)
-    d = jnp.where(weight > 0, d, jnp.nan).astype(jnp.float32).reshape(b, 8, 8, 8)
-    d = jnp.concatenate([d, jnp.full((1, 8, 8, 8), jnp.nan, jnp.float32)])  # row b: none
-
-    def neighbour(off, part):
-        """``part`` of the neighbouring block at offset ``off`` (NaN where none): slices
-        gathered, not whole blocks (the seven gathers move 217 values a block, not 3584)."""
-        n = coords + jnp.array(off, jnp.int32)
-        inside = jnp.all((n >= 0) & (n < jnp.array([cx, cy, cz])), axis=1)
-        flat = (n[:, 0] * cy + n[:, 1]) * cz + n[:, 2]
-        nid = jnp.where(inside, lookup[jnp.clip(flat, 0, cx * cy * cz - 1)], -1)
-        return d[(slice(None), *part)][jnp.where(nid >= 0, nid, b)]
-
-    first, whole = slice(0, 1), slice(None)
-    x = neighbour((1, 0, 0), (first, whole, whole))  # (b, 1, 8, 8)
-    y = neighbour((0, 1, 0), (whole, first, whole))  # (b, 8, 1, 8)
-    z = neighbour((0, 0, 1), (whole, whole, first))  # (b, 8, 8, 1)
-    xy = neighbour((1, 1, 0), (first, first, whole))
-    xz = neighbour((1, 0, 1), (first, whole, first))
-    yz = neighbour((0, 1, 1), (whole, first, first))
-    xyz = neighbour((1, 1, 1), (first, first, first))
-    own = d[:b]
-    top = jnp.concatenate([own, x], axis=1)  # (b, 9, 8, 8)
-    top_y = jnp.concatenate([y, xy], axis=1)  # (b, 9, 1, 8)
-    t2 = jnp.concatenate([top, top_y], axis=2)  # (b, 9, 9, 8)
-    z_face = jnp.concatenate([jnp.concatenate([z, xz], axis=1),
-                              jnp.concatenate([yz, xyz], axis=1)], axis=2)  # (b, 9, 9, 1)
-    tiles = jnp.concatenate([t2, z_face], axis=3)
+    d = jnp.where(weight > 0, d, jnp.nan).astype(jnp.float32).reshape(-1)
+    d = jnp.concatenate([d, jnp.full(_BLOCK_VOXELS, jnp.nan, jnp.float32)])  # block B: none
+    offset, voxel = _tile_index()
+    nb = _neighbour_blocks(coords, lookup, coarse, ids)
+    tiles = d[nb[:, offset] * _BLOCK_VOXELS + voxel[None]].reshape(-1, t, t, t)
     lo = hi = tiles  # the eight corners' min and max, one axis at a time (NaN propagates)
     for axis in (1, 2, 3):
-        head = tuple(slice(0, 8) if a == axis else slice(None) for a in range(4))
-        tail = tuple(slice(1, 9) if a == axis else slice(None) for a in range(4))
+        head = tuple(slice(0, t - 1) if a == axis else slice(None) for a in range(4))
+        tail = tuple(slice(1, t) if a == axis else slice(None) for a in range(4))
         lo, hi = jnp.minimum(lo[head], lo[tail]), jnp.maximum(hi[head], hi[tail])
-    cubes = (lo < 0) & (hi > 0)
-    return jnp.nan_to_num(tiles, nan=0.0), cubes, jnp.any(cubes, axis=(1, 2, 3))
+    mask = jnp.pad((lo < 0) & (hi > 0), ((0, 0), (1, 0), (1, 0), (1, 0)))
+
+    def mosaic(a):
+        return a.reshape(n, side, side, t, t, t).transpose(0, 3, 1, 4, 2, 5).reshape(
+            n * t, side * t, side * t)
+
+    return mosaic(jnp.nan_to_num(tiles, nan=0.0)), mosaic(mask)
