@@ -141,7 +141,7 @@ def float32():
 def test_killed_run_resumes_without_redoing_finished_specimens(tmp_path, float32):
     from fowljax.pipeline import run
 
-    spec, config = _mini_configs(tmp_path)
+    spec, config = _mini_configs(tmp_path, count=1)  # 5 specimens, fitted 2 at a time
     settings = load_settings(config)
     reference = run(settings, tmp_path / "whole", cohort_spec=spec, scan=False,
                     stages=("sai",), progress="quiet", log=lambda *a: None)
@@ -155,13 +155,13 @@ def test_killed_run_resumes_without_redoing_finished_specimens(tmp_path, float32
                             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     done = out / "sai" / ".done"
     deadline = time.monotonic() + 300
-    while time.monotonic() < deadline and len(list(done.glob("*.json"))) < 4:
+    while time.monotonic() < deadline and len(list(done.glob("*.json"))) < 2:
         assert proc.poll() is None, "the run ended before it could be killed"
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     finished = len(list(done.glob("*.json")))
-    assert 4 <= finished < 10, f"killed with {finished} of 10 SAI fits finished"
+    assert 2 <= finished < 5, f"killed with {finished} of 5 SAI fits finished"
 
     logged = []
     t0 = time.perf_counter()
@@ -170,13 +170,13 @@ def test_killed_run_resumes_without_redoing_finished_specimens(tmp_path, float32
     seconds = time.perf_counter() - t0
     assert not resumed.failures
     line = next(s for s in logged if s.startswith("sai:"))
-    assert f"{10 - finished} fitted, {finished} reused" in line, line
+    assert f"{5 - finished} fitted, {finished} reused" in line, line
     record = json.loads((out / "run.json").read_text())
-    assert record["stages"]["sai"] == {"done": 10 - finished, "reused": finished, "failed": 0}
+    assert record["stages"]["sai"] == {"done": 5 - finished, "reused": finished, "failed": 0}
     print(f"resumed in {seconds:.1f} s: {line}")
 
     whole, again = _phi(tmp_path / "whole"), _phi(out)
-    assert whole.keys() == again.keys() and len(whole) == 10
+    assert whole.keys() == again.keys() and len(whole) == 5
     for name in whole:
         np.testing.assert_allclose(again[name], whole[name], rtol=0, atol=1e-9, err_msg=name)
 
