@@ -380,7 +380,10 @@ def extract_surface(sdf: ArrayLike, weight: ArrayLike, coords: ArrayLike, lookup
         mosaic, mask = np.array(np.asarray(mosaic)[:depth]), np.array(np.asarray(mask)[:depth])
     if n == 0 or not mask.any():
         return np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros((0, 3), np.int64)
-    verts, faces, _, _ = marching_cubes(mosaic, 0.0, mask=mask, gradient_direction="ascent")
+    # allow_degenerate: no vertex lies on a voxel (the eps above), so no two share a position;
+    # the faces are filtered below anyway (skimage's own pass is a third of its time)
+    verts, faces, _, _ = marching_cubes(mosaic, 0.0, mask=mask, gradient_direction="ascent",
+                                        allow_degenerate=True)
     corner = np.take(np.asarray(coords, np.int64), np.minimum(block, len(sdf) - 1),
                      axis=0).T * _E  # (3, tiles) each tile's first global voxel
     dims = np.asarray(coarse, np.int64) * _E + 1
