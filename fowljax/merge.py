@@ -408,9 +408,12 @@ def extract_surface(sdf: ArrayLike, weight: ArrayLike, coords: ArrayLike, lookup
     # the diagonal of all vertices: at least as strict), so that it has nothing to repair
     ft = inverse[np.ascontiguousarray(faces.T)]  # (3, f)
     keep = (ft[0] != ft[1]) & (ft[1] != ft[2]) & (ft[2] != ft[0])
-    ft = np.compress(keep, ft, axis=1)
+    if not keep.all():  # rarely; the copy costs more than the test
+        ft = np.compress(keep, ft, axis=1)
     diag2 = float(np.sum(np.ptp(vertices, axis=1) ** 2))
-    ft = np.compress(face_areas(vertices.T, ft.T) > 1e-12 * diag2, ft, axis=1)
+    keep = face_areas(vertices.T, ft.T) > 1e-12 * diag2
+    if not keep.all():
+        ft = np.compress(keep, ft, axis=1)
     return vertices.T, ft.T, _split_pinches(vertices, ft, pinch, axis).T  # Fortran-ordered
 
 
