@@ -367,19 +367,21 @@ def extract_surface(sdf: ArrayLike, weight: ArrayLike, coords: ArrayLike, lookup
     eps = 1e-3 * max(1.0, truncation / voxel / 4.0)
     field = (jnp.asarray(sdf), jnp.asarray(weight), jnp.asarray(coords, jnp.int32),
              jnp.asarray(lookup, jnp.int32), tuple(int(c) for c in coarse))
+    empty = np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros((0, 3), np.int64)
     ids, count = tsdf.surface_blocks(*field)
     n = int(count)
+    if n == 0:
+        return empty
     slabs = -(-n // _SIDE**2)
-    if n:
-        size = _size_bucket(slabs, 1, half_steps=True) * _SIDE**2  # few shapes to compile
-        block = np.full(size, len(sdf), np.int32)  # padded with B: no block
-        block[:n] = np.asarray(ids)[:n]
-        mosaic, mask = tsdf.surface_mosaic(*field, jnp.asarray(block), _SIDE, jnp.float32(eps),
-                                           jnp.float32(1.0 / voxel))
-        depth = slabs * (_E + 1)  # the tile slabs that hold blocks; its Cython wants copies
-        mosaic, mask = np.array(np.asarray(mosaic)[:depth]), np.array(np.asarray(mask)[:depth])
-    if n == 0 or not mask.any():
-        return np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros((0, 3), np.int64)
+    size = _size_bucket(slabs, 1, half_steps=True) * _SIDE**2  # few shapes to compile
+    block = np.full(size, len(sdf), np.int32)  # padded with B: no block
+    block[:n] = np.asarray(ids)[:n]
+    mosaic, mask = tsdf.surface_mosaic(*field, jnp.asarray(block), _SIDE, jnp.float32(eps),
+                                       jnp.float32(1.0 / voxel))
+    depth = slabs * (_E + 1)  # the tile slabs that hold blocks; its Cython wants copies
+    mosaic, mask = np.array(np.asarray(mosaic)[:depth]), np.array(np.asarray(mask)[:depth])
+    if not mask.any():
+        return empty
     # allow_degenerate: no vertex lies on a voxel (the eps above), so no two share a position;
     # the faces are filtered below anyway (skimage's own pass is a third of its time)
     verts, faces, _, _ = marching_cubes(mosaic, 0.0, mask=mask, gradient_direction="ascent",
@@ -480,8 +482,7 @@ def _edge_vertices(verts, start, mosaic_flat, mask_flat, corner, dims):
     b_c = np.take_along_axis(base, nc[None], axis=0)[0]
     stride = np.array([row * row, row, 1])
     s_b, s_c = stride[nb], stride[nc]
-    u = tile3 * t + base + 1  # scikit-image marks a cube at its upper corner
-    upper = (u[0] * row + u[1]) * row + u[2]
+    upper = flat + stride.sum()  # scikit-image marks a cube at its upper corner
     cubes = np.zeros(len(key), np.uint8)
     for bit, (db, dc) in enumerate(((0, 0), (1, 0), (1, 1), (0, 1))):
         inside = on_edge & (b_b >= db) & (b_b < _E + db) & (b_c >= dc) & (b_c < _E + dc)
