@@ -2,8 +2,8 @@
 (eq. 4.3-4.7, 4.12), one specimen at a time, as a user would write it: the benchmark peer of
 ``fowljax.core.deform`` and an independent reference for its tests.
 
-Same conventions as fowljax: model centred on its vertex mean and scaled by its bounding-box
-diagonal; the sphere starts at 1.02 x the largest centre-to-vertex distance; the closest
+The model is centred on its vertex mean and scaled by its bounding-box diagonal (or taken as
+given, e.g. already in fowljax's canonical frame); the sphere starts at 1.02 x the largest centre-to-vertex distance; the closest
 model vertex comes from a full k-d tree query every step (the "conventional" search).
 """
 
@@ -19,13 +19,16 @@ def _unit_normal(p1, p2, p3):
 
 
 def numpy_deform(vertices, neighbours, sphere, *, alpha, beta, gamma, damping,
-                 spring_constant, distance_threshold, steps, spring_tangential=False):
+                 spring_constant, distance_threshold, steps, spring_tangential=False,
+                 normalise=True):
     """Run ``steps`` updates (``spring_tangential``: keep only the spring force's tangential
     part, as fowljax's setting of that name). Returns (positions in model units, mean error
-    per step, seconds per step); errors are node-to-closest-vertex distances / diagonal."""
+    per step, seconds per step); errors are node-to-closest-vertex distances / diagonal.
+    ``normalise=False`` takes the vertices as already normalised (e.g. in fowljax's
+    canonical frame) and leaves them as they are."""
     v = np.asarray(vertices, dtype=np.float64)
-    centre = v.mean(axis=0)
-    scale = np.linalg.norm(np.ptp(v, axis=0))
+    centre = v.mean(axis=0) if normalise else np.zeros(3)
+    scale = np.linalg.norm(np.ptp(v, axis=0)) if normalise else 1.0
     pts = (v - centre) / scale
     tree = cKDTree(pts)
     p = sphere * 1.02 * np.sqrt((pts**2).sum(axis=1).max())

@@ -32,10 +32,11 @@ from .config import SaiSettings
 from .core._results import RESULTS
 from .core.deform import DeformParams, deform, regularise, stack_models
 from .core.dome import cell_triangles, simplex_mesh
+from .core.frame import Frame, canonical_frame, from_frame, mirror_nodes, proper_frame
 from .core.simplex import simplex_angles
 from .io import save_mesh
 from .io.saifile import load_sai, save_sai
-from .mesh import Mesh, surface_samples
+from .mesh import Mesh, face_areas, surface_samples
 
 __all__ = ["METHODS", "SaiFit", "FitCoverage", "settings_method", "fit_sais", "fit_coverage",
            "write_sai_outputs", "angle_colors", "convergence_picture"]
@@ -50,7 +51,9 @@ class SaiFit:
     """One specimen's fit: SAI (``phi``, ``metric``) on the dome of ``level``, fitted node
     ``positions`` (model units) and the diagnostics of :class:`~fowljax.core.deform.DeformSolution`
     (per-step histories trimmed to ``steps``; errors as fractions of the diagonal ``scale``).
-    ``seconds``: the batch's run time (compilation excluded) divided by its size."""
+    ``frame``: the model's canonical :class:`~fowljax.core.frame.Frame` (a rotation) the
+    SAI is read in: node s of the sphere looks along direction ``frame.axes.T @ s`` of the
+    model. ``seconds``: the batch's run time (compilation excluded) divided by its size."""
 
     name: str
     level: int
@@ -66,6 +69,7 @@ class SaiFit:
     edge_cv: np.ndarray
     seconds: float
     params: dict
+    frame: Frame | None = None
 
     @property
     def ok(self) -> bool:
@@ -169,8 +173,10 @@ def fit_sais(specimens: list[tuple[str, Mesh]], settings: SaiSettings, *,
 
 
 def _usable(mesh: Mesh) -> bool:
-    v = mesh.vertices
-    return bool(np.isfinite(v).all() and np.ptp(v, axis=0).max() > 0 and mesh.n_triangles)
+    """Finite, with triangles of positive total area (the canonical frame needs it)."""
+    if not (np.isfinite(mesh.vertices).all() and mesh.n_triangles):
+        return False
+    return bool(face_areas(mesh.vertices, mesh.triangles).sum() > 0)
 
 
 def _not_run(name: str, level: int, record: dict) -> SaiFit:
@@ -224,7 +230,7 @@ def _fit_batch(specimens, settings: SaiSettings, dome, search: str, spring: bool
                                       settings.full_search_every,
                                       settings.closest_point, reverse, chunk, n_devices,
                                       settings.regularise_shape)
-        reg_args = (fit_batch, sol.positions, args[2])
+        reg_args = (fit_batch, sol.canonical, args[2])
         t2 = time.perf_counter()
         reg_compiled = run_reg.lower(*reg_args).compile()
         reg_compile = time.perf_counter() - t2
@@ -232,6 +238,7 @@ def _fit_batch(specimens, settings: SaiSettings, dome, search: str, spring: bool
         # The fit's result and histories are kept; a phase that fails leaves its NaN code.
         bad = after.result == int(RESULTS.nonfinite)
         sol = sol._replace(positions=after.positions, closest=after.closest,
+                           canonical=after.canonical,
                            result=jnp.where(bad, after.result, sol.result))
     seconds = (time.perf_counter() - t1 - reg_compile) / n
     record = {**record, "compile_seconds": t1 - t0 + reg_compile, "batch_size": n,
@@ -239,17 +246,25 @@ def _fit_batch(specimens, settings: SaiSettings, dome, search: str, spring: bool
               "regularise_beta": beta_reg, "reverse_samples": reverse,
               "reverse_weight": params.reverse_weight,
               "reverse_outward": bool(params.reverse_outward)}
-    centred = (sol.positions - batch.centre[:, None]) / batch.scale[:, None, None]
-    phi, metric = _angles(centred, jnp.asarray(dome.neighbours))
+    # Fits made in a reflected frame are turned into the proper frame (one axis reversed,
+    # nodes renumbered), so every SAI is read in a rotation frame of its model.
+    canonical = np.array(sol.canonical[:n], dtype=np.float64)
+    frames = []
+    for i, (_, m) in enumerate(specimens):
+        frame, axis = proper_frame(canonical_frame(m.vertices, m.triangles))
+        if axis is not None:
+            canonical[i, :, axis] *= -1.0
+            canonical[i] = canonical[i][mirror_nodes(settings.dome_level, axis)]
+        frames.append(frame)
+    phi, metric = _angles(jnp.asarray(canonical), jnp.asarray(dome.neighbours))
     fits = []
     for i, (name, _) in enumerate(specimens):
         steps = int(sol.steps[i])
-        positions = np.asarray(sol.positions[i])
-        scale = float(batch.scale[i])
         fits.append(SaiFit(
             name=name, level=settings.dome_level, phi=np.asarray(phi[i]),
-            metric=np.asarray(metric[i]), positions=positions, steps=steps,
-            result=RESULTS(int(sol.result[i])), scale=scale,
+            metric=np.asarray(metric[i]), positions=from_frame(canonical[i], frames[i]),
+            steps=steps, result=RESULTS(int(sol.result[i])), scale=frames[i].scale,
+            frame=frames[i],
             error_mean=np.asarray(sol.error_mean[i][:steps]),
             error_sum=np.asarray(sol.error_sum[i][:steps]),
             edge_variance=np.asarray(sol.edge_variance[i][:steps]),
@@ -335,7 +350,9 @@ def write_sai_outputs(fit: SaiFit, out_dir: str | Path, *, picture: bool = True)
         "cells": dome.cells, "phi": fit.phi, "metric": fit.metric, "positions": fit.positions,
         "error_mean": fit.error_mean, "error_sum": fit.error_sum,
         "edge_variance": fit.edge_variance, "edge_cv": fit.edge_cv, "steps": fit.steps,
-        "result": int(fit.result), "scale": fit.scale}, fit.params)
+        "result": int(fit.result), "scale": fit.scale, "frame_centre": fit.frame.centre,
+        "frame_axes": fit.frame.axes, "frame_spread": fit.frame.spread,
+        "frame_skewness": fit.frame.skewness}, fit.params)
     save_mesh(Mesh(fit.positions, faces), paths[1], vertex_colors=colors)
     save_mesh(Mesh(dome.sphere, faces), paths[2], vertex_colors=colors)
     if picture:

@@ -12,6 +12,7 @@ from fowljax.core._results import RESULTS
 from fowljax.core.closest import BOUNDED_CHUNK, spatial_order
 from fowljax.core.deform import DeformParams, deform, surface_model
 from fowljax.core.dome import simplex_mesh
+from fowljax.core.frame import canonical_frame, canonical_order, to_frame
 from fowljax.io import load_mesh
 
 SAI = load_settings().sai
@@ -37,15 +38,17 @@ def bunny(data_dir):
 
 def test_exact_search_matches_the_numpy_implementation_step_by_step(bunny):
     steps = 60
+    # Both in the model's canonical frame (the frame itself is checked in test_frame.py).
     sol = _fit(bunny.vertices, bunny.triangles, max_steps=steps, search="exact")
+    canonical = to_frame(bunny.vertices, canonical_frame(bunny.vertices, bunny.triangles))
     ref_positions, ref_errors, _ = numpy_reference()(
-        bunny.vertices, DOME.neighbours, DOME.sphere, alpha=SAI.alpha, beta=SAI.beta,
+        canonical, DOME.neighbours, DOME.sphere, alpha=SAI.alpha, beta=SAI.beta,
         gamma=SAI.gamma, damping=SAI.damping, spring_constant=SAI.spring_constant,
         distance_threshold=SAI.distance_threshold, steps=steps,
-        spring_tangential=SAI.spring_tangential)
+        spring_tangential=SAI.spring_tangential, normalise=False)
     assert int(sol.steps) == steps and int(sol.result) == RESULTS.max_steps_reached
     np.testing.assert_allclose(sol.error_mean, ref_errors, rtol=1e-9, atol=1e-12)
-    np.testing.assert_allclose(sol.positions, ref_positions, atol=1e-9 * 0.2)
+    np.testing.assert_allclose(sol.canonical, ref_positions, atol=1e-9)
 
 
 @pytest.fixture(scope="module")
@@ -93,11 +96,15 @@ def test_one_ring_near_sets_hold_each_vertex_and_its_edge_neighbours(bunny):
 
     model, overflow = surface_model(bunny.vertices, bunny.triangles, rings=1)
     assert not overflow
-    # The model stores the vertices in spatial order: row k is vertex order[k].
-    order = spatial_order(bunny.vertices, BOUNDED_CHUNK)
+    # The model stores the vertices in canonical, then spatial order: row k is vertex
+    # order[k], and maps back to it through the frame.
     v = bunny.vertices
-    np.testing.assert_allclose(np.asarray(model.points) * float(model.scale) + model.centre,
-                               v[order], atol=1e-9 * np.ptp(v))
+    first, _ = canonical_order(to_frame(v, canonical_frame(v, bunny.triangles)),
+                               bunny.triangles)
+    order = first[spatial_order(to_frame(v, canonical_frame(v, bunny.triangles))[first],
+                                BOUNDED_CHUNK)]
+    back = (np.asarray(model.points) * float(model.scale)) @ model.axes + model.centre
+    np.testing.assert_allclose(back, v[order], atol=1e-6 * np.ptp(v))
     ring = trimesh.Trimesh(v, bunny.triangles, process=False).vertex_neighbors
     m = len(v)
     for k in range(0, m, 97):
@@ -109,9 +116,8 @@ def test_edge_statistics_are_those_of_the_undirected_edges(bunny):
     # The first step records the enclosing sphere's edges: recompute them with numpy from the
     # undirected edge list (each node's three neighbours, every edge once).
     sol = _fit(bunny.vertices, bunny.triangles, max_steps=1)
-    v = bunny.vertices
-    scale = np.linalg.norm(np.ptp(v, axis=0))
-    radius = 1.02 * np.linalg.norm(v - v.mean(axis=0), axis=1).max() / scale
+    canonical = to_frame(bunny.vertices, canonical_frame(bunny.vertices, bunny.triangles))
+    radius = 1.02 * np.linalg.norm(canonical, axis=1).max()
     i = np.repeat(np.arange(len(DOME.neighbours)), 3)
     j = DOME.neighbours.reshape(-1)
     lengths = np.linalg.norm(DOME.sphere[i[i < j]] - DOME.sphere[j[i < j]], axis=1) * radius
@@ -143,7 +149,7 @@ def test_regularisation_phase_makes_the_fit_locally_regular_on_the_surface(max_h
     fit = jax.jit(deform, static_argnames=("max_steps",))(
         model, jnp.asarray(dome.sphere), jnp.asarray(dome.neighbours), params, max_steps=400)
     reg = jax.jit(regularise, static_argnames=("steps",))(
-        model, fit.positions, jnp.asarray(dome.neighbours), params, steps=300)
+        model, fit.canonical, jnp.asarray(dome.neighbours), params, steps=300)
     assert int(reg.steps) == 300 and int(reg.result) == RESULTS.max_steps_reached
     before = numpy_metric_deviation(np.asarray(fit.positions), dome.neighbours)
     after = numpy_metric_deviation(np.asarray(reg.positions), dome.neighbours)
@@ -208,8 +214,8 @@ def test_shape_constraint_leaves_no_needle_node():
     fit = jax.jit(deform, static_argnames=("max_steps",))(
         model, jnp.asarray(dome.sphere), nb, params, max_steps=1000)
     run = jax.jit(regularise, static_argnames=("steps", "shape_weight"))
-    plain = run(model, fit.positions, nb, params, steps=600)
-    shaped = run(model, fit.positions, nb, params, steps=600, shape_weight=0.3)
+    plain = run(model, fit.canonical, nb, params, steps=600)
+    shaped = run(model, fit.canonical, nb, params, steps=600, shape_weight=0.3)
 
     def needles(sol):
         node = simplex_angles(sol.positions, nb)

@@ -38,17 +38,30 @@ def test_batch_of_different_sizes_fits_every_specimen(finches):
         assert fit.ok and fit.positions.shape == (1280, 3) and np.isfinite(fit.positions).all()
         d = surface_distances(mesh.vertices, mesh.triangles, fit.positions)
         assert d.mean() / fit.scale < 0.005, name
-        assert fit.scale == pytest.approx(np.linalg.norm(np.ptp(mesh.vertices, axis=0)))
+        # The SAI's frame: a rotation to the principal axes, the diagonal measured in it.
+        axes = fit.frame.axes
+        np.testing.assert_allclose(axes @ axes.T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(axes) == pytest.approx(1.0)
+        local = (mesh.vertices - fit.frame.centre) @ axes.T
+        assert fit.scale == pytest.approx(np.linalg.norm(np.ptp(local, axis=0)))
+        assert np.all(np.diff(fit.frame.spread) <= 0)  # largest first
 
 
 def test_batch_equals_one_at_a_time(finches):
-    batch = fit_sais(finches, FAST)
+    # The same SAI alone and in a batch in another order, with the model's vertices and
+    # faces permuted: per-specimen arithmetic does not depend on the padding or the order.
+    _, mesh = finches[1]
+    rng = np.random.default_rng(8)
+    perm = rng.permutation(mesh.n_vertices)
+    permuted = Mesh(mesh.vertices[perm],
+                    np.argsort(perm)[mesh.triangles][rng.permutation(mesh.n_triangles)])
     alone = fit_sais(finches[1:2], FAST)[0]
-    # Padding to the batch's sizes changes XLA's evaluation order, and a node equidistant
-    # from two vertices may pick the other one: equal up to round-off, not bit for bit.
-    np.testing.assert_allclose(batch[1].positions, alone.positions, rtol=0,
-                               atol=1e-4 * alone.scale)
-    assert batch[1].steps == alone.steps
+    batch = fit_sais([finches[2], ("permuted", permuted), finches[0], finches[1]], FAST)
+    for fit in batch[1], batch[3]:
+        assert np.abs(fit.phi - alone.phi).max() <= 1e-6, fit.name
+        np.testing.assert_allclose(fit.positions, alone.positions, rtol=0,
+                                   atol=1e-9 * alone.scale)
+        assert fit.steps == alone.steps
 
 
 def test_chunked_batch_equals_one_vmap_over_all(finches):

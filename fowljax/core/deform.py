@@ -16,8 +16,10 @@ F_ext pulls each node to its closest model point, so a thin protrusion that no n
 closest to (a beak tip) is never reached; with ``reverse_samples`` model vertices each pulling
 its nearest node, it is.
 
-Everything runs in units of the model's bounding-box diagonal, centred on its barycentre, so
-one set of coefficients fits a 20 mm finch skull and a 200 mm bunny; positions are returned
+Everything runs in the model's canonical frame (:mod:`fowljax.core.frame`: centred on its
+surface's centroid, turned to its principal axes, in units of its bounding-box diagonal in
+those axes), so one set of coefficients fits a 20 mm finch skull and a 200 mm bunny, and a
+translated, rotated or rescaled copy of a model gets the same fit; positions are returned
 in the model's units, errors as fractions of the diagonal. :func:`deform` fits one model and
 is ``vmap``-able over a padded batch (:func:`stack_models`).
 """
@@ -37,6 +39,7 @@ from .closest import (BOUNDED_CHUNK, VertexFaces, _check_triangles, closest_poin
                       nearest_vertex_bounded, spatial_order, vertex_faces, with_sentinel)
 from ._safe import safe_div
 from ._vec import Vec3, dot3, norm3
+from .frame import canonical_frame, canonical_order, to_frame
 from .forces import external_force, internal_force, reverse_pull, shape_force, spring_force
 from .simplex import simplex_node_vec
 
@@ -82,7 +85,9 @@ class SurfaceModel(NamedTuple):
     spatial_order` (so the exact searches can skip far chunks); ``mask`` (m,) real vertices;
     ``near`` (m, K) each vertex's one- (and two-) ring (the thesis's near set), padded with m;
     ``triangles`` (f, 3), padding rows repeat a real face; ``faces`` (m, Kf) faces incident
-    to each vertex, padded with f; ``centre`` (3,) and ``scale`` () map back to model units.
+    to each vertex, padded with f; ``centre`` (3,), ``scale`` () and ``axes`` (3, 3) are the
+    model's canonical :class:`~fowljax.core.frame.Frame`: x = scale axes^T y + centre maps
+    back to model units.
     """
 
     points: Float[Array, "m 3"]
@@ -92,17 +97,20 @@ class SurfaceModel(NamedTuple):
     faces: Int[Array, "m Kf"]
     centre: Float[Array, "3"]
     scale: Float[Array, ""]
+    axes: Float[Array, "3 3"]
 
 
 class DeformSolution(NamedTuple):
-    """Result of :func:`deform`. ``positions`` (n, 3) and ``closest`` (n, 3) in model units;
-    ``steps`` taken; ``result`` a :class:`RESULTS` code; per step (first ``steps`` entries
+    """Result of :func:`deform`. ``positions`` (n, 3) and ``closest`` (n, 3) in model units,
+    ``canonical`` (n, 3) the positions in the model's canonical frame (the fit's own
+    coordinates, which :func:`regularise` continues from); ``steps`` taken; ``result`` a :class:`RESULTS` code; per step (first ``steps`` entries
     valid, in diagonal units): ``error_mean`` and ``error_sum`` of the node-to-closest-point
     distances (eq. 4.8), ``edge_variance`` and ``edge_cv`` (coefficient of variation) of the
     mesh's edge lengths."""
 
     positions: Array
     closest: Array
+    canonical: Array
     steps: Array
     result: Array
     error_mean: Array
@@ -115,22 +123,27 @@ def surface_model(vertices: np.ndarray, triangles: np.ndarray, *, n_points: int 
                   n_triangles: int | None = None, near_capacity: int | None = None,
                   face_capacity: int | None = None, rings: int = 2,
                   with_faces: bool = True) -> tuple[SurfaceModel, bool]:
-    """Prepare a model on the host: normalise, build the near sets (vertices up to ``rings``
-    edges away) and vertex-face lists, pad to ``n_points`` / ``n_triangles`` / the
+    """Prepare a model on the host: map it to its canonical frame
+    (:func:`~fowljax.core.frame.canonical_frame`, quantised, vertices and faces in
+    :func:`~fowljax.core.frame.canonical_order`), build the near sets (vertices up to
+    ``rings`` edges away) and vertex-face lists, pad to ``n_points`` / ``n_triangles`` / the
     capacities. Returns the model and an overflow flag (True if a given capacity was too
     small; the caller reallocates). ``with_faces=False`` leaves the vertex-face lists empty
     (one padding column): only ``closest_point="triangle"`` reads them. The vertices are
-    stored in :func:`~fowljax.core.closest.spatial_order` (the triangles renumbered)."""
+    stored in :func:`~fowljax.core.closest.spatial_order` (the triangles renumbered).
+    Raises ``ValueError`` for a surface of zero area."""
     v = np.asarray(vertices, dtype=np.float64)
     if v.ndim != 2 or v.shape[1] != 3:
         raise ValueError(f"vertices must be (m, 3), got {v.shape}")
     f = _check_triangles(triangles, len(v))
+    frame = canonical_frame(v, f)
+    v = to_frame(v, frame)
+    order, f = canonical_order(v, f)
+    v = v[order]
     order = spatial_order(v, BOUNDED_CHUNK)
     rank = np.empty(len(v), np.int64)
     rank[order] = np.arange(len(v))
     v, f = v[order], rank[f]
-    centre = v.mean(axis=0)
-    scale = float(np.linalg.norm(np.ptp(v, axis=0)))
     # The sets never change during a fit, so the default capacity is their largest size
     # (no slack for growth, unlike a neighbour list that is rebuilt).
     near = near_sets(f, len(v), rings=rings, capacity=near_capacity)
@@ -143,8 +156,8 @@ def surface_model(vertices: np.ndarray, triangles: np.ndarray, *, n_points: int 
         near = near._replace(idx=near.idx[:, : near.count.max()])
     if face_capacity is None:
         faces = faces._replace(idx=faces.idx[:, : max(1, faces.count.max())])
-    model = SurfaceModel((v - centre) / scale, np.ones(len(v), bool), near.idx,
-                         f.astype(np.int32), faces.idx, centre, np.float64(scale))
+    model = SurfaceModel(v, np.ones(len(v), bool), near.idx, f.astype(np.int32), faces.idx,
+                         frame.centre, np.float64(frame.scale), frame.axes)
     return _padded(model, n_points, n_triangles), bool(near.overflow or faces.overflow)
 
 
@@ -172,7 +185,7 @@ def _padded(model: SurfaceModel, n_points: int | None, n_triangles: int | None,
     return SurfaceModel(points, np.arange(n_points) < m,
                         table(model.near, m, n_points, near_capacity), tri,
                         table(model.faces, nf, n_triangles, face_capacity),
-                        model.centre, model.scale)
+                        model.centre, model.scale, model.axes)
 
 
 def stack_models(meshes: list[tuple[np.ndarray, np.ndarray]], *, rings: int = 2,
@@ -261,7 +274,8 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
     by eq. 4.7 (see the module docstring). ``search`` is ``"exact"`` (a full nearest-vertex
     search every step, the thesis's conventional method) or ``"fast"`` (4.7.2);
     ``closest_point`` is ``"vertex"`` (the thesis) or ``"triangle"``. ``initial`` (n, 3,
-    model units): start from these positions (at rest) instead of the enclosing sphere.
+    the model's canonical frame, as :attr:`DeformSolution.canonical`): start from these
+    positions (at rest) instead of the enclosing sphere.
     ``reverse_samples`` > 0 adds ``params.reverse_weight`` times :func:`reverse_force`
     from that many model vertices (:func:`reverse_samples_of`) to F_ext; their nearest
     nodes come from an exact search at every full search and, between, from a search of
@@ -282,7 +296,7 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
     points_t = with_sentinel(points)
     near = jnp.minimum(model.near, m_pad)
     radius = 1.02 * jnp.sqrt(jnp.max(jnp.where(mask, jnp.sum(points**2, axis=1), 0.0)))
-    p0 = (sphere * radius).T if initial is None else ((initial - model.centre) / model.scale).T
+    p0 = (sphere * radius).T if initial is None else initial.T
     p0 = p0.astype(points.dtype)
     n_nodes = sphere.shape[0]
     nb = [neighbours[:, j] for j in range(3)]
@@ -375,10 +389,13 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
         return s._replace(nearest=full_search(s.p, nearest))
 
     final = jax.lax.while_loop(lambda s: ~s.done & (s.step < max_steps), epoch, init)
-    scale, centre = model.scale, model.centre
     m = _closest_points(model, final.p, final.nearest, closest_point)
+
+    def to_model(y):  # x = scale axes^T y + centre
+        return (y.T * model.scale) @ model.axes + model.centre
+
     return DeformSolution(
-        positions=final.p.T * scale + centre, closest=m.T * scale + centre, steps=final.step,
+        positions=to_model(final.p), closest=to_model(m), canonical=final.p.T, steps=final.step,
         result=final.result, error_mean=final.error_mean, error_sum=final.error_sum,
         edge_variance=final.edge_variance, edge_cv=final.edge_cv)
 
@@ -389,7 +406,7 @@ def regularise(model: SurfaceModel, positions: Float[Array, "n 3"],
                closest_point: str = "vertex", reverse_samples: int = 0,
                shape_weight: float = 0.0) -> DeformSolution:
     """A final regularisation phase after a fit (beyond the thesis): ``steps`` steps of eq.
-    4.7 from the fitted ``positions`` (model units) with the spring force off (gamma = 0),
+    4.7 from the fitted ``positions`` (the canonical frame, :attr:`DeformSolution.canonical`) with the spring force off (gamma = 0),
     the internal force at ``beta`` and no stop rule.
 
     F_int = G - Q (eq. 4.5) lies in the plane of a node's neighbours and F_ext (eq. 4.3) along

@@ -5,8 +5,13 @@ Arrays: ``level`` (dome level), ``sphere`` (n, 3) node positions on the unit sph
 with -1), ``phi`` (n,) simplex angles, ``positions`` (n, 3) fitted nodes in the model's units,
 ``metric`` (n, 3) metric parameters, the per-step diagnostics ``error_mean``, ``error_sum``,
 ``edge_variance``, ``edge_cv`` (first ``steps`` entries; lengths in units of ``scale``, the
-model's bounding-box diagonal), the scalars ``steps``, ``result``, ``scale``, and
-``params``: the settings used, as a JSON string. ``format_version`` is 1.
+model's bounding-box diagonal in its canonical frame), the scalars ``steps``, ``result``,
+``scale``, the canonical frame the SAI is read in (:class:`fowljax.core.frame.Frame`, a
+rotation: node s looks along ``frame_axes.T @ s`` of the model): ``frame_centre`` (3,),
+``frame_axes`` (3, 3), ``frame_spread`` (3,), ``frame_skewness`` (3,), and ``params``: the
+settings used, as a JSON string. ``format_version`` is 2. Version 1 files (no frame: the
+SAI read in the model's own axes) are read with ``frame_axes`` the identity and
+``frame_centre`` the mean of ``positions``.
 """
 
 from __future__ import annotations
@@ -24,9 +29,11 @@ from .files import write_bytes_atomic
 
 __all__ = ["SAI_FORMAT_VERSION", "SAI_ARRAYS", "save_sai", "load_sai", "SaiFileError"]
 
-SAI_FORMAT_VERSION = 1
+SAI_FORMAT_VERSION = 2
 SAI_ARRAYS = ("level", "sphere", "neighbours", "cells", "phi", "metric", "positions",
-              "error_mean", "error_sum", "edge_variance", "edge_cv", "steps", "result", "scale")
+              "error_mean", "error_sum", "edge_variance", "edge_cv", "steps", "result", "scale",
+              "frame_centre", "frame_axes", "frame_spread", "frame_skewness")
+_FRAME_ARRAYS = SAI_ARRAYS[-4:]
 
 
 class SaiFileError(FowljaxError, ValueError):
@@ -55,11 +62,20 @@ def load_sai(path: str | os.PathLike) -> dict:
         raise SaiFileError(f"{p}: SAI file not found") from None
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
         raise SaiFileError(f"{p}: not a readable SAI file: {exc}") from None
-    missing = [k for k in (*SAI_ARRAYS, "params", "format_version") if k not in contents]
+    if "format_version" not in contents:
+        raise SaiFileError(f"{p}: SAI file lacks format_version")
+    version = int(contents["format_version"])
+    if version not in (1, SAI_FORMAT_VERSION):
+        raise SaiFileError(f"{p}: SAI format version {version}, this fowljax reads 1 and "
+                           f"{SAI_FORMAT_VERSION}")
+    required = SAI_ARRAYS if version == SAI_FORMAT_VERSION else SAI_ARRAYS[:-4]
+    missing = [k for k in (*required, "params") if k not in contents]
     if missing:
         raise SaiFileError(f"{p}: SAI file lacks {', '.join(missing)}")
-    if int(contents["format_version"]) != SAI_FORMAT_VERSION:
-        raise SaiFileError(f"{p}: SAI format version {int(contents['format_version'])}, "
-                           f"this fowljax reads {SAI_FORMAT_VERSION}")
+    if version == 1:
+        positions = np.asarray(contents["positions"], np.float64).reshape(-1, 3)
+        contents.update(frame_centre=positions.mean(axis=0) if len(positions) else np.zeros(3),
+                        frame_axes=np.eye(3), frame_spread=np.full(3, np.nan),
+                        frame_skewness=np.full(3, np.nan))
     contents["params"] = json.loads(str(contents["params"]))
     return contents
