@@ -1,7 +1,11 @@
 """The ``fowljax`` command line: argument parsing only; the work is in the pipelines.
 
-Exit codes: 0 ok, 1 a data or configuration error (one line on stderr; the traceback only
-with ``--debug``), 2 a usage error (argparse), 130 interrupted.
+Exit codes, the same for every command: 0 the outputs are written and usable; 1 a data or
+configuration error (one line on stderr naming the file; the traceback only with
+``--debug``; what could be finished is still written); 2 a usage error (argparse);
+3 (:data:`EXIT_FLAGGED`) the outputs are written but flagged: a fit or reconstruction that
+did not converge, or a result built on one (each named on stderr and in the status columns);
+130 interrupted.
 """
 
 from __future__ import annotations
@@ -16,7 +20,16 @@ from pathlib import Path
 
 from .errors import FowljaxError
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "EXIT_OK", "EXIT_ERROR", "EXIT_FLAGGED"]
+
+EXIT_OK, EXIT_ERROR, EXIT_FLAGGED = 0, 1, 3
+
+
+def _exit_code(failed: int, flagged) -> int:
+    """1 if anything failed, else 3 if anything is flagged (each printed), else 0."""
+    for reason in flagged:
+        print(f"fowljax: flagged: {reason}", file=sys.stderr)
+    return EXIT_ERROR if failed else EXIT_FLAGGED if flagged else EXIT_OK
 
 
 def _cmd_cohort(args) -> int:
@@ -101,6 +114,7 @@ def _cmd_sai(args) -> int:
     import dataclasses
 
     from .config import load_settings
+    from .io import write_csv
     from .sai import fit_sais, write_sai_outputs
 
     settings = load_settings(args.config).sai
@@ -109,17 +123,27 @@ def _cmd_sai(args) -> int:
     specimens, failed = _load_meshes(args)
     if not specimens:
         return 1
+    flagged, rows = [], []
     for fit in fit_sais(specimens, settings, method=args.method):
+        rows.append({"name": fit.name, "status": fit.status, "result": fit.result.name,
+                     "steps": fit.steps,
+                     "error_mean": float(fit.error_mean[-1]) if fit.steps else "",
+                     "edge_cv": float(fit.edge_cv[-1]) if fit.steps else ""})
         if fit.ok:
-            write_sai_outputs(fit, args.output)
+            write_sai_outputs(fit, args.output, picture=not args.no_pictures)
             print(f"{fit.name}: {fit.steps} steps, {fit.result.message}; mean distance "
                   f"{100 * fit.error_mean[-1]:.3f} % of the diagonal, edge CV "
                   f"{fit.edge_cv[-1]:.3f}")
+            if fit.status != "converged":
+                flagged.append(f"{fit.name}: SAI fit {fit.result.message}")
         else:
             print(f"fowljax: error: {fit.name}: SAI fit failed: {fit.result.message}",
                   file=sys.stderr)
             failed += 1
-    return 1 if failed else 0
+    Path(args.output).mkdir(parents=True, exist_ok=True)
+    write_csv(Path(args.output) / "sai.csv", rows,
+              ["name", "status", "result", "steps", "error_mean", "edge_cv"])
+    return _exit_code(failed, flagged)
 
 
 def _cmd_profile(args) -> int:
@@ -223,7 +247,8 @@ def _cmd_reconstruct(args) -> int:
                            settings=load_settings(args.config).inverse, picture=args.picture)
     print(f"{rec.method}: {rec.steps} steps, {rec.result.message}; simplex-angle RMS "
           f"{rec.phi_rms:.3g} rad, metric RMS {rec.metric_rms:.3g}; wrote {args.output}")
-    return 0 if rec.converged else 1
+    return _exit_code(0, [] if rec.converged else
+                      [f"{args.output}: reconstruction {rec.result.message}"])
 
 
 def _cmd_match(args) -> int:
@@ -238,9 +263,10 @@ def _cmd_match(args) -> int:
     else:
         r = np.asarray(result["rotation"])
         angle = np.degrees(np.arccos(np.clip((np.trace(r) - 1) / 2, -1, 1)))
-        print(f"distance {result['distance']:.5g} rad (mean |phi_A - phi_B|), rotation "
-              f"{angle:.2f} degrees{', mirrored' if result['mirrored'] else ''}")
-    return 0
+        print(f"distance {result['distance']:.5g} rad (mean |phi_A - phi_B|); B is A turned "
+              f"by {angle:.2f} degrees{', mirrored' if result['mirrored'] else ''}, scaled "
+              f"by {result['scale_ratio']:.4g}")
+    return _exit_code(0, [f"{p}: SAI fit did not converge" for p in result["unconverged"]])
 
 
 def _cmd_interpolate(args) -> int:
@@ -253,7 +279,9 @@ def _cmd_interpolate(args) -> int:
                                    picture=args.picture)
     print(f"s = {args.s:g}: match distance {match['distance']:.4g}; {rec.method} "
           f"reconstruction {rec.result.message}; wrote {args.output}")
-    return 0
+    return _exit_code(0, [f"{p}: SAI fit did not converge" for p in match["unconverged"]]
+                      + ([] if rec.converged else
+                         [f"{args.output}: reconstruction {rec.result.message}"]))
 
 
 def _cmd_compare(args) -> int:
@@ -282,7 +310,7 @@ def _cmd_compare(args) -> int:
         print(f"{len(result.skipped)} unreadable SAI file(s) skipped: "
               + ", ".join(Path(f.path).name for f in result.skipped))
     print(f"wrote {len(result.files)} files to {args.output}")
-    return 1 if result.skipped else 0
+    return _exit_code(len(result.skipped), result.flagged)
 
 
 def _cmd_run(args) -> int:
@@ -296,7 +324,7 @@ def _cmd_run(args) -> int:
                   group_by=args.group_by, seed=args.seed, cohort_spec=args.cohort_spec,
                   scan=args.scan, stages=stages, redo=redo,
                   progress=args.progress)
-    return 1 if summary.failures else 0
+    return _exit_code(len(summary.failures), [f"{f.path}: {f.reason}" for f in summary.flagged])
 
 
 def _add_config(p: argparse.ArgumentParser) -> None:
@@ -334,8 +362,11 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Fit the deformable 2-simplex mesh onto every mesh (one "
                                    "batched call) and write NAME.sai.npz, NAME.fit.ply, "
                                    "NAME.sai.ply (sphere coloured by simplex angle: red "
-                                   "convex, blue concave) and NAME.sai.png.")
+                                   "convex, blue concave), NAME.sai.png and sai.csv (a "
+                                   "status per mesh). Exit code 3: a fit did not converge.")
     p.add_argument("meshes", nargs="+", type=Path, metavar="MESH")
+    p.add_argument("--no-pictures", action="store_true",
+                   help="skip the NAME.sai.png pictures (the slowest output)")
     p.add_argument("-o", "--output", required=True, type=Path, metavar="DIR")
     p.add_argument("--level", type=int, default=None, choices=range(7),
                    help="dome subdivision level (default: the config's, 4 = 5120 nodes)")

@@ -38,6 +38,7 @@ from .cluster import ClusterResult, cluster_features, cluster_options, groups_fo
 from .cluster import write_cluster_outputs
 from .cohort import LoadFailure, read_groups_csv
 from .config import InverseSettings, SectionSettings, load_settings
+from .core._results import RESULTS
 from .core.match import resample_sai
 from .errors import CohortError, SkippedSpecimenWarning
 from .io import write_bytes_atomic, write_csv
@@ -71,6 +72,15 @@ class CompareResult:
     mirror: bool
     files: list[Path]
     skipped: tuple[LoadFailure, ...] = ()
+    unconverged: tuple[str, ...] = ()
+
+    @property
+    def flagged(self) -> tuple[str, ...]:
+        """What makes the comparison's outputs flagged: input SAIs whose fits did not
+        converge (``unconverged``), and typical shapes whose solve did not."""
+        return (*(f"SAI {n}: fit did not converge" for n in self.unconverged),
+                *(f"typical shape of {g}: {t['result']}" for g, t in self.typical.items()
+                  if t["result"] != "successful"))
 
     @property
     def n_pairs(self) -> int:
@@ -82,7 +92,8 @@ class CompareResult:
                                         "loo_accuracy": self.by_distance.loo_accuracy},
                           "vectors": {"ari": self.by_vector.ari,
                                       "loo_accuracy": self.by_vector.loo_accuracy}},
-                "medoid": self.names[self.medoid], "typical": self.typical}
+                "medoid": self.names[self.medoid], "typical": self.typical,
+                "flagged": list(self.flagged)}
 
 
 def compare_sais(sais: Sequence[tuple[str, Mapping]], groups: Sequence[str],
@@ -141,17 +152,23 @@ def compare_sais(sais: Sequence[tuple[str, Mapping]], groups: Sequence[str],
         mean = matched[members].mean(axis=0)  # eq. 4.11 over the group
         scale = float(np.mean([float(sais[i][1]["scale"]) for i in members]))
         rec = reconstruct(mean, level, settings=inverse, scale=scale)
+        shapes[group] = {"members": len(members), "result": rec.result.name,
+                         "steps": rec.steps, "phi_rms": rec.phi_rms}
+        update(group)
+        if not np.isfinite(rec.positions).all():  # never written as a mesh
+            shapes[group]["result"] = RESULTS.nonfinite.name
+            continue
         path = out / "typical" / f"{group}.ply"
         path.parent.mkdir(parents=True, exist_ok=True)
         save_reconstruction(rec.positions, level, path, phi=mean,
                             picture=path.with_suffix(".png"),
                             title=f"{group}: typical shape ({len(members)} SAIs)")
         files += [path, path.with_suffix(".png")]
-        shapes[group] = {"members": len(members), "result": rec.result.name,
-                         "steps": rec.steps, "phi_rms": rec.phi_rms}
-        update(group)
+    unconverged = tuple(n for n, sai in sais
+                        if int(sai["result"]) != int(RESULTS.successful))
     return CompareResult(tuple(names), tuple(groups), level, dist, trans, medoid, matched,
-                         by_distance, by_vector, shapes, bool(mirror), files)
+                         by_distance, by_vector, shapes, bool(mirror), files,
+                         unconverged=unconverged)
 
 
 @functools.partial(jax.jit, static_argnums=2)

@@ -137,6 +137,7 @@ class SaiSettings:
     distance_threshold: float = setting(lo=0.0, lo_open=True)
     max_steps: int = setting(lo=1, hi=1_000_000)
     stop_error: float = setting(lo=0.0)
+    stall_tolerance: float = setting(lo=0.0, hi=1.0)
     full_search_every: int = setting(lo=1, hi=1_000_000)
     closest_point: str = setting(choices=("vertex", "triangle"))
     search: str = setting(choices=("exact", "fast"))
@@ -157,6 +158,8 @@ class InverseSettings:
     method: str = setting(choices=("thesis", "least_squares"))
     max_steps: int = setting(lo=1, hi=1_000_000)
     tolerance: float = setting(lo=0.0, lo_open=True)
+    stall_tolerance: float = setting(lo=0.0, hi=1.0)
+    stall_steps: int = setting(lo=1, hi=1_000_000)
     start: str = setting(choices=("dome", "thesis"))
 
 

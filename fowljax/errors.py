@@ -58,6 +58,10 @@ class FaceIndexError(MeshError):
     """Some face indices are negative or not less than the number of vertices."""
 
 
+class NonFiniteResultError(FowljaxError, ValueError):
+    """A result (a reconstructed shape, a fitted mesh) is not finite: it is not written."""
+
+
 class MeshRepairWarning(FowljaxWarning):
     """Faces were removed from a mesh at load time (degenerate or duplicate)."""
 

@@ -53,12 +53,14 @@ class StageError(FowljaxError):
 
 @dataclasses.dataclass(frozen=True)
 class RunSummary:
-    """What a run did: the cohort, where it wrote, per-stage timings (s) and failures."""
+    """What a run did: the cohort, where it wrote, per-stage timings (s), failures (no
+    result) and flagged results (written, but e.g. not converged)."""
 
     cohort: Cohort
     out_dir: Path
     timings: dict[str, float]
     failures: tuple[LoadFailure, ...]
+    flagged: tuple[LoadFailure, ...] = ()
 
 
 def cohort_table(cohort: Cohort) -> list[dict]:
@@ -97,11 +99,15 @@ class _Context:
     stages: dict = dataclasses.field(default_factory=dict)    # stage -> counts
     diagnostics: dict = dataclasses.field(default_factory=dict)  # specimen -> stage -> info
     failures: list = dataclasses.field(default_factory=list)
+    flagged: list = dataclasses.field(default_factory=list)
     record: dict = dataclasses.field(default_factory=dict)
 
     def fail(self, name: str, stage: str, reason: str) -> None:
         self.failures.append(LoadFailure(name, f"{stage}: {reason}"))
         self.log(f"  FAILED {name}: {stage}: {reason}")
+
+    def flag(self, name: str, stage: str, reason: str) -> None:
+        self.flagged.append(LoadFailure(name, f"{stage}: {reason}"))
 
     def note(self, name: str, stage: str, info: dict) -> None:
         self.diagnostics.setdefault(name, {})[stage] = info
@@ -161,7 +167,12 @@ def run(settings: Settings, out_dir: str | os.PathLike = "results", *,
         log(f"{len(ctx.failures)} failure(s):")
         for f in ctx.failures:
             log(f"  {f.path}: {f.reason}")
-    return RunSummary(ctx.cohort, out, dict(ctx.timings), tuple(ctx.failures))
+    if ctx.flagged:
+        log(f"{len(ctx.flagged)} flagged result(s) (written, see run.json):")
+        for f in ctx.flagged:
+            log(f"  {f.path}: {f.reason}")
+    return RunSummary(ctx.cohort, out, dict(ctx.timings), tuple(ctx.failures),
+                      tuple(ctx.flagged))
 
 
 def _versions() -> dict:
@@ -201,7 +212,8 @@ def _write_record(ctx: _Context) -> None:
               "device": [str(d) for d in jax.devices()],
               "timings_s": {k: round(v, 3) for k, v in ctx.timings.items()},
               "stages": ctx.stages, "specimens": ctx.diagnostics,
-              "failures": [{"specimen": f.path, "reason": f.reason} for f in ctx.failures]}
+              "failures": [{"specimen": f.path, "reason": f.reason} for f in ctx.failures],
+              "flagged": [{"specimen": f.path, "reason": f.reason} for f in ctx.flagged]}
     write_bytes_atomic(ctx.out / "run.json",
                        json.dumps(record, indent=1, default=_json_default).encode())
 
@@ -486,7 +498,7 @@ def _stage_sai(ctx: _Context) -> None:
         for start in range(0, len(todo), size):
             chunk = todo[start:start + size]
             for fit in fit_sais([(s.name, s.mesh) for s in chunk], settings):
-                info = {"result": fit.result.name, "steps": fit.steps,
+                info = {"status": fit.status, "result": fit.result.name, "steps": fit.steps,
                         "error_mean": float(fit.error_mean[-1]) if fit.steps else None,
                         "edge_cv": float(fit.edge_cv[-1]) if fit.steps else None,
                         "seconds": round(fit.seconds, 3)}
@@ -501,8 +513,11 @@ def _stage_sai(ctx: _Context) -> None:
                 bar.update(fit.name, failed=not fit.ok)
     rows = [{"name": name, **ctx.diagnostics.get(name, {}).get("sai", {})}
             for name in (s.name for s in specimens)]
+    for row in rows:
+        if row.get("status") == "not converged":
+            ctx.flag(row["name"], "sai", "SAI fit did not converge within the step limit")
     write_csv(ctx.out / "sai.csv", rows,
-              ["name", "result", "steps", "error_mean", "edge_cv", "seconds"])
+              ["name", "status", "result", "steps", "error_mean", "edge_cv", "seconds"])
     groups = dict(zip(ctx.cohort.names, ctx.cohort.groups))
     done = [s.name for s in specimens if store.done(s.name, keys[s.name])]
     if done:
@@ -546,6 +561,8 @@ def _stage_compare(ctx: _Context) -> None:
         manifest = store.commit("compare", key, result.files, result.info())
     ctx.record["compare"] = manifest["info"]
     ctx.stages["compare"] = {"done": int(not reused), "reused": int(reused), "failed": 0}
+    for reason in manifest["info"].get("flagged", []):
+        ctx.flag("compare", "compare", reason)
     for what, t in manifest["info"]["trees"].items():
         ctx.log(f"compare: SAI {what:<10} ARI {t['ari']:.3f}, leave-one-out accuracy "
                 f"{t['loo_accuracy']:.3f}")

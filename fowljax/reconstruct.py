@@ -10,11 +10,11 @@ recorded in the SAI file (the fitted model's), in the gauge's orientation.
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import itertools
 import os
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import jax.numpy as jnp
@@ -25,8 +25,9 @@ from .core._results import RESULTS
 from .core.dome import cell_triangles, simplex_mesh
 from .core.interpolate import interpolate_sais, mean_sai
 from .core.inverse import inverse_map
-from .core.match import match_sais
+from .core.match import MIRROR, match_sais
 from .io import save_mesh
+from .errors import NonFiniteResultError
 from .io.saifile import SaiFileError, load_sai
 from .mesh import Mesh
 
@@ -35,7 +36,7 @@ __all__ = ["Reconstruction", "read_sai", "reconstruct", "reconstruct_file", "mat
            "FRAMES", "save_reconstruction"]
 
 
-@dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True)
 class Reconstruction:
     """A shape from simplex angles: ``positions`` (n, 3), ``level``, ``method``, ``result``
     (:class:`RESULTS`), ``steps``, ``phi_rms`` and ``metric_rms`` (residuals at the
@@ -72,6 +73,18 @@ def read_sai(path: str | os.PathLike) -> dict:
         raise SaiFileError(f"{path}: phi has {int((~np.isfinite(phi)).sum())} non-finite values")
     if not np.array_equal(np.asarray(sai["neighbours"]), dome.neighbours):
         raise SaiFileError(f"{path}: neighbours differ from the level-{level} dome's")
+    scale = float(np.asarray(sai["scale"]))
+    if not (np.isfinite(scale) and scale > 0):
+        raise SaiFileError(f"{path}: scale is {scale}; the model's size must be a positive "
+                           "finite length")
+    axes = np.asarray(sai["frame_axes"], np.float64)
+    centre = np.asarray(sai["frame_centre"], np.float64)
+    if (axes.shape != (3, 3) or centre.shape != (3,) or not np.isfinite(axes).all()
+            or not np.isfinite(centre).all()
+            or not np.allclose(axes @ axes.T, np.eye(3), atol=1e-6)
+            or np.linalg.det(axes) < 0):
+        raise SaiFileError(f"{path}: frame_axes is not a rotation or frame_centre is not a "
+                           "finite 3-vector")
     sai["phi"] = phi
     return sai
 
@@ -99,6 +112,9 @@ def reconstruct(phi: np.ndarray, level: int, *, settings: InverseSettings | None
         steps = kwargs.pop("max_steps", 10 if kwargs["start"] == "thesis" else 100)
     else:
         steps = kwargs.pop("max_steps", s.max_steps)
+    if method == "thesis" or kwargs["start"] == "thesis":
+        kwargs.setdefault("stall_tolerance", s.stall_tolerance)
+        kwargs.setdefault("stall_steps", s.stall_steps)
     t0 = time.perf_counter()
     sol = inverse_map(jnp.asarray(phi), level, None if metric is None else jnp.asarray(metric),
                       method=method, max_steps=steps, tolerance=s.tolerance, **kwargs)
@@ -115,9 +131,14 @@ def save_reconstruction(positions: np.ndarray, level: int, path: str | os.PathLi
                         phi: np.ndarray | None = None, picture: str | os.PathLike | None = None,
                         title: str = "") -> Path:
     """Write the nodes as a triangle mesh (the dome's cells fanned into triangles) to
-    ``path`` (PLY or STL; PLY coloured by ``phi`` if given) and, with ``picture``, a PNG."""
+    ``path`` (PLY or STL; PLY coloured by ``phi`` if given) and, with ``picture``, a PNG.
+    Non-finite positions are never written (:class:`~fowljax.errors.NonFiniteResultError`)."""
     from .sai import angle_colors
 
+    bad = int((~np.isfinite(np.asarray(positions, dtype=np.float64))).any(axis=-1).sum())
+    if bad:
+        raise NonFiniteResultError(f"{path}: not written: {bad} reconstructed nodes are not "
+                                   "finite")
     faces = cell_triangles(simplex_mesh(level).cells)
     mesh = Mesh(np.asarray(positions, dtype=np.float64), faces)
     colors = None if phi is None or Path(path).suffix.lower() != ".ply" else angle_colors(phi)
@@ -152,27 +173,41 @@ def reconstruct_file(path: str | os.PathLike, out: str | os.PathLike, *,
                      method: str | None = None, settings: InverseSettings | None = None,
                      picture: bool = False, **kwargs) -> Reconstruction:
     """``fowljax reconstruct A.sai.npz -o A.rec.ply [--method thesis|least_squares]``:
-    reconstruct from the file's simplex angles alone, at the fitted model's scale, write
+    reconstruct from the file's simplex angles alone, at the fitted model's scale, placed in
+    the fitted model's pose (through the file's frame: x = axes^T y + centre), write
     ``out`` (and ``out`` with suffix ``.png`` if ``picture``)."""
     sai = read_sai(path)
     rec = reconstruct(sai["phi"], int(sai["level"]), settings=settings, method=method,
                       scale=float(sai["scale"]), **kwargs)
+    rec = dataclasses.replace(rec, positions=rec.positions @ np.asarray(sai["frame_axes"])
+                              + np.asarray(sai["frame_centre"]))
     png = Path(out).with_suffix(".png") if picture else None
     save_reconstruction(rec.positions, rec.level, out, phi=sai["phi"], picture=png,
                         title=f"{Path(path).name}: {rec.method}")
     return rec
 
 
-def match_result(sol) -> dict:
-    """A :class:`~fowljax.core.match.MatchSolution` (one pair) as a JSON-ready dict:
-    ``distance`` (mean |phi_A - phi_B(T s)|, rad), ``rotation`` (3 x 3 proper),
-    ``transform`` (3 x 3, T = rotation @ diag(-1, 1, 1) when ``mirrored``), ``mirrored``,
-    ``node`` and ``order`` (A's node 0 went to B's ``node``, neighbours shifted by
-    ``order``), ``candidate_distance`` (before refinement), ``smoothed_distance`` (relative,
-    on smoothed SAIs), ``refinement`` (result)."""
-    return {"distance": float(sol.distance), "rotation": np.asarray(sol.rotation).tolist(),
-            "transform": np.asarray(sol.transform).tolist(), "mirrored": bool(sol.mirrored),
-            "node": int(sol.node), "order": int(sol.order),
+def match_result(sol, axes_a=None, axes_b=None, scale_a: float = 1.0,
+                 scale_b: float = 1.0) -> dict:
+    """A :class:`~fowljax.core.match.MatchSolution` (one pair) as a JSON-ready dict.
+
+    On the sphere: ``distance`` (mean |phi_A - phi_B(T s)|, rad), ``sphere_transform`` T
+    (3 x 3, phi_A(s) ~ phi_B(T s); det -1 when ``mirrored``), ``node`` and ``order`` (A's
+    node 0 went to B's ``node``, neighbours shifted by ``order``), ``candidate_distance``
+    (before refinement), ``smoothed_distance`` (relative, on smoothed SAIs), ``refinement``
+    (result). Between the models, read through their SAI frames' axes (rows; default the
+    identity): ``transform`` Q = axes_B^T T axes_A, the orthogonal map that turns model A
+    onto model B about their centroids, ``rotation`` its proper part (Q diag(-1, 1, 1) when
+    mirrored), ``scale_ratio`` B's size over A's."""
+    eye = np.eye(3)
+    a = eye if axes_a is None else np.asarray(axes_a, np.float64)
+    b = eye if axes_b is None else np.asarray(axes_b, np.float64)
+    t = np.asarray(sol.transform, np.float64)
+    q = b.T @ t @ a
+    mirrored = bool(sol.mirrored)
+    return {"distance": float(sol.distance), "rotation": (q @ MIRROR if mirrored else q).tolist(),
+            "transform": q.tolist(), "mirrored": mirrored, "scale_ratio": scale_b / scale_a,
+            "sphere_transform": t.tolist(), "node": int(sol.node), "order": int(sol.order),
             "candidate_distance": float(sol.candidate_distance),
             "smoothed_distance": float(sol.smoothed_distance),
             "refinement": RESULTS(int(sol.result)).name}
@@ -181,13 +216,21 @@ def match_result(sol) -> dict:
 def match_files(a: str | os.PathLike, b: str | os.PathLike, *, mirror: bool = False,
                 **kwargs) -> dict:
     """``fowljax match A.sai.npz B.sai.npz [--mirror] [--json]``: :func:`match_result` of
-    :func:`~fowljax.core.match.match_sais` (``kwargs`` go there)."""
+    :func:`~fowljax.core.match.match_sais` (``kwargs`` go there), with the models' map
+    read through the files' frames, and ``unconverged``: the inputs whose fit did not
+    converge."""
     sa, sb = read_sai(a), read_sai(b)
     if int(sa["level"]) != int(sb["level"]):
         raise SaiFileError(f"{a} (level {int(sa['level'])}) and {b} (level "
                            f"{int(sb['level'])}) are on different domes")
     sol = match_sais(sa["phi"], sb["phi"], int(sa["level"]), mirror=mirror, **kwargs)
-    return match_result(sol)
+    return {**match_result(sol, sa["frame_axes"], sb["frame_axes"], float(sa["scale"]),
+                           float(sb["scale"])), "unconverged": _unconverged((a, sa), (b, sb))}
+
+
+def _unconverged(*files) -> list[str]:
+    """The paths among ``(path, sai)`` whose fit did not converge (a flagged input)."""
+    return [str(p) for p, sai in files if int(sai["result"]) != int(RESULTS.successful)]
 
 
 def match_all(phis, level: int, *, mirror: bool = False, batch: int = 24,
@@ -234,7 +277,7 @@ def interpolate(phi_a: np.ndarray, phi_b: np.ndarray, level: int, s, *, mirror: 
         raise ValueError(f"frame must be one of {FRAMES}, got {frame!r}")
     if match is None:
         match = match_result(match_sais(phi_a, phi_b, level, mirror=mirror))
-    t = jnp.asarray(match["transform"])
+    t = jnp.asarray(match["sphere_transform"])
     a, b = jnp.asarray(phi_a), jnp.asarray(phi_b)
     s = np.asarray(s, dtype=float)
     in_a = np.asarray(interpolate_sais(a, b, t, s, level))
@@ -257,6 +300,7 @@ def interpolate_files(a: str | os.PathLike, b: str | os.PathLike, s: float,
     if int(sb["level"]) != level:
         raise SaiFileError(f"{a} and {b} are on different domes")
     phi_c, match = interpolate(sa["phi"], sb["phi"], level, s, mirror=mirror)
+    match = {**match, "unconverged": _unconverged((a, sa), (b, sb))}
     scale = (1.0 - s) * float(sa["scale"]) + s * float(sb["scale"])
     rec = reconstruct(phi_c, level, settings=settings, method=method, scale=scale, **kwargs)
     png = Path(out).with_suffix(".png") if picture else None

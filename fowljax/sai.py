@@ -73,7 +73,17 @@ class SaiFit:
 
     @property
     def ok(self) -> bool:
-        return self.result in (RESULTS.successful, RESULTS.max_steps_reached)
+        """The fit has a finite SAI to write (converged or not)."""
+        return (self.result in (RESULTS.successful, RESULTS.max_steps_reached)
+                and bool(np.isfinite(self.phi).all() and np.isfinite(self.positions).all()))
+
+    @property
+    def status(self) -> str:
+        """``"converged"`` (the stop rule was met), ``"not converged"`` (a usable SAI, but
+        the step limit came first: flagged) or ``"failed"`` (nothing to write)."""
+        if not self.ok:
+            return "failed"
+        return "converged" if self.result == RESULTS.successful else "not converged"
 
 
 @jax.jit

@@ -80,7 +80,7 @@ def sais(tmp_path_factory):
     rng = np.random.default_rng(6)
     meshes = [(n, Mesh((u * np.array(s) * bump[:, None]) @ random_rotation(rng).T,
                        ico.faces)) for n, s in SHAPES.items()]
-    settings = dataclasses.replace(load_settings().sai, dome_level=LEVEL, max_steps=150)
+    settings = dataclasses.replace(load_settings().sai, dome_level=LEVEL, max_steps=400)
     for fit in fit_sais(meshes, settings):
         assert fit.ok, (fit.name, fit.result)
         write_sai_outputs(fit, folder, picture=False)
@@ -102,7 +102,12 @@ def compared(sais, config, tmp_path_factory):
     out = tmp / "out"
     rc, stdout, stderr = _run("compare", sais, "--groups", _write_groups(tmp / "g.csv", NAMES),
                               "-o", out, "--progress", "quiet", "--config", config)
-    assert rc == 0, stderr
+    # The quick config's 300 inverse-mapping steps leave the typical shapes short of their
+    # stop rule: written, and flagged (exit code 3), each named.
+    assert rc == 3, stderr
+    flagged = [line for line in stderr.splitlines() if line.startswith("fowljax: flagged:")]
+    assert len(flagged) == len({_group(n) for n in NAMES})
+    assert all("typical shape" in f for f in flagged)
     return out, stdout
 
 
@@ -180,7 +185,7 @@ def test_pca_of_the_sais_matched_to_the_medoid_matches_numpy(sais, compared):
         if i != m:  # T(m -> i): matched once per unordered pair, the transpose the other way
             a, b = sorted((i, m))
             t = np.asarray(match_files(sais / f"{NAMES[a]}.sai.npz",
-                                       sais / f"{NAMES[b]}.sai.npz")["transform"])
+                                       sais / f"{NAMES[b]}.sai.npz")["sphere_transform"])
             phi = np.asarray(resample(phi, t if m < i else t.T, LEVEL))
         rows.append(phi)
     x = np.stack(rows)

@@ -20,9 +20,10 @@ DOME = simplex_mesh(4)
 
 
 def _fit(vertices, triangles, *, spring=True, max_steps=1000, **kw):
+    """A fit of ``max_steps`` steps by the thesis's stop rule alone (no stall rule)."""
     model, overflow = surface_model(vertices, triangles, rings=SAI.near_rings)
     assert not overflow
-    params = DeformParams.from_settings(SAI, spring=spring)
+    params = DeformParams.from_settings(SAI, spring=spring)._replace(stall_tolerance=0.0)
     run = jax.jit(deform, static_argnames=("max_steps", "search", "full_search_every",
                                            "closest_point"))
     return run(model, jnp.asarray(DOME.sphere), jnp.asarray(DOME.neighbours), params,
@@ -306,7 +307,7 @@ def test_reverse_force_reaches_the_bunny_s_ears(bunny):
 
     plain = _fit(bunny.vertices, bunny.triangles)
     model, _ = surface_model(bunny.vertices, bunny.triangles, rings=SAI.near_rings)
-    params = DeformParams.from_settings(SAI)._replace(reverse_weight=1.0)
+    params = DeformParams.from_settings(SAI)._replace(reverse_weight=1.0, stall_tolerance=0.0)
     run = jax.jit(deform, static_argnames=("max_steps", "reverse_samples"))
     rev = run(model, jnp.asarray(DOME.sphere), jnp.asarray(DOME.neighbours), params,
               max_steps=1000, reverse_samples=8192)

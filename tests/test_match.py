@@ -117,7 +117,9 @@ def test_refitted_rotated_copy_matches_far_better_than_another_specimen(syntheti
     a = fits["bunny"].phi
     same = M.match_sais(a, fits["rotated"].phi, LEVEL)
     other = M.match_sais(a, fits["max"].phi, LEVEL, mirror=True)
-    assert angle_deg(same.rotation, r) < 5.0  # measured 3.1 degrees
+    # The sphere's rotation read through the two fits' canonical frames: the models' one.
+    model = fits["rotated"].frame.axes.T @ np.asarray(same.rotation) @ fits["bunny"].frame.axes
+    assert angle_deg(model, r) < 2.0
     exhaustive = np.asarray(M.exhaustive_scores(a, fits["rotated"].phi, LEVEL))
     assert int(same.candidate) == exhaustive.argmin()
     # the thesis's distance (raw angles) and the smoothed relative one
@@ -131,7 +133,8 @@ def test_mirrored_copy_matches_with_the_mirror_option_and_worse_without(syntheti
     on = M.match_sais(a, b, LEVEL, mirror=True)
     off = M.match_sais(a, b, LEVEL, mirror=False)
     assert bool(on.mirrored) and not bool(off.mirrored)
-    assert angle_deg(on.transform @ M.MIRROR, M.MIRROR @ M.MIRROR) < 5.0  # T = M
+    model = fits["mirrored"].frame.axes.T @ np.asarray(on.transform) @ fits["bunny"].frame.axes
+    assert angle_deg(model @ M.MIRROR, np.eye(3)) < 2.0  # the models' map is x -> -x
     # The raw angles' distance is the noisier (measured 0.16-0.19 against 0.20-0.27, by the
     # batch the fits ran in); the smoothed one separates them more (0.22 against 0.41).
     assert float(on.distance) < float(off.distance)
@@ -177,7 +180,7 @@ def test_interpolation_in_the_nearer_end_s_frame_ends_at_both_inputs(synthetic):
     fits, _ = synthetic
     a, b = fits["bunny"].phi, fits["max"].phi
     c, match = interpolate(a, b, LEVEL, [0.0, 0.5, 0.75, 1.0], mirror=True)
-    t = jnp.asarray(match["transform"])
+    t = jnp.asarray(match["sphere_transform"])
     in_a, _ = interpolate(a, b, LEVEL, [0.0, 0.5], match=match, frame="a")
     np.testing.assert_allclose(c[:2], in_a, atol=1e-14)
     np.testing.assert_allclose(c[3], b, atol=1e-14)
@@ -215,8 +218,12 @@ def test_host_stages_on_sai_files(synthetic, tmp_path):
     rec = reconstruct_file(pa, tmp_path / "a.rec.ply", method="thesis")
     mesh = load_mesh(tmp_path / "a.rec.ply")
     assert mesh.n_vertices == simplex_mesh(LEVEL).n_nodes
-    diag = np.linalg.norm(np.ptp(mesh.vertices, axis=0))
-    assert diag == pytest.approx(fits["bunny"].scale, rel=1e-9)  # the fitted model's size
+    # In the fitted model's pose, at its size (the diagonal in its frame's axes).
+    frame = fits["bunny"].frame
+    diag = np.linalg.norm(np.ptp((mesh.vertices - frame.centre) @ frame.axes.T, axis=0))
+    assert diag == pytest.approx(fits["bunny"].scale, rel=1e-6)
+    centroid = mesh.vertices.mean(axis=0)
+    assert np.linalg.norm(centroid - frame.centre) < 0.05 * frame.scale
     assert rec.steps > 0
     _, match = interpolate_files(pa, pb, 0.5, tmp_path / "c.ply", method="thesis")
     assert (tmp_path / "c.ply").is_file() and match["distance"] == pytest.approx(m["distance"])

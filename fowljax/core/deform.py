@@ -53,7 +53,10 @@ class DeformParams(NamedTuple):
     component tangent to the surface (beyond the thesis). ``reverse_weight``: weight of the
     reverse external force (beyond the thesis; :func:`deform`'s ``reverse_samples``), 0
     off; ``reverse_outward``: 1 lets only model points outside the mesh pull, 0 all;
-    ``reverse_threshold``: its D in G (1: no decay within the unit diagonal)."""
+    ``reverse_threshold``: its D in G (1: no decay within the unit diagonal).
+    ``stall_tolerance`` (beyond the thesis; 0 off): the fit has also converged when the mean
+    error of eq. 4.8 fell by less than this fraction over the last epoch (the
+    ``full_search_every`` steps between two exact searches)."""
 
     alpha: float
     beta: float
@@ -66,6 +69,7 @@ class DeformParams(NamedTuple):
     reverse_weight: float = 0.0
     reverse_outward: float = 1.0
     reverse_threshold: float = 1.0
+    stall_tolerance: float = 0.0
 
     @classmethod
     def from_settings(cls, sai, *, spring: bool = True) -> "DeformParams":
@@ -75,7 +79,7 @@ class DeformParams(NamedTuple):
                    damping=sai.damping, spring_constant=sai.spring_constant,
                    distance_threshold=sai.distance_threshold, stop_error=sai.stop_error,
                    spring_normal=0.0 if sai.spring_tangential else 1.0,
-                   reverse_weight=sai.reverse_weight)
+                   reverse_weight=sai.reverse_weight, stall_tolerance=sai.stall_tolerance)
 
 
 class SurfaceModel(NamedTuple):
@@ -211,6 +215,7 @@ class _State(NamedTuple):
     step: Array
     done: Array
     result: Array
+    epoch_error: Array
     error_mean: Array
     error_sum: Array
     edge_variance: Array
@@ -315,7 +320,8 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
 
     init = _State(p0, p0, full_search(p0), jnp.zeros(n_rev, jnp.int32),
                   jnp.asarray(0), jnp.asarray(False),
-                  jnp.asarray(int(RESULTS.max_steps_reached)), zeros, zeros, zeros, zeros)
+                  jnp.asarray(int(RESULTS.max_steps_reached)), jnp.asarray(jnp.inf, points.dtype),
+                  zeros, zeros, zeros, zeros)
     a, b, c, k = params.alpha, params.beta, params.gamma, params.damping
 
     def step(s: _State, nearest, owner) -> _State:
@@ -356,6 +362,7 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
             done=converged | ~finite,
             result=jnp.where(converged, int(RESULTS.successful),
                              jnp.where(finite, s.result, int(RESULTS.nonfinite))),
+            epoch_error=s.epoch_error,
             error_mean=s.error_mean.at[i].set(err_mean), error_sum=s.error_sum.at[i].set(err_sum),
             edge_variance=s.edge_variance.at[i].set(jnp.var(lengths)),
             edge_cv=s.edge_cv.at[i].set(safe_div(jnp.std(lengths), rest)))
@@ -384,6 +391,13 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
             return s, nearest, owner
 
         s, nearest, _ = jax.lax.fori_loop(0, full_search_every, inner, (s, nearest, owner))
+        # The stall rule: converged when the epoch lowered the error by less than the
+        # tolerance (relative); no test in the first epoch (its start error is inf).
+        last = s.error_mean[jnp.maximum(s.step - 1, 0)]
+        stalled = (~s.done & (params.stall_tolerance > 0) & jnp.isfinite(s.epoch_error)
+                   & (s.epoch_error - last <= params.stall_tolerance * s.epoch_error))
+        s = s._replace(done=s.done | stalled, epoch_error=last,
+                       result=jnp.where(stalled, int(RESULTS.successful), s.result))
         # The full search that opens the next epoch (and gives the final closest points):
         # exact, bounded by the fast search's answers.
         return s._replace(nearest=full_search(s.p, nearest))
@@ -422,7 +436,7 @@ def regularise(model: SurfaceModel, positions: Float[Array, "n 3"],
     needles far off their neighbours' plane (|t| / r up to 2.8 on the cohort skulls), which
     no inverse mapping rebuilds; with 0.3 over 2000 steps, none above 0.8 and level-4
     reconstructions within 0.5 % of the diagonal (experiments/README.md)."""
-    reg = params._replace(beta=beta, gamma=0.0, stop_error=0.0)
+    reg = params._replace(beta=beta, gamma=0.0, stop_error=0.0, stall_tolerance=0.0)
     return deform(model, jnp.zeros_like(positions), neighbours, reg, max_steps=steps,
                   search=search, full_search_every=full_search_every,
                   closest_point=closest_point, initial=positions,

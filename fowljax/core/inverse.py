@@ -98,13 +98,15 @@ class _ThesisState(NamedTuple):
     step: Array
     done: Array
     result: Array
+    residual: Array
 
 
 def inverse_thesis(phi: Float[Array, " n"], neighbours: Int[Array, "n 3"],
                    sphere: Float[Array, "n 3"], metric: Float[Array, "n 3"] | None = None, *,
                    max_steps: int = 2000, tolerance: float = 1e-6, alpha: float = 0.4,
                    beta: float = 0.5, damping: float = 0.5,
-                   max_height: float = 1.0, ramp_steps: int = 0) -> InverseSolution:
+                   max_height: float = 1.0, ramp_steps: int = 0,
+                   stall_tolerance: float = 0.0, stall_steps: int = 200) -> InverseSolution:
     """The thesis's iteration (module docstring), from the dome ``sphere``.
 
     P(t) = P(t-1) + (1 - k)(P(t-1) - P(t-2)) + beta (Q* - Q) + alpha (t* - t) N, with Q*
@@ -113,7 +115,10 @@ def inverse_thesis(phi: Float[Array, " n"], neighbours: Int[Array, "n 3"],
     the RMS node displacement of a step falls below ``tolerance`` mean edge lengths. The
     target height is clipped to +/- ``max_height`` r (|phi| near pi asks for a needle, and
     one such node would otherwise throw its neighbours far off). Non-finite targets are not
-    run (``degenerate_input``, the dome returned). ``ramp_steps`` > 0 (beyond the thesis):
+    run (``degenerate_input``, the dome returned). ``stall_tolerance`` > 0 (beyond the
+    thesis): also ``successful`` when the RMS simplex-angle residual fell by less than that
+    fraction over the last ``stall_steps`` steps (its value is read every ``stall_steps``
+    steps, after any ramp). ``ramp_steps`` > 0 (beyond the thesis):
     the target angles move linearly from the dome's to ``phi`` over the first ``ramp_steps``
     steps (a homotopy; measured on a level-4 skull fit 5.2 % instead of 7.0 %, no gain on the
     bunny, so off by default). Defaults alpha = 0.4, beta = 0.5 reach in 4000 steps what
@@ -126,8 +131,7 @@ def inverse_thesis(phi: Float[Array, " n"], neighbours: Int[Array, "n 3"],
 
     phi0 = simplex_angles(sphere, neighbours).phi
 
-    def forces(p, step):
-        node = simplex_angles(p, neighbours)
+    def forces(p, step, node):
         tau = jnp.minimum(1.0, (step + 1.0) / max(ramp_steps, 1))
         target = phi0 + tau * (phi - phi0)
         foot_target = _target_foot(metric, p[neighbours])
@@ -137,19 +141,26 @@ def inverse_thesis(phi: Float[Array, " n"], neighbours: Int[Array, "n 3"],
         return beta * (foot_target - node.foot) + alpha * (t_target - node.t)[:, None] * node.normal
 
     def body(s: _ThesisState) -> _ThesisState:
-        p_new = s.p + (1.0 - damping) * (s.p - s.p_prev) + forces(s.p, s.step)
+        node = simplex_angles(s.p, neighbours)
+        p_new = s.p + (1.0 - damping) * (s.p - s.p_prev) + forces(s.p, s.step, node)
         p_new, p_old = _regauge(p_new, s.p, neighbours, edge)
         move = jnp.sqrt(jnp.mean(jnp.sum((p_new - p_old) ** 2, axis=-1))) / edge
         finite = jnp.all(jnp.isfinite(p_new))
-        converged = finite & (move < tolerance) & (s.step >= ramp_steps)
+        residual = jnp.sqrt(jnp.mean((node.phi - phi) ** 2))
+        check = (s.step % stall_steps == 0) & (s.step >= ramp_steps) & (s.step > 0)
+        stalled = (check & (stall_tolerance > 0) & jnp.isfinite(s.residual)
+                   & (s.residual - residual <= stall_tolerance * s.residual))
+        converged = finite & (((move < tolerance) & (s.step >= ramp_steps)) | stalled)
         return _ThesisState(
             p=jnp.where(finite, p_new, s.p), p_prev=jnp.where(finite, p_old, s.p_prev),
             step=s.step + 1, done=converged | ~finite,
             result=jnp.where(converged, int(RESULTS.successful),
-                             jnp.where(finite, s.result, int(RESULTS.nonfinite))))
+                             jnp.where(finite, s.result, int(RESULTS.nonfinite))),
+            residual=jnp.where(check, residual, s.residual))
 
     init = _ThesisState(sphere, sphere, jnp.asarray(0), jnp.asarray(False),
-                        jnp.asarray(int(RESULTS.max_steps_reached)))
+                        jnp.asarray(int(RESULTS.max_steps_reached)),
+                        jnp.asarray(jnp.inf, sphere.dtype))
     init = init._replace(done=bad, result=jnp.where(bad, int(RESULTS.degenerate_input),
                                                     init.result))
     final = jax.lax.while_loop(lambda s: ~s.done & (s.step < max_steps), body, init)
@@ -399,11 +410,18 @@ def inverse_map(phi, level: int, metric=None, *, method: str = "least_squares",
         opts = dict(max_steps=max_steps or 2000, tolerance=tolerance or 1e-6, **kwargs)
         return _jit_thesis(phi, nb, sphere, metric, **opts)
     if start == "thesis":
-        first = _jit_thesis(phi, nb, sphere, metric, max_steps=start_steps, tolerance=1e-6)
+        stall = {k: kwargs.pop(k) for k in ("stall_tolerance", "stall_steps") if k in kwargs}
+        first = _jit_thesis(phi, nb, sphere, metric, max_steps=start_steps, tolerance=1e-6,
+                            **stall)
         opts = dict(max_steps=max_steps or 10, tolerance=tolerance or 1e-8,
                     initial=jax.lax.stop_gradient(first.positions), **kwargs)
         sol = _jit_least_squares(phi, nb, sphere, multilevel_basis(level), metric, **opts)
-        return eqx.tree_at(lambda s: s.steps, sol, sol.steps + first.steps)
+        # A polish of a fixed few steps that ends at its step limit has done what it was
+        # asked: the result is the first stage's unless the polish failed.
+        result = jnp.where(sol.result == int(RESULTS.max_steps_reached), first.result,
+                           sol.result)
+        return eqx.tree_at(lambda s: (s.steps, s.result), sol,
+                           (sol.steps + first.steps, result))
     opts = dict(max_steps=max_steps or 100, tolerance=tolerance or 1e-8, **kwargs)
     return _jit_least_squares(phi, nb, sphere, multilevel_basis(level), metric, **opts)
 

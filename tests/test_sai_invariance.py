@@ -1,0 +1,86 @@
+"""The SAI does not depend on where the object stands: real meshes and finch skulls, copied
+under a random rotation, a scale in [0.5, 2] and a translation of ten diagonals (and
+mirrored), get SAIs that match their originals at the true rotation, much closer than any
+other object of the set."""
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+from helpers import random_rotation
+
+from fowljax.config import load_settings
+from fowljax.core.match import match_sais
+from fowljax.io import load_mesh
+from fowljax.mesh import Mesh
+from fowljax.reconstruct import match_result
+from fowljax.sai import fit_sais
+
+SETS = {"meshes": ["meshes/libigl_bunny.off", "meshes/libigl_decimated-max.obj",
+                   "meshes/os_goathead.obj", "meshes/os_skull_low_resolution.obj"],
+        "finches": [f"finch-skulls/{n}.stl" for n in
+                    ("G.FortisA", "C.flaveolaB", "T.BicolorC", "L.violaceaD", "E.campestrisE")]}
+LEVEL = 3
+SETTINGS = dataclasses.replace(load_settings().sai, dome_level=LEVEL)
+
+
+def angle_deg(a, b):
+    return np.degrees(np.arccos(np.clip((np.trace(np.asarray(a).T @ b) - 1) / 2, -1, 1)))
+
+
+@pytest.fixture(scope="module")
+def fitted(data_dir):
+    """Every mesh of both sets, a rotated-scaled-translated copy and a mirrored one, fitted
+    in one batch: {set: (originals, copies, mirrored, true rotations)}."""
+    rng = np.random.default_rng(19)
+    specimens, plan = [], {}
+    for key, names in SETS.items():
+        rows = []
+        for name in names:
+            mesh = load_mesh(data_dir / name)
+            diag = np.linalg.norm(np.ptp(mesh.vertices, axis=0))
+            r = random_rotation(rng)
+            scale = rng.uniform(0.5, 2.0)
+            shift = 10 * diag * rng.normal(size=3) / np.sqrt(3)
+            mirror = np.diag([1.0, -1.0, 1.0])
+            copy = Mesh(scale * mesh.vertices @ r.T + shift, mesh.triangles)
+            mirrored = Mesh(scale * mesh.vertices @ (r @ mirror).T + shift, mesh.triangles)
+            rows.append((len(specimens), r, r @ mirror))
+            specimens += [(name, mesh), (name + " copy", copy), (name + " mirrored", mirrored)]
+        plan[key] = rows
+    fits = fit_sais(specimens, SETTINGS)
+    assert all(f.ok for f in fits)
+    return fits, plan
+
+
+def _matches(fits, pairs, mirror):
+    a = np.stack([fits[i].phi for i, _ in pairs])
+    b = np.stack([fits[j].phi for _, j in pairs])
+    sol = match_sais(a, b, LEVEL, mirror=mirror)
+    return [match_result(jax.tree.map(lambda x: x[k], sol), fits[i].frame.axes,
+                         fits[j].frame.axes, fits[i].scale, fits[j].scale)
+            for k, (i, j) in enumerate(pairs)]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("key", list(SETS))
+def test_copies_match_their_original_at_the_true_rotation(fitted, key):
+    fits, plan = fitted
+    rows = plan[key]
+    originals = [i for i, _, _ in rows]
+    others = [(i, j) for i in originals for j in originals if i < j]
+    nearest = {i: np.inf for i in originals}
+    for (i, j), m in zip(others, _matches(fits, others, False)):
+        nearest[i] = min(nearest[i], m["distance"])
+        nearest[j] = min(nearest[j], m["distance"])
+    for mirror in (False, True):
+        pairs = [(i, i + (2 if mirror else 1)) for i in originals]
+        for (i, j), m, (_, r, rm) in zip(pairs, _matches(fits, pairs, mirror), rows):
+            name = fits[i].name
+            assert m["mirrored"] is mirror, name
+            truth = rm if mirror else r
+            q = np.asarray(m["transform"])
+            assert angle_deg(q @ np.linalg.inv(truth), np.eye(3)) <= 2.0, name
+            assert m["distance"] <= nearest[i] / 5, (name, m["distance"], nearest[i])
+            assert m["scale_ratio"] == pytest.approx(fits[j].scale / fits[i].scale)
