@@ -17,6 +17,7 @@ import os
 import time
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -32,7 +33,7 @@ from .io.saifile import SaiFileError, load_sai
 from .mesh import Mesh
 
 __all__ = ["Reconstruction", "read_sai", "reconstruct", "reconstruct_file", "match_files",
-           "match_result", "match_all", "interpolate", "interpolate_files", "typical_sai",
+           "match_result", "match_fits", "match_all", "interpolate", "interpolate_files", "typical_sai",
            "FRAMES", "save_reconstruction"]
 
 
@@ -226,6 +227,18 @@ def match_files(a: str | os.PathLike, b: str | os.PathLike, *, mirror: bool = Fa
     sol = match_sais(sa["phi"], sb["phi"], int(sa["level"]), mirror=mirror, **kwargs)
     return {**match_result(sol, sa["frame_axes"], sb["frame_axes"], float(sa["scale"]),
                            float(sb["scale"])), "unconverged": _unconverged((a, sa), (b, sb))}
+
+
+def match_fits(fits, pairs, *, mirror: bool = False, **kwargs) -> list[dict]:
+    """:func:`match_result` of every pair ``(i, j)`` of :class:`~fowljax.sai.SaiFit`
+    ``fits`` (one batched :func:`~fowljax.core.match.match_sais` call), read through the
+    fits' frames."""
+    a = np.stack([fits[i].phi for i, _ in pairs])
+    b = np.stack([fits[j].phi for _, j in pairs])
+    sol = match_sais(a, b, fits[0].level, mirror=mirror, **kwargs)
+    return [match_result(jax.tree.map(lambda x: x[k], sol), fits[i].frame.axes,
+                         fits[j].frame.axes, fits[i].scale, fits[j].scale)
+            for k, (i, j) in enumerate(pairs)]
 
 
 def _unconverged(*files) -> list[str]:

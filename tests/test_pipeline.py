@@ -116,7 +116,7 @@ def _mini_configs(tmp_path, count=2):
     (tmp_path / "mini.toml").write_text(
         "[scan]\nimage_width = 320\nimage_height = 240\n"
         "[section]\nbootstrap_replicates = 50\n"
-        "[sai]\ndome_level = 2\nmax_steps = 150\nregularise_steps = 100\n"
+        "[sai]\ndome_level = 2\nmax_steps = 300\nregularise_steps = 100\n"
         "[run]\nsai_batch_size = 2\n")
     return tmp_path / "cohort.toml", tmp_path / "mini.toml"
 
@@ -188,8 +188,14 @@ def test_main_job_end_to_end_writes_every_stage_and_a_report_that_loads(tmp_path
     # One specimen a breed: every stage runs, in half the time of two (the suite's longest).
     spec, config = _mini_configs(tmp_path, count=1)
     out = tmp_path / "results"
-    assert main(["run", "-o", str(out), "--config", str(config), "--cohort-spec", str(spec),
-                 "--progress", "lines"]) == 0
+    code = main(["run", "-o", str(out), "--config", str(config), "--cohort-spec", str(spec),
+                 "--progress", "lines"])
+    # The short mini config can leave fits short of their stop rule: then the outputs are
+    # written and flagged (exit code 3), each flag in run.json; nothing failed.
+    record = json.loads((out / "run.json").read_text())
+    assert not record["failures"]
+    assert code == (3 if record["flagged"] else 0)
+    assert all("did not converge" in f["reason"] for f in record["flagged"])
     assert len(list((out / "cohort").glob("*.ply"))) == 5
     # The built-in cohort runs the whole thesis pipeline: virtual scans, alignment, merging.
     assert len(list((out / "scan" / "gifu01").glob("view*.ply"))) == 11

@@ -151,6 +151,54 @@ def test_sai_command(data_dir, tmp_path, capsys):
     assert load_sai(tmp_path / "out" / "G.FortisA.sai.npz")["params"]["method"] == "fast"
 
 
+def _config(tmp_path, text):
+    path = tmp_path / "c.toml"
+    path.write_text(text)
+    return str(path)
+
+
+def test_sai_exit_codes_say_whether_the_fits_converged(data_dir, tmp_path, capsys):
+    # 0: every fit met its stop rule; 3: written, but a fit stopped at its step limit
+    # (flagged on stderr and in sai.csv's status column).
+    import csv
+
+    mesh = str(data_dir / "finch-skulls" / "G.FortisA.stl")
+    for steps, code, status in ((1000, 0, "converged"), (20, 3, "not converged")):
+        out = tmp_path / f"out{steps}"
+        config = _config(tmp_path, f"[sai]\nmax_steps = {steps}\nregularise_steps = 10\n")
+        assert main(["sai", mesh, "-o", str(out), "--level", "2", "--no-pictures",
+                     "--config", config]) == code
+        err = capsys.readouterr().err
+        assert ("flagged" in err) == (code == 3)
+        with (out / "sai.csv").open() as fh:
+            (row,) = list(csv.DictReader(fh))
+        assert row["name"] == "G.FortisA" and row["status"] == status
+        assert (out / "G.FortisA.sai.npz").is_file() and not (out / "G.FortisA.sai.png").exists()
+
+
+def test_sai_files_with_a_bad_scale_or_frame_are_refused(finches, tmp_path, capsys):
+    from fowljax.io.saifile import save_sai
+    from fowljax.reconstruct import read_sai
+
+    fit = fit_sais(finches[:1], dataclasses.replace(FAST, dome_level=2, max_steps=50,
+                                                    regularise_steps=0))[0]
+    good = write_sai_outputs(fit, tmp_path, picture=False)[0]
+    sai = load_sai(good)
+    params = sai.pop("params")
+    for scale in (np.nan, 0.0, -1.0):
+        path = tmp_path / f"scale{scale}.sai.npz"
+        save_sai(path, {**sai, "scale": scale}, params)
+        with pytest.raises(SaiFileError, match="scale"):
+            read_sai(path)
+        out = tmp_path / f"scale{scale}.ply"
+        assert main(["reconstruct", str(path), "-o", str(out)]) == 1 and not out.exists()
+        assert "scale" in capsys.readouterr().err
+    path = tmp_path / "frame.sai.npz"
+    save_sai(path, {**sai, "frame_axes": np.diag([1.0, 1.0, -1.0])}, params)
+    with pytest.raises(SaiFileError, match="rotation"):
+        read_sai(path)
+
+
 @pytest.mark.slow
 def test_the_25_finch_skulls_of_the_five_species_cohort(data_dir):
     species = ("C.flaveola", "E.campestris", "G.Fortis", "L.violacea", "T.Bicolor")

@@ -5,16 +5,14 @@ other object of the set."""
 
 import dataclasses
 
-import jax
 import numpy as np
 import pytest
 from helpers import random_rotation
 
 from fowljax.config import load_settings
-from fowljax.core.match import match_sais
 from fowljax.io import load_mesh
 from fowljax.mesh import Mesh
-from fowljax.reconstruct import match_result
+from fowljax.reconstruct import match_fits
 from fowljax.sai import fit_sais
 
 SETS = {"meshes": ["meshes/libigl_bunny.off", "meshes/libigl_decimated-max.obj",
@@ -54,15 +52,6 @@ def fitted(data_dir):
     return fits, plan
 
 
-def _matches(fits, pairs, mirror):
-    a = np.stack([fits[i].phi for i, _ in pairs])
-    b = np.stack([fits[j].phi for _, j in pairs])
-    sol = match_sais(a, b, LEVEL, mirror=mirror)
-    return [match_result(jax.tree.map(lambda x: x[k], sol), fits[i].frame.axes,
-                         fits[j].frame.axes, fits[i].scale, fits[j].scale)
-            for k, (i, j) in enumerate(pairs)]
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("key", list(SETS))
 def test_copies_match_their_original_at_the_true_rotation(fitted, key):
@@ -71,12 +60,12 @@ def test_copies_match_their_original_at_the_true_rotation(fitted, key):
     originals = [i for i, _, _ in rows]
     others = [(i, j) for i in originals for j in originals if i < j]
     nearest = {i: np.inf for i in originals}
-    for (i, j), m in zip(others, _matches(fits, others, False)):
+    for (i, j), m in zip(others, match_fits(fits, others, mirror=False)):
         nearest[i] = min(nearest[i], m["distance"])
         nearest[j] = min(nearest[j], m["distance"])
     for mirror in (False, True):
         pairs = [(i, i + (2 if mirror else 1)) for i in originals]
-        for (i, j), m, (_, r, rm) in zip(pairs, _matches(fits, pairs, mirror), rows):
+        for (i, j), m, (_, r, rm) in zip(pairs, match_fits(fits, pairs, mirror=mirror), rows):
             name = fits[i].name
             assert m["mirrored"] is mirror, name
             truth = rm if mirror else r
