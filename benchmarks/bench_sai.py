@@ -1,4 +1,4 @@
-"""Benchmark of the SAI inverse mapping and matching (issue 6), peers side by side in one
+"""Benchmark of the SAI inverse mapping and matching, peers side by side in one
 process.
 
 1. One inverse mapping of a 5120-node SAI (dome level 4), thesis iteration against the

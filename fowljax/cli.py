@@ -115,7 +115,7 @@ def _cmd_sai(args) -> int:
 
     from .config import load_settings
     from .io import write_csv
-    from .sai import fit_sais, write_sai_outputs
+    from .sai import SUMMARY_COLUMNS, fit_sais, write_sai_outputs
 
     settings = load_settings(args.config).sai
     if args.level is not None:
@@ -125,10 +125,7 @@ def _cmd_sai(args) -> int:
         return 1
     flagged, rows = [], []
     for fit in fit_sais(specimens, settings, method=args.method):
-        rows.append({"name": fit.name, "status": fit.status, "result": fit.result.name,
-                     "steps": fit.steps,
-                     "error_mean": float(fit.error_mean[-1]) if fit.steps else "",
-                     "edge_cv": float(fit.edge_cv[-1]) if fit.steps else ""})
+        rows.append(fit.summary())
         if fit.ok:
             write_sai_outputs(fit, args.output, picture=not args.no_pictures)
             print(f"{fit.name}: {fit.steps} steps, {fit.result.message}; mean distance "
@@ -141,8 +138,7 @@ def _cmd_sai(args) -> int:
                   file=sys.stderr)
             failed += 1
     Path(args.output).mkdir(parents=True, exist_ok=True)
-    write_csv(Path(args.output) / "sai.csv", rows,
-              ["name", "status", "result", "steps", "error_mean", "edge_cv"])
+    write_csv(Path(args.output) / "sai.csv", rows, SUMMARY_COLUMNS)
     return _exit_code(failed, flagged)
 
 

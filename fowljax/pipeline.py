@@ -479,7 +479,7 @@ def _stage_section(ctx: _Context) -> None:
 def _stage_sai(ctx: _Context) -> None:
     """Fit every specimen's SAI in batches of ``sai.batch_size`` (one jitted, vmapped call
     each); each finished specimen is committed at once, so an interrupted stage resumes."""
-    from .sai import convergence_picture, fit_sais, write_sai_outputs
+    from .sai import SUMMARY_COLUMNS, convergence_picture, fit_sais, write_sai_outputs
 
     settings = ctx.settings.sai
     store = ctx.store("sai")
@@ -498,10 +498,8 @@ def _stage_sai(ctx: _Context) -> None:
         for start in range(0, len(todo), size):
             chunk = todo[start:start + size]
             for fit in fit_sais([(s.name, s.mesh) for s in chunk], settings):
-                info = {"status": fit.status, "result": fit.result.name, "steps": fit.steps,
-                        "error_mean": float(fit.error_mean[-1]) if fit.steps else None,
-                        "edge_cv": float(fit.edge_cv[-1]) if fit.steps else None,
-                        "seconds": round(fit.seconds, 3)}
+                info = {**fit.summary(), "seconds": round(fit.seconds, 3)}
+                del info["name"]
                 ctx.note(fit.name, "sai", info)
                 if fit.ok:
                     files = write_sai_outputs(fit, store.root)
@@ -516,8 +514,7 @@ def _stage_sai(ctx: _Context) -> None:
     for row in rows:
         if row.get("status") == "not converged":
             ctx.flag(row["name"], "sai", "SAI fit did not converge within the step limit")
-    write_csv(ctx.out / "sai.csv", rows,
-              ["name", "status", "result", "steps", "error_mean", "edge_cv", "seconds"])
+    write_csv(ctx.out / "sai.csv", rows, [*SUMMARY_COLUMNS, "seconds"])
     groups = dict(zip(ctx.cohort.names, ctx.cohort.groups))
     done = [s.name for s in specimens if store.done(s.name, keys[s.name])]
     if done:

@@ -9,7 +9,7 @@ Beyond the thesis, every method can end with a regularisation phase
 (:func:`~fowljax.core.deform.regularise`: ``regularise_steps`` steps, internal force
 ``regularise_beta``, Delingette's shape constraint ``regularise_shape``, no spring force) that
 makes the fitted mesh locally regular, with no needle node, while it stays on the surface, so
-that the SAI's simplex angles alone give the shape back (inverse mapping, issue 6);
+that the SAI's simplex angles alone give the shape back (inverse mapping);
 ``regularise_steps = 0`` keeps the thesis's plain fit. Also beyond the thesis, the
 external force can have a reverse, model -> mesh part (settings ``reverse_samples``,
 ``reverse_weight``, ``reverse_outward``, ``reverse_threshold``;
@@ -38,8 +38,12 @@ from .io import save_mesh
 from .io.saifile import load_sai, save_sai
 from .mesh import Mesh, face_areas, surface_samples
 
-__all__ = ["METHODS", "SaiFit", "FitCoverage", "settings_method", "fit_sais", "fit_coverage",
-           "write_sai_outputs", "angle_colors", "convergence_picture"]
+__all__ = ["METHODS", "SUMMARY_COLUMNS", "SaiFit", "FitCoverage", "settings_method",
+           "fit_sais", "fit_coverage", "write_sai_outputs", "angle_colors",
+           "convergence_picture"]
+
+# The columns of sai.csv (SaiFit.summary).
+SUMMARY_COLUMNS = ["name", "status", "result", "steps", "error_mean", "edge_cv"]
 
 # method -> (search, spring force on)
 METHODS = {"thesis": ("exact", False), "spring": ("exact", True), "fast": ("fast", False),
@@ -76,6 +80,15 @@ class SaiFit:
         """The fit has a finite SAI to write (converged or not)."""
         return (self.result in (RESULTS.successful, RESULTS.max_steps_reached)
                 and bool(np.isfinite(self.phi).all() and np.isfinite(self.positions).all()))
+
+    def summary(self) -> dict:
+        """The fit's row of ``sai.csv``: status, result, steps, the final mean distance (of
+        the diagonal) and edge-length CV (None when it did not run)."""
+        ran = self.steps > 0
+        return {"name": self.name, "status": self.status, "result": self.result.name,
+                "steps": self.steps,
+                "error_mean": float(self.error_mean[-1]) if ran else None,
+                "edge_cv": float(self.edge_cv[-1]) if ran else None}
 
     @property
     def status(self) -> str:
@@ -208,9 +221,11 @@ def _reverse_samples(settings: SaiSettings, params: DeformParams) -> int:
 def _fit_batch(specimens, settings: SaiSettings, dome, search: str, spring: bool,
                record: dict, reg: tuple[int, float]) -> list[SaiFit]:
     params = DeformParams.from_settings(settings, spring=spring)
+    frames = [canonical_frame(m.vertices, m.triangles) for _, m in specimens]
     batch, overflow = stack_models([(m.vertices, m.triangles) for _, m in specimens],
                                    rings=settings.near_rings,
-                                   with_faces=settings.closest_point == "triangle")
+                                   with_faces=settings.closest_point == "triangle",
+                                   frames=frames)
     assert not overflow.any(), "capacities are taken from the models themselves"
     n = len(specimens)
     n_devices = len(jax.devices())
@@ -259,13 +274,11 @@ def _fit_batch(specimens, settings: SaiSettings, dome, search: str, spring: bool
     # Fits made in a reflected frame are turned into the proper frame (one axis reversed,
     # nodes renumbered), so every SAI is read in a rotation frame of its model.
     canonical = np.array(sol.canonical[:n], dtype=np.float64)
-    frames = []
-    for i, (_, m) in enumerate(specimens):
-        frame, axis = proper_frame(canonical_frame(m.vertices, m.triangles))
+    for i, frame in enumerate(frames):
+        frames[i], axis = proper_frame(frame)
         if axis is not None:
             canonical[i, :, axis] *= -1.0
             canonical[i] = canonical[i][mirror_nodes(settings.dome_level, axis)]
-        frames.append(frame)
     phi, metric = _angles(jnp.asarray(canonical), jnp.asarray(dome.neighbours))
     fits = []
     for i, (name, _) in enumerate(specimens):

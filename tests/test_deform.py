@@ -140,7 +140,7 @@ def numpy_metric_deviation(p, neighbours):
 
 
 def test_regularisation_phase_makes_the_fit_locally_regular_on_the_surface(max_head):
-    # Beyond the thesis (issue 6): after the fit, steps with the spring force off and a
+    # Beyond the thesis: after the fit, steps with the spring force off and a
     # stronger internal force slide the nodes along the surface toward metric 1/3.
     from fowljax.core.deform import regularise
 

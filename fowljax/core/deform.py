@@ -39,7 +39,7 @@ from .closest import (BOUNDED_CHUNK, VertexFaces, _check_triangles, closest_poin
                       nearest_vertex_bounded, spatial_order, vertex_faces, with_sentinel)
 from ._safe import safe_div
 from ._vec import Vec3, dot3, norm3
-from .frame import canonical_frame, canonical_order, to_frame
+from .frame import Frame, canonical_frame, canonical_order, to_frame
 from .forces import external_force, internal_force, reverse_pull, shape_force, spring_force
 from .simplex import simplex_node_vec
 
@@ -107,8 +107,8 @@ class SurfaceModel(NamedTuple):
 class DeformSolution(NamedTuple):
     """Result of :func:`deform`. ``positions`` (n, 3) and ``closest`` (n, 3) in model units,
     ``canonical`` (n, 3) the positions in the model's canonical frame (the fit's own
-    coordinates, which :func:`regularise` continues from); ``steps`` taken; ``result`` a :class:`RESULTS` code; per step (first ``steps`` entries
-    valid, in diagonal units): ``error_mean`` and ``error_sum`` of the node-to-closest-point
+    coordinates, which :func:`regularise` continues from); ``steps`` taken; ``result`` a
+    :class:`RESULTS` code; per step (first ``steps`` entries valid, in diagonal units): ``error_mean`` and ``error_sum`` of the node-to-closest-point
     distances (eq. 4.8), ``edge_variance`` and ``edge_cv`` (coefficient of variation) of the
     mesh's edge lengths."""
 
@@ -126,7 +126,8 @@ class DeformSolution(NamedTuple):
 def surface_model(vertices: np.ndarray, triangles: np.ndarray, *, n_points: int | None = None,
                   n_triangles: int | None = None, near_capacity: int | None = None,
                   face_capacity: int | None = None, rings: int = 2,
-                  with_faces: bool = True) -> tuple[SurfaceModel, bool]:
+                  with_faces: bool = True, frame: Frame | None = None
+                  ) -> tuple[SurfaceModel, bool]:
     """Prepare a model on the host: map it to its canonical frame
     (:func:`~fowljax.core.frame.canonical_frame`, quantised, vertices and faces in
     :func:`~fowljax.core.frame.canonical_order`), build the near sets (vertices up to
@@ -135,12 +136,13 @@ def surface_model(vertices: np.ndarray, triangles: np.ndarray, *, n_points: int 
     small; the caller reallocates). ``with_faces=False`` leaves the vertex-face lists empty
     (one padding column): only ``closest_point="triangle"`` reads them. The vertices are
     stored in :func:`~fowljax.core.closest.spatial_order` (the triangles renumbered).
-    Raises ``ValueError`` for a surface of zero area."""
+    ``frame``: the model's canonical frame if the caller has it already. Raises
+    ``ValueError`` for a surface of zero area."""
     v = np.asarray(vertices, dtype=np.float64)
     if v.ndim != 2 or v.shape[1] != 3:
         raise ValueError(f"vertices must be (m, 3), got {v.shape}")
     f = _check_triangles(triangles, len(v))
-    frame = canonical_frame(v, f)
+    frame = canonical_frame(v, f) if frame is None else frame
     v = to_frame(v, frame)
     order, f = canonical_order(v, f)
     v = v[order]
@@ -193,11 +195,14 @@ def _padded(model: SurfaceModel, n_points: int | None, n_triangles: int | None,
 
 
 def stack_models(meshes: list[tuple[np.ndarray, np.ndarray]], *, rings: int = 2,
-                 with_faces: bool = True) -> tuple[SurfaceModel, np.ndarray]:
+                 with_faces: bool = True, frames: list[Frame] | None = None
+                 ) -> tuple[SurfaceModel, np.ndarray]:
     """A batch of models (vertices, triangles) padded to common sizes and capacities, stacked
-    along a leading axis (``rings``, ``with_faces``: see :func:`surface_model`). Returns the
-    batch and the per-model overflow flags."""
-    built = [surface_model(v, f, rings=rings, with_faces=with_faces) for v, f in meshes]
+    along a leading axis (``rings``, ``with_faces``, ``frame`` of each: see
+    :func:`surface_model`). Returns the batch and the per-model overflow flags."""
+    frames = [None] * len(meshes) if frames is None else frames
+    built = [surface_model(v, f, rings=rings, with_faces=with_faces, frame=frame)
+             for (v, f), frame in zip(meshes, frames)]
     n_points = max(len(m.points) for m, _ in built)
     n_triangles = max(len(m.triangles) for m, _ in built)
     near_cap = max(m.near.shape[1] for m, _ in built)
