@@ -41,6 +41,7 @@ import scipy.spatial
 
 from .config import SectionSettings
 from .core._results import RESULTS
+from .core.frame import canonical_frame, canonical_order, proper_frame, to_frame
 from .errors import FowljaxError
 from .io.files import write_bytes_atomic, write_csv
 from .mesh import Mesh, face_areas, surface_samples
@@ -440,13 +441,29 @@ def _profile_one(name: str, mesh: Mesh, settings: SectionSettings, *, beak_direc
     if mesh.n_triangles == 0 or not np.isfinite(v).all() or not np.ptp(v, axis=0).max() > 0:
         raise SectionError(name, "the mesh has no triangles, no extent or non-finite "
                                  "vertices")
-    plane = characteristic_plane(mesh, rule=settings.plane_rule,
+    if not face_areas(v, mesh.triangles).sum() > 0:
+        raise SectionError(name, "the mesh's triangles have no area")
+    # Worked in the surface's rigid canonical frame, with vertices and faces in an order
+    # read off the geometry, so a moved, turned or re-ordered copy gives the same profile
+    # bit for bit (the sample draw and the plane search included); mapped back at the end.
+    frame, _ = proper_frame(canonical_frame(v, mesh.triangles))
+    rot = frame.axes  # y = rot (x - centre), lengths in the mesh's units
+    y = to_frame(v, frame) * frame.scale
+    order, tri = canonical_order(y, mesh.triangles)
+    local = Mesh(y[order], tri)
+    turn = (lambda d: None if d is None else rot @ np.asarray(d, np.float64))
+    plane = characteristic_plane(local, rule=settings.plane_rule,
                                  tolerance=settings.jacobi_tolerance,
                                  max_sweeps=settings.jacobi_max_sweeps,
                                  symmetry_samples=symmetry_samples, refine=refine_plane)
-    segments = plane_section(mesh.vertices, mesh.triangles, plane.origin, plane.normal)
-    profile = extract_profile(segments, plane, mesh, name=name, profile_points=profile_points,
-                              beak_direction=beak_direction, dorsal_direction=dorsal_direction)
+    segments = plane_section(local.vertices, local.triangles, plane.origin, plane.normal)
+    profile = extract_profile(segments, plane, local, name=name, profile_points=profile_points,
+                              beak_direction=turn(beak_direction),
+                              dorsal_direction=turn(dorsal_direction))
+    plane = dataclasses.replace(plane, origin=frame.centre + plane.origin @ rot,
+                                normal=plane.normal @ rot, axes=plane.axes @ rot)
+    profile = dataclasses.replace(profile, origin=frame.centre + profile.origin @ rot,
+                                  t_axis=profile.t_axis @ rot, h_axis=profile.h_axis @ rot)
     return ProfileResult(name=name, plane=plane, profile=profile,
                          seconds=time.perf_counter() - t0)
 

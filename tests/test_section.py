@@ -75,6 +75,7 @@ def batch(skulls, finches, data_dir):
     specimens = [(n, m) for n, m, _ in skulls + finches]
     specimens += [("base", base), ("moved", base.transformed(rot, [40.0, -7.0, 3.0])),
                   ("scaled", Mesh(2.5 * base.vertices, base.triangles)),
+                  ("reordered", reordered(base.transformed(rot, [40.0, -7.0, 3.0]))),
                   ("two_spheres", two_spheres())]
     return {r.name: r for r in profile_specimens(specimens, SETTINGS)}
 
@@ -146,16 +147,27 @@ def test_profile_is_the_sorted_upper_envelope_of_the_section(batch):
         np.testing.assert_allclose(np.interp(t, *q.points.T), best, atol=2e-3 * q.line_length)
 
 
-def test_features_do_not_depend_on_the_pose(batch):
-    a, b = batch["base"], batch["moved"]
+def reordered(mesh, seed=3):
+    """The same surface with its vertices and faces stored in another order."""
+    rng = np.random.default_rng(seed)
+    perm = rng.permutation(mesh.n_vertices)
+    faces = np.argsort(perm)[mesh.triangles][rng.permutation(mesh.n_triangles)]
+    return Mesh(mesh.vertices[perm], np.roll(faces, 1, axis=1))
+
+
+@pytest.mark.parametrize("copy", ["moved", "reordered"])
+def test_features_do_not_depend_on_the_pose_or_the_storage_order(batch, copy):
+    a, b = batch["base"], batch[copy]
     assert a.ok and b.ok
+    rot = random_rotation(np.random.default_rng(5))
     np.testing.assert_allclose(b.plane.scores, a.plane.scores, rtol=1e-9)
-    # the plane is polished by a Nelder-Mead search: the poses differ by round-off there
+    np.testing.assert_allclose(b.plane.normal, rot @ a.plane.normal, atol=1e-9)
+    np.testing.assert_allclose(b.profile.t_axis, rot @ a.profile.t_axis, atol=1e-9)
     length = a.profile.line_length
-    np.testing.assert_allclose(b.profile.line_length, length, rtol=1e-6)
-    np.testing.assert_allclose(b.heights, a.heights, atol=1e-4 * length)
-    np.testing.assert_allclose(b.curvatures, a.curvatures, atol=5e-4)
-    np.testing.assert_allclose(b.semilandmarks, a.semilandmarks, atol=1e-4)
+    np.testing.assert_allclose(b.profile.line_length, length, rtol=1e-9)
+    np.testing.assert_allclose(b.heights, a.heights, atol=1e-9 * length)
+    np.testing.assert_allclose(b.curvatures, a.curvatures, atol=1e-9)
+    np.testing.assert_allclose(b.semilandmarks, a.semilandmarks, atol=1e-9)
 
 
 def test_size_free_heights_do_not_depend_on_size(batch):
