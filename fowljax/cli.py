@@ -288,16 +288,20 @@ def _cmd_compare(args) -> int:
     _enable_x64()
     settings = load_settings(args.config)
     result = compare_folder(args.directory, args.groups, args.output, section=settings.section,
-                            inverse=settings.inverse, mirror=args.mirror,
+                            inverse=settings.inverse, compare=settings.compare,
+                            mirror=args.mirror,
                             typical=not args.no_typical,
                             progress=lambda total: Progress("compare", total,
                                                             mode=args.progress))
     print(f"{len(result.names)} specimens in {len(set(result.groups))} groups, "
           f"{result.n_pairs} pairs matched (dome level {result.level}, mirror "
           f"{'on' if result.mirror else 'off'}); medoid {result.names[result.medoid]}")
-    for what, r in (("SAI distances", result.by_distance), ("matched SAIs", result.by_vector)):
-        print(f"{what:<14} {r.linkage} tree, k = {r.k}: adjusted Rand index {r.ari:.3f}, "
-              f"leave-one-out nearest-neighbour accuracy {r.loo_accuracy:.3f}")
+    labels = {"distances": "SAI distances", "vectors": "matched SAIs", "nodes": "fitted nodes"}
+    for name, r in result.trees.items():
+        lead = " (the settings' tree)" if name == result.tree else ""
+        print(f"{labels[name]:<14} {r.linkage} tree, k = {r.k}: adjusted Rand index "
+              f"{r.ari:.3f}, leave-one-out nearest-neighbour accuracy {r.loo_accuracy:.3f}"
+              + lead)
     unsolved = [g for g, t in result.typical.items() if t["result"] != "successful"]
     if result.typical:
         print(f"typical shapes of {len(result.typical)} groups"

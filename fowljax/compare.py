@@ -10,6 +10,10 @@ From the SAIs of n specimens on one dome (:func:`compare_sais`):
 - every SAI matched to the medoid (least summed distance) and resampled in its node order,
   the vectors through PCA and the thesis's centroid clustering into ``vectors/``
   (:func:`~fowljax.cluster.cluster_features`, the cross-section work's code and tables);
+- beyond the thesis, the fitted nodes each match pairs up compared by their Procrustes
+  distance (:func:`~fowljax.core.correspond.node_distance`: the form distance, relative
+  size kept, or with ``node_size = false`` the shape distance), written as
+  ``node_distances.csv`` and clustered by ``node_linkage`` into ``nodes/``;
 - each group's typical SAI, the mean of its members' matched SAIs (eq. 4.11 over the group),
   rebuilt by inverse mapping at the members' mean scale into ``typical/GROUP.ply`` and
   ``.png`` (Fig. 4.22-4.23).
@@ -37,14 +41,15 @@ import numpy as np
 from .cluster import ClusterResult, cluster_features, cluster_options, groups_for
 from .cluster import write_cluster_outputs
 from .cohort import LoadFailure, read_groups_csv
-from .config import InverseSettings, SectionSettings, load_settings
+from .config import CompareSettings, InverseSettings, SectionSettings, load_settings
 from .core._results import RESULTS
+from .core.correspond import node_distance
 from .core.match import resample_sai
 from .errors import CohortError, SkippedSpecimenWarning
 from .io import write_bytes_atomic, write_csv
 from .io.saifile import SaiFileError
 
-__all__ = ["SAI_SUFFIX", "CompareResult", "compare_sais", "read_sai_folder",
+__all__ = ["SAI_SUFFIX", "CompareResult", "compare_sais", "node_distances", "read_sai_folder",
            "groups_of_sais", "compare_folder"]
 
 SAI_SUFFIX = ".sai.npz"
@@ -54,9 +59,11 @@ SAI_SUFFIX = ".sai.npz"
 class CompareResult:
     """What :func:`compare_sais` found: ``names``, ``groups``, the dome ``level``,
     ``distances`` (n, n) and ``transforms`` (n, n, 3, 3; T[i, j] maps i's sphere to j's),
-    the ``medoid`` index, ``matched`` (n, nodes) SAIs in the medoid's node order, the two
-    clusterings ``by_distance`` (UPGMA of the distances) and ``by_vector`` (PCA and the
-    settings' linkage of ``matched``), ``typical`` (group -> members, result, steps, phi_rms;
+    the ``medoid`` index, ``matched`` (n, nodes) SAIs in the medoid's node order,
+    ``node_distances`` (n, n), the three clusterings ``by_distance`` (UPGMA of the
+    distances), ``by_vector`` (PCA and the settings' linkage of ``matched``) and
+    ``by_nodes`` (the node distances' tree), ``tree`` the name of the one the settings
+    lead with (``"distances"``, ``"vectors"`` or ``"nodes"``), ``typical`` (group -> members, result, steps, phi_rms;
     empty when skipped), ``mirror``, the ``files`` written and the input files ``skipped``."""
 
     names: tuple[str, ...]
@@ -66,8 +73,11 @@ class CompareResult:
     transforms: np.ndarray
     medoid: int
     matched: np.ndarray
+    node_distances: np.ndarray
     by_distance: ClusterResult
     by_vector: ClusterResult
+    by_nodes: ClusterResult
+    tree: str
     typical: dict
     mirror: bool
     files: list[Path]
@@ -86,26 +96,36 @@ class CompareResult:
     def n_pairs(self) -> int:
         return len(self.names) * (len(self.names) - 1) // 2
 
+    @property
+    def trees(self) -> dict[str, ClusterResult]:
+        """The three clusterings by name, the settings' ``tree`` first."""
+        trees = {"distances": self.by_distance, "vectors": self.by_vector,
+                 "nodes": self.by_nodes}
+        return {self.tree: trees[self.tree], **trees}
+
     def info(self) -> dict:
         """The JSON-ready summary the main job records (``run.json``'s ``compare``)."""
-        return {"trees": {"distances": {"ari": self.by_distance.ari,
-                                        "loo_accuracy": self.by_distance.loo_accuracy},
-                          "vectors": {"ari": self.by_vector.ari,
-                                      "loo_accuracy": self.by_vector.loo_accuracy}},
+        return {"tree": self.tree,
+                "trees": {name: {"linkage": r.linkage, "ari": r.ari,
+                                 "loo_accuracy": r.loo_accuracy}
+                          for name, r in self.trees.items()},
                 "medoid": self.names[self.medoid], "typical": self.typical,
                 "flagged": list(self.flagged)}
 
 
 def compare_sais(sais: Sequence[tuple[str, Mapping]], groups: Sequence[str],
                  out_dir: str | os.PathLike, *, section: SectionSettings | None = None,
-                 inverse: InverseSettings | None = None, mirror: bool = False,
+                 inverse: InverseSettings | None = None,
+                 compare: CompareSettings | None = None, mirror: bool = False,
                  typical: bool = True, progress: Callable | None = None) -> CompareResult:
     """Compare the SAIs ``sais`` (``(name, sai)``, ``sai`` as from
-    :func:`~fowljax.reconstruct.read_sai`: ``phi``, ``level``, ``scale``) of specimens in
-    ``groups`` (one per SAI) and write the outputs (module docstring) under ``out_dir``.
+    :func:`~fowljax.reconstruct.read_sai`: ``phi``, ``level``, ``scale``, ``positions``
+    and the frame) of specimens in ``groups`` (one per SAI) and write the outputs (module
+    docstring) under ``out_dir``.
 
     ``section``: the clustering settings (default the shipped config's; ``n_components``
-    capped at n - 1); ``inverse``: the inverse mapping's. ``mirror``: matching also tries
+    capped at n - 1); ``inverse``: the inverse mapping's; ``compare``: the node distance's
+    and which tree leads. ``mirror``: matching also tries
     the mirror image. ``typical``: rebuild each group's typical shape (the slow part).
     ``progress(label, n=1)`` (e.g. :meth:`fowljax.progress.Progress.update`) is called after
     the all-pairs matching (``n`` = number of SAIs) and after each typical shape."""
@@ -123,6 +143,7 @@ def compare_sais(sais: Sequence[tuple[str, Mapping]], groups: Sequence[str],
     if len(levels) != 1:
         raise ValueError(f"the SAIs are on domes of levels {sorted(levels)}; need one")
     section = load_settings().section if section is None else section
+    compare = load_settings().compare if compare is None else compare
     update = progress if progress is not None else (lambda *a, **k: None)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -131,9 +152,7 @@ def compare_sais(sais: Sequence[tuple[str, Mapping]], groups: Sequence[str],
 
     dist, trans = match_all(phis, level, mirror=mirror)
     update("all pairs", n=len(names))
-    files = [out / "distances.csv"]
-    write_csv(files[0], [{"name": n, **{m: repr(float(d)) for m, d in zip(names, row)}}
-                         for n, row in zip(names, dist)], ["name", *names])
+    files = [_write_matrix(out / "distances.csv", names, dist)]
     options = cluster_options(section)
     options["n_components"] = min(options["n_components"], len(names) - 1)
     by_distance = cluster_features(names, distances=dist, groups=groups,
@@ -146,6 +165,17 @@ def compare_sais(sais: Sequence[tuple[str, Mapping]], groups: Sequence[str],
     by_vector = cluster_features(names, matched, groups=groups, **options)
     files += write_cluster_outputs(by_vector, out / "vectors",
                                    title=f"matched SAIs ({by_vector.linkage})")
+    nodes = np.stack([(np.asarray(s["positions"], np.float64) - s["frame_centre"])
+                      @ np.asarray(s["frame_axes"], np.float64).T for _, s in sais])
+    node_dist = node_distances(nodes, trans, level, size=compare.node_size)
+    files.append(_write_matrix(out / "node_distances.csv", names, node_dist))
+    by_nodes = cluster_features(names, distances=node_dist, groups=groups,
+                                **{**options, "linkage": compare.node_linkage,
+                                   "bootstrap_replicates": 0})
+    kind = "form" if compare.node_size else "shape"
+    files += write_cluster_outputs(by_nodes, out / "nodes",
+                                   title=f"fitted nodes, Procrustes {kind} distance "
+                                         f"({compare.node_linkage})")
     shapes = {}
     for group in dict.fromkeys(groups) if typical else ():
         members = [i for i, g in enumerate(groups) if g == group]
@@ -167,8 +197,42 @@ def compare_sais(sais: Sequence[tuple[str, Mapping]], groups: Sequence[str],
     unconverged = tuple(n for n, sai in sais
                         if int(sai["result"]) != int(RESULTS.successful))
     return CompareResult(tuple(names), tuple(groups), level, dist, trans, medoid, matched,
-                         by_distance, by_vector, shapes, bool(mirror), files,
-                         unconverged=unconverged)
+                         node_dist, by_distance, by_vector, by_nodes, compare.tree, shapes,
+                         bool(mirror), files, unconverged=unconverged)
+
+
+def _write_matrix(path: Path, names, matrix) -> Path:
+    """A square matrix as CSV: a ``name`` column, then one column per name."""
+    write_csv(path, [{"name": n, **{m: repr(float(d)) for m, d in zip(names, row)}}
+                     for n, row in zip(names, matrix)], ["name", *names])
+    return path
+
+
+def node_distances(nodes, transforms, level: int, *, size: bool = True,
+                   batch: int = 64) -> np.ndarray:
+    """The (n, n) symmetric :func:`~fowljax.core.correspond.node_distance` of every pair
+    of fitted ``nodes`` (n, nodes, 3; each in its SAI's frame) under the all-pairs
+    ``transforms`` (n, n, 3, 3) of :func:`~fowljax.reconstruct.match_all`; ``size``: the
+    form distance (else the shape distance). ``batch`` pairs per jitted call."""
+    nodes = np.asarray(nodes, np.float64)
+    n = len(nodes)
+    i, j = np.triu_indices(n, 1)
+    out = np.zeros((n, n))
+    for k in range(0, len(i), batch):
+        a, b = i[k:k + batch], j[k:k + batch]
+        pad = batch - len(a)  # one compiled size
+        a_p, b_p = np.concatenate([a, np.repeat(a[-1:], pad)]), np.concatenate(
+            [b, np.repeat(b[-1:], pad)])
+        d = np.asarray(_node_distances(nodes[a_p], nodes[b_p], transforms[a_p, b_p], level,
+                                       not size))[:len(a)]
+        out[a, b] = out[b, a] = d
+    return out
+
+
+@functools.partial(jax.jit, static_argnums=(3, 4))
+def _node_distances(nodes_a, nodes_b, transforms, level: int, scaled: bool):
+    return jax.vmap(lambda a, b, t: node_distance(a, b, t, level, scaled=scaled))(
+        nodes_a, nodes_b, transforms)
 
 
 @functools.partial(jax.jit, static_argnums=2)
@@ -229,7 +293,8 @@ def groups_of_sais(names: Sequence[str], table: Mapping[str, str], where: str,
 
 def compare_folder(folder: str | os.PathLike, groups_csv: str | os.PathLike,
                    out_dir: str | os.PathLike, *, section: SectionSettings | None = None,
-                   inverse: InverseSettings | None = None, mirror: bool = False,
+                   inverse: InverseSettings | None = None,
+                   compare: CompareSettings | None = None, mirror: bool = False,
                    typical: bool = True, progress: Callable | None = None) -> CompareResult:
     """``fowljax compare DIR --groups G.csv -o OUT``: :func:`read_sai_folder`, the groups of
     the readable SAIs (:func:`groups_of_sais`; a skipped file's name may stay in the table),
@@ -248,6 +313,7 @@ def compare_folder(folder: str | os.PathLike, groups_csv: str | os.PathLike,
     total = len(names) + (len(set(groups)) if typical else 0)
     with progress(total) if progress is not None else contextlib.nullcontext() as bar:
         result = compare_sais(sais, groups, out_dir, section=section, inverse=inverse,
+                              compare=compare,
                               mirror=mirror, typical=typical,
                               progress=None if bar is None else bar.update)
     result = dataclasses.replace(result, skipped=tuple(skipped))

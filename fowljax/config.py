@@ -20,7 +20,7 @@ from .errors import ConfigError
 
 __all__ = [
     "ScanSettings", "AlignSettings", "MergeSettings", "SectionSettings", "SaiSettings",
-    "InverseSettings", "RunSettings", "Settings", "load_settings", "parse_table", "read_toml",
+    "InverseSettings", "CompareSettings", "RunSettings", "Settings", "load_settings", "parse_table", "read_toml",
     "config_path", "data_dir", "setting",
 ]
 
@@ -160,7 +160,17 @@ class InverseSettings:
     tolerance: float = setting(lo=0.0, lo_open=True)
     stall_tolerance: float = setting(lo=0.0, hi=1.0)
     stall_steps: int = setting(lo=1, hi=1_000_000)
+    residual_tolerance: float = setting(lo=0.0, hi=1.0)
     start: str = setting(choices=("dome", "thesis"))
+
+
+@dataclasses.dataclass(frozen=True)
+class CompareSettings:
+    """The comparison of a cohort's SAIs (thesis 4.4, 4.8.2; SPEC 3.6-3.7)."""
+
+    tree: str = setting(choices=("distances", "vectors", "nodes"))
+    node_linkage: str = setting(choices=("upgma", "ward", "centroid"))
+    node_size: bool = setting()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -180,6 +190,7 @@ class Settings:
     section: SectionSettings
     sai: SaiSettings
     inverse: InverseSettings
+    compare: CompareSettings
     run: RunSettings
 
 

@@ -545,7 +545,7 @@ def _stage_compare(ctx: _Context) -> None:
     names = [s.name for s in done]
     key = content_key("compare", [sai_store.load(n, content_key(
         "sai", ctx.analysis_keys[n], ctx.settings.sai))["key"] for n in names],
-        ctx.settings.section, ctx.settings.inverse)
+        ctx.settings.section, ctx.settings.inverse, ctx.settings.compare)
     manifest = None if "compare" in ctx.redo else store.load("compare", key)
     reused = manifest is not None
     if manifest is None:
@@ -554,14 +554,15 @@ def _stage_compare(ctx: _Context) -> None:
         group_of = [groups[n] for n in names]
         with ctx.progress_bar("compare", len(names) + len(set(group_of))) as bar:
             result = compare_sais(sais, group_of, store.root, section=ctx.settings.section,
-                                  inverse=ctx.settings.inverse, progress=bar.update)
+                                  inverse=ctx.settings.inverse,
+                                  compare=ctx.settings.compare, progress=bar.update)
         manifest = store.commit("compare", key, result.files, result.info())
     ctx.record["compare"] = manifest["info"]
     ctx.stages["compare"] = {"done": int(not reused), "reused": int(reused), "failed": 0}
     for reason in manifest["info"].get("flagged", []):
         ctx.flag("compare", "compare", reason)
     for what, t in manifest["info"]["trees"].items():
-        ctx.log(f"compare: SAI {what:<10} ARI {t['ari']:.3f}, leave-one-out accuracy "
+        ctx.log(f"compare: {what:<10} ARI {t['ari']:.3f}, leave-one-out accuracy "
                 f"{t['loo_accuracy']:.3f}")
     ctx.log(f"compare: {len(names)} SAIs matched, typical shapes of "
             f"{len(manifest['info']['typical'])} groups; wrote {store.root}")

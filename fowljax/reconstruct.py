@@ -116,6 +116,7 @@ def reconstruct(phi: np.ndarray, level: int, *, settings: InverseSettings | None
     if method == "thesis" or kwargs["start"] == "thesis":
         kwargs.setdefault("stall_tolerance", s.stall_tolerance)
         kwargs.setdefault("stall_steps", s.stall_steps)
+        kwargs.setdefault("residual_tolerance", s.residual_tolerance)
     t0 = time.perf_counter()
     sol = inverse_map(jnp.asarray(phi), level, None if metric is None else jnp.asarray(metric),
                       method=method, max_steps=steps, tolerance=s.tolerance, **kwargs)

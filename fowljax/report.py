@@ -70,12 +70,14 @@ SECTIONS = (
             tables=("sai.csv",), figures=("sai/convergence.png", "sai/*.sai.png")),
     Section("SAI comparison (thesis 4.4, 4.8.2, Fig. 4.21)",
             "All pairs of SAIs matched over the 3n node correspondences (then a continuous "
-            "rotation refinement); the tree of the distance matrix (UPGMA), and PCA with "
-            "the thesis's centroid clustering of the SAIs matched to the medoid.",
-            tables=("compare/distances/agreement.csv", "compare/vectors/pca.csv",
-                    "compare/vectors/agreement.csv"),
-            figures=("compare/distances/dendrogram.png", "compare/vectors/dendrogram.png",
-                     "compare/vectors/scatter.png")),
+            "rotation refinement); the tree of the distance matrix (UPGMA), PCA with "
+            "the thesis's centroid clustering of the SAIs matched to the medoid, and "
+            "(beyond the thesis) the tree of the Procrustes distances of the fitted nodes "
+            "each match pairs up.",
+            tables=("compare/nodes/agreement.csv", "compare/distances/agreement.csv",
+                    "compare/vectors/pca.csv", "compare/vectors/agreement.csv"),
+            figures=("compare/nodes/dendrogram.png", "compare/distances/dendrogram.png",
+                     "compare/vectors/dendrogram.png", "compare/vectors/scatter.png")),
     Section("Typical shapes (thesis 4.5, Fig. 4.22-4.23)",
             "Each group's mean matched SAI rebuilt as a mesh by inverse mapping.",
             figures=("compare/typical/*.png",)),

@@ -55,6 +55,16 @@ def _read_square(path):
                                                         for r in rows[1:]])
 
 
+def _read_distances(path):
+    """A written distance table, checked: named rows and columns, symmetric, zero diagonal,
+    positive off it."""
+    header, rows, d = _read_square(path)
+    assert header == ["name", *NAMES] and rows == NAMES
+    assert np.array_equal(d, d.T) and np.all(np.diag(d) == 0)
+    assert np.all(d[~np.eye(len(NAMES), dtype=bool)] > 0)
+    return d
+
+
 def _agreement(path):
     with path.open() as fh:
         return {r["measure"]: r["value"] for r in csv.DictReader(fh)}
@@ -115,10 +125,7 @@ def test_distances_are_the_pairwise_matches(sais, compared):
     from fowljax.reconstruct import match_files
 
     out, stdout = compared
-    header, rows, d = _read_square(out / "distances.csv")
-    assert header == ["name", *NAMES] and rows == NAMES
-    assert np.array_equal(d, d.T) and np.all(np.diag(d) == 0)
-    assert np.all(d[~np.eye(6, dtype=bool)] > 0)
+    d = _read_distances(out / "distances.csv")
     for i, j in combinations(range(6), 2):
         ref = match_files(sais / f"{NAMES[i]}.sai.npz", sais / f"{NAMES[j]}.sai.npz")
         np.testing.assert_allclose(d[i, j], ref["distance"], rtol=1e-7, err_msg=(i, j))
@@ -165,6 +172,32 @@ def test_trees_and_agreement_match_scipy_and_direct_formulas(compared):
     np.testing.assert_allclose(float(got["loo_nearest_neighbour_accuracy"]), _loo(groups, dw))
     tree = Phylo.read(out / "vectors" / "tree.nwk", "newick")
     assert sorted(t.name for t in tree.get_terminals()) == NAMES
+
+
+def test_node_distances_and_their_ward_tree(sais, compared):
+    from fowljax.compare import node_distances
+    from fowljax.reconstruct import match_all, read_sai
+
+    out, stdout = compared
+    d = _read_distances(out / "node_distances.csv")
+    files = [read_sai(sais / f"{n}.sai.npz") for n in NAMES]
+    nodes = np.stack([(f["positions"] - f["frame_centre"]) @ f["frame_axes"].T for f in files])
+    _, trans = match_all(np.stack([f["phi"] for f in files]), LEVEL)
+    np.testing.assert_allclose(d, node_distances(nodes, trans, LEVEL), rtol=1e-9, atol=1e-12)
+    # the two shapes (long, flat) are far apart in form
+    groups = [_group(n) for n in NAMES]
+    same = np.equal.outer(groups, groups) & ~np.eye(6, dtype=bool)
+    assert d[same].max() < d[~np.equal.outer(groups, groups)].min()
+    z = hierarchy.linkage(squareform(d), "ward")
+    got = _agreement(out / "nodes" / "agreement.csv")
+    assert got["linkage"] == "ward" and got["k"] == "2"
+    np.testing.assert_allclose(float(got["adjusted_rand_index"]), adjusted_rand_index(
+        groups, hierarchy.cut_tree(z, n_clusters=2).ravel()), atol=1e-12)
+    np.testing.assert_allclose(float(got["loo_nearest_neighbour_accuracy"]), _loo(groups, d))
+    lead = [line for line in stdout.splitlines() if "(the settings' tree)" in line]
+    assert len(lead) == 1 and lead[0].startswith("fitted nodes")
+    summary = json.loads((out / "compare.json").read_text())
+    assert summary["tree"] == "nodes" and list(summary["trees"])[0] == "nodes"
 
 
 def test_pca_of_the_sais_matched_to_the_medoid_matches_numpy(sais, compared):

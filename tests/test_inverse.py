@@ -287,3 +287,23 @@ def test_least_squares_rebuilds_the_regularised_real_fit(max_planck_fits):
     assert int(sol.result) in (RESULTS.successful, RESULTS.max_steps_reached)
     assert rms_percent(p, fit.positions) <= 1.0
     assert surface_rms_percent(p, fit.positions, 3) <= 1.0
+
+
+@pytest.mark.slow
+def test_sai_then_reconstruct_of_real_meshes_exits_0_within_one_percent(data_dir, tmp_path):
+    """``fowljax sai`` then ``fowljax reconstruct`` as a user runs them (level 4, shipped
+    settings) on the libigl bunny and a finch skull: both exit 0, and the rebuilt nodes lie
+    within 1 % RMS of the fit (after the similarity the angles leave free; measured 0.5 %)."""
+    from fowljax.cli import main
+    from fowljax.io import load_mesh
+    from fowljax.reconstruct import read_sai
+
+    meshes = {"libigl_bunny": data_dir / "meshes" / "libigl_bunny.off",
+              "G.FortisA": data_dir / "finch-skulls" / "G.FortisA.stl"}
+    out = tmp_path / "sai"
+    assert main(["sai", *map(str, meshes.values()), "-o", str(out), "--no-pictures"]) == 0
+    for name in meshes:
+        rec = tmp_path / f"{name}.rec.ply"
+        assert main(["reconstruct", str(out / f"{name}.sai.npz"), "-o", str(rec)]) == 0, name
+        fitted = read_sai(out / f"{name}.sai.npz")["positions"]
+        assert rms_percent(load_mesh(rec).vertices, fitted) <= 1.0, name

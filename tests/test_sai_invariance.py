@@ -5,11 +5,13 @@ other object of the set."""
 
 import dataclasses
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from helpers import random_rotation
 
 from fowljax.config import load_settings
+from fowljax.core.correspond import node_distance
 from fowljax.io import load_mesh
 from fowljax.mesh import Mesh
 from fowljax.reconstruct import match_fits
@@ -44,7 +46,7 @@ def fitted(data_dir):
             mirror = np.diag([1.0, -1.0, 1.0])
             copy = Mesh(scale * mesh.vertices @ r.T + shift, mesh.triangles)
             mirrored = Mesh(scale * mesh.vertices @ (r @ mirror).T + shift, mesh.triangles)
-            rows.append((len(specimens), r, r @ mirror))
+            rows.append((len(specimens), r, r @ mirror, scale))
             specimens += [(name, mesh), (name + " copy", copy), (name + " mirrored", mirrored)]
         plan[key] = rows
     fits = fit_sais(specimens, SETTINGS)
@@ -57,7 +59,7 @@ def fitted(data_dir):
 def test_copies_match_their_original_at_the_true_rotation(fitted, key):
     fits, plan = fitted
     rows = plan[key]
-    originals = [i for i, _, _ in rows]
+    originals = [i for i, _, _, _ in rows]
     others = [(i, j) for i in originals for j in originals if i < j]
     nearest = {i: np.inf for i in originals}
     for (i, j), m in zip(others, match_fits(fits, others, mirror=False)):
@@ -65,7 +67,8 @@ def test_copies_match_their_original_at_the_true_rotation(fitted, key):
         nearest[j] = min(nearest[j], m["distance"])
     for mirror in (False, True):
         pairs = [(i, i + (2 if mirror else 1)) for i in originals]
-        for (i, j), m, (_, r, rm) in zip(pairs, match_fits(fits, pairs, mirror=mirror), rows):
+        for (i, j), m, (_, r, rm, _) in zip(pairs, match_fits(fits, pairs, mirror=mirror),
+                                            rows):
             name = fits[i].name
             assert m["mirrored"] is mirror, name
             truth = rm if mirror else r
@@ -73,3 +76,25 @@ def test_copies_match_their_original_at_the_true_rotation(fitted, key):
             assert angle_deg(q @ np.linalg.inv(truth), np.eye(3)) <= 2.0, name
             assert m["distance"] <= nearest[i] / 5, (name, m["distance"], nearest[i])
             assert m["scale_ratio"] == pytest.approx(fits[j].scale / fits[i].scale)
+
+
+def frame_nodes(fit):
+    return (fit.positions - fit.frame.centre) @ fit.frame.axes.T
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("key", list(SETS))
+def test_node_distance_of_a_copy_is_its_size_change_alone(fitted, key):
+    """The copies are the originals scaled by s: the form distance of their matched nodes
+    is the closed form 2 |1 - s| / (1 + s), the shape distance 0 (mirrored copies too)."""
+    fits, plan = fitted
+    for mirror in (False, True):
+        pairs = [(i, i + (2 if mirror else 1)) for i, _, _, _ in plan[key]]
+        for (i, j), m, (_, _, _, s) in zip(pairs, match_fits(fits, pairs, mirror=mirror),
+                                           plan[key]):
+            a, b = jnp.asarray(frame_nodes(fits[i])), jnp.asarray(frame_nodes(fits[j]))
+            t = jnp.asarray(m["sphere_transform"])
+            form = float(node_distance(a, b, t, LEVEL))
+            shape = float(node_distance(a, b, t, LEVEL, scaled=True))
+            assert form == pytest.approx(2 * abs(1 - s) / (1 + s), abs=1e-6), fits[i].name
+            assert shape == pytest.approx(0.0, abs=1e-6), fits[i].name

@@ -106,7 +106,8 @@ def inverse_thesis(phi: Float[Array, " n"], neighbours: Int[Array, "n 3"],
                    max_steps: int = 2000, tolerance: float = 1e-6, alpha: float = 0.4,
                    beta: float = 0.5, damping: float = 0.5,
                    max_height: float = 1.0, ramp_steps: int = 0,
-                   stall_tolerance: float = 0.0, stall_steps: int = 200) -> InverseSolution:
+                   stall_tolerance: float = 0.0, stall_steps: int = 200,
+                   residual_tolerance: float = 0.0) -> InverseSolution:
     """The thesis's iteration (module docstring), from the dome ``sphere``.
 
     P(t) = P(t-1) + (1 - k)(P(t-1) - P(t-2)) + beta (Q* - Q) + alpha (t* - t) N, with Q*
@@ -116,9 +117,13 @@ def inverse_thesis(phi: Float[Array, " n"], neighbours: Int[Array, "n 3"],
     target height is clipped to +/- ``max_height`` r (|phi| near pi asks for a needle, and
     one such node would otherwise throw its neighbours far off). Non-finite targets are not
     run (``degenerate_input``, the dome returned). ``stall_tolerance`` > 0 (beyond the
-    thesis): also ``successful`` when the RMS simplex-angle residual fell by less than that
+    thesis): also ``successful`` when the mean absolute simplex-angle residual
+    mean |phi(P) - phi| (the SAI distance's measure; its RMS is held up by a few needle nodes
+    long after the shape has settled) fell by less than that
     fraction over the last ``stall_steps`` steps (its value is read every ``stall_steps``
-    steps, after any ramp). ``ramp_steps`` > 0 (beyond the thesis):
+    steps, after any ramp); ``residual_tolerance`` > 0 (beyond the thesis): also
+    ``successful`` once that residual is at most so many radians. ``ramp_steps`` > 0
+    (beyond the thesis):
     the target angles move linearly from the dome's to ``phi`` over the first ``ramp_steps``
     steps (a homotopy; measured on a level-4 skull fit 5.2 % instead of 7.0 %, no gain on the
     bunny, so off by default). Defaults alpha = 0.4, beta = 0.5 reach in 4000 steps what
@@ -146,11 +151,12 @@ def inverse_thesis(phi: Float[Array, " n"], neighbours: Int[Array, "n 3"],
         p_new, p_old = _regauge(p_new, s.p, neighbours, edge)
         move = jnp.sqrt(jnp.mean(jnp.sum((p_new - p_old) ** 2, axis=-1))) / edge
         finite = jnp.all(jnp.isfinite(p_new))
-        residual = jnp.sqrt(jnp.mean((node.phi - phi) ** 2))
+        residual = jnp.mean(jnp.abs(node.phi - phi))
         check = (s.step % stall_steps == 0) & (s.step >= ramp_steps) & (s.step > 0)
         stalled = (check & (stall_tolerance > 0) & jnp.isfinite(s.residual)
                    & (s.residual - residual <= stall_tolerance * s.residual))
-        converged = finite & (((move < tolerance) & (s.step >= ramp_steps)) | stalled)
+        small = (residual <= residual_tolerance) & (s.step >= ramp_steps)
+        converged = finite & (((move < tolerance) & (s.step >= ramp_steps)) | stalled | small)
         return _ThesisState(
             p=jnp.where(finite, p_new, s.p), p_prev=jnp.where(finite, p_old, s.p_prev),
             step=s.step + 1, done=converged | ~finite,
@@ -410,7 +416,8 @@ def inverse_map(phi, level: int, metric=None, *, method: str = "least_squares",
         opts = dict(max_steps=max_steps or 2000, tolerance=tolerance or 1e-6, **kwargs)
         return _jit_thesis(phi, nb, sphere, metric, **opts)
     if start == "thesis":
-        stall = {k: kwargs.pop(k) for k in ("stall_tolerance", "stall_steps") if k in kwargs}
+        stall = {k: kwargs.pop(k) for k in ("stall_tolerance", "stall_steps",
+                                             "residual_tolerance") if k in kwargs}
         first = _jit_thesis(phi, nb, sphere, metric, max_steps=start_steps, tolerance=1e-6,
                             **stall)
         opts = dict(max_steps=max_steps or 10, tolerance=tolerance or 1e-8,
