@@ -99,10 +99,11 @@ def sais(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def config(tmp_path_factory):
-    """Few bootstrap replicates and inverse-mapping steps (the shipped 1000 and 2000 cost
-    seconds and are not what is checked here)."""
+    """Few bootstrap replicates and inverse-mapping steps, with only the step-size rule to
+    stop them (the shipped settings cost seconds and are not what is checked here)."""
     path = tmp_path_factory.mktemp("config") / "quick.toml"
-    path.write_text("[section]\nbootstrap_replicates = 20\n[inverse]\nmax_steps = 300\n")
+    path.write_text("[section]\nbootstrap_replicates = 20\n[inverse]\nmax_steps = 300\n"
+                    "stall_tolerance = 0.0\nresidual_tolerance = 0.0\n")
     return path
 
 
