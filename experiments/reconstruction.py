@@ -1,4 +1,4 @@
-"""Reconstruction of fitted SAIs from their simplex angles alone (issue 6, thesis 4.3.5; SPEC
+"""Reconstruction of fitted SAIs from their simplex angles alone (thesis 4.3.5; SPEC
 3.5), with and without the final regularisation phase of the forward fit
 (:func:`fowljax.core.deform.regularise`).
 

@@ -1,4 +1,4 @@
-"""Gradient-based SAI reconstruction (issue 6, beyond the thesis): recover a shape given only
+"""Gradient-based SAI reconstruction (beyond the thesis): recover a shape given only
 as a point cloud by gradient descent on its simplex angles, through the differentiable
 least-squares inverse mapping (implicit differentiation of the optimistix solve), and compare
 with the forward fit of the deformable surface (thesis 4.3.3).

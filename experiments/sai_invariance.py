@@ -22,6 +22,7 @@ import dataclasses
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from fowljax.config import data_dir, load_settings
 from fowljax.io import load_mesh, write_csv
@@ -33,11 +34,6 @@ SETS = {"meshes": ["meshes/libigl_bunny.off", "meshes/libigl_decimated-max.obj",
                    "meshes/os_goathead.obj", "meshes/os_skull_low_resolution.obj"],
         "finches": [f"finch-skulls/{n}.stl" for n in
                     ("G.FortisA", "C.flaveolaB", "T.BicolorC", "L.violaceaD", "E.campestrisE")]}
-
-
-def _rotation(rng):
-    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
-    return q * np.sign(np.linalg.det(q))
 
 
 def _angle(a, b):
@@ -58,7 +54,7 @@ def main() -> None:
             mesh = load_mesh(data_dir() / name)
             v, f = mesh.vertices, mesh.triangles
             diag = np.linalg.norm(np.ptp(v, axis=0))
-            r, scale = _rotation(rng), rng.uniform(0.5, 2.0)
+            r, scale = Rotation.random(random_state=rng).as_matrix(), rng.uniform(0.5, 2.0)
             shift = 10 * diag * rng.normal(size=3) / np.sqrt(3)
             mirror = np.diag([1.0, -1.0, 1.0])
             perm = rng.permutation(len(v))

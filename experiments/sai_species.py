@@ -43,14 +43,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
-from fowljax.compare import node_distances
+from fowljax.compare import node_distances, resampled_sais
 from fowljax.config import data_dir, load_settings
 from fowljax.core.correspond import matched_nodes
 from fowljax.core.dome import simplex_mesh
 from fowljax.core.linkage import linkage
 from fowljax.core.frame import to_frame
-from fowljax.core.match import resample_sai, smooth_sai
+from fowljax.core.match import smooth_sai
 from fowljax.io import load_mesh, write_csv
 from fowljax.mesh import Mesh, surface_samples
 from fowljax.reconstruct import match_all
@@ -61,11 +62,6 @@ from fowljax.tree import tree_from_linkage
 COHORTS = {"five": ("C.flaveola", "E.campestris", "G.Fortis", "L.violacea", "T.Bicolor"),
            "heldout": ("C.Pallidus", "C.Psittacula", "M.nigra", "P.Crassirostris",
                        "T.olivacea")}
-
-
-def _rotation(rng):
-    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
-    return q * np.sign(np.linalg.det(q))
 
 
 def cohort(species: tuple[str, ...], seed: int):
@@ -80,7 +76,7 @@ def cohort(species: tuple[str, ...], seed: int):
         v = mesh.vertices
         diag = np.linalg.norm(np.ptp(v, axis=0))
         shift = 10 * diag * rng.normal(size=3) / np.sqrt(3)
-        moved = v @ _rotation(rng).T + shift
+        moved = v @ Rotation.random(random_state=rng).as_matrix().T + shift
         out.append((path.stem, group, Mesh(moved, mesh.triangles)))
     return out
 
@@ -124,11 +120,6 @@ def gpa_distances(nodes, trans, medoid: int, level: int):
     return np.sqrt(((flat[:, None] - flat[None]) ** 2).sum(-1))
 
 
-@functools.partial(jax.jit, static_argnums=2)
-def _resample_sais(phis, transforms, level: int):
-    return jax.vmap(lambda p, t: resample_sai(p, t, level))(phis, transforms)
-
-
 def smoothed_distances(phis, trans, level: int, rounds=(0, 4, 16, 64)):
     """Mean over the smoothing levels of mean |phi_A - phi_B(T s)| at the thesis's T."""
     nb = jnp.asarray(simplex_mesh(level).neighbours)
@@ -137,14 +128,14 @@ def smoothed_distances(phis, trans, level: int, rounds=(0, 4, 16, 64)):
     d = np.zeros((n, n))
     for r in rounds:
         s = np.asarray(jax.vmap(lambda p: smooth_sai(p, nb, r))(jnp.asarray(phis)))
-        b = np.asarray(_resample_sais(jnp.asarray(s[j]), jnp.asarray(trans[i, j]), level))
+        b = np.asarray(resampled_sais(jnp.asarray(s[j]), jnp.asarray(trans[i, j]), level))
         d[i, j] += np.mean(np.abs(s[i] - b), axis=1) / len(rounds)
     return d + d.T
 
 
 def pca_distances(phis, trans, medoid: int, level: int, variance: float = 0.9):
     """Euclidean distances of the PCA scores (``variance`` kept) of the matched SAIs."""
-    x = np.asarray(_resample_sais(jnp.asarray(phis), jnp.asarray(trans[medoid]), level))
+    x = np.asarray(resampled_sais(jnp.asarray(phis), jnp.asarray(trans[medoid]), level))
     x = x - x.mean(0)
     u, s, _ = np.linalg.svd(x, full_matrices=False)
     k = int(np.searchsorted(np.cumsum(s ** 2) / (s ** 2).sum(), variance)) + 1

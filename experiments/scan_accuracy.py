@@ -1,4 +1,4 @@
-"""Thesis ch. 2 (issue 5): how close scan -> align -> merge through the virtual rig comes to
+"""Thesis ch. 2: how close scan -> align -> merge through the virtual rig comes to
 the original mesh, on built-in skulls and real finch skulls.
 
     python experiments/scan_accuracy.py [-o experiments/out] [--cohort 5] [--finches 6]

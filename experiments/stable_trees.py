@@ -20,33 +20,25 @@ from pathlib import Path
 
 import numpy as np
 
-from fowljax.config import data_dir
-from fowljax.io import load_mesh, save_mesh, write_csv
+from sai_species import COHORTS, cohort
+
+from fowljax.io import save_mesh, write_csv
 from fowljax.mesh import Mesh
 from fowljax.tree import adjusted_rand_index
 
-SPECIES = ("C.flaveola", "E.campestris", "G.Fortis", "L.violacea", "T.Bicolor")
 TREES = ["section/heights", "section/curvatures", "section/size_free_heights",
          "section/semilandmarks", "compare/distances", "compare/vectors", "compare/nodes"]
 
 
-def _rotation(rng):
-    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
-    return q * np.sign(np.linalg.det(q))
-
-
 def write_posed(folder: Path, seed: int) -> None:
+    """The five-species cohort in random poses (:func:`sai_species.cohort`), each file with
+    its vertices and faces in a new order."""
     rng = np.random.default_rng(seed)
     folder.mkdir(parents=True, exist_ok=True)
-    for path in sorted((data_dir() / "finch-skulls").glob("*.stl")):
-        if not any(path.stem.startswith(s) and path.stem[len(s):].isalpha() for s in SPECIES):
-            continue
-        mesh = load_mesh(path)
-        v = mesh.vertices
-        shift = 10 * np.linalg.norm(np.ptp(v, axis=0)) * rng.normal(size=3) / np.sqrt(3)
-        perm = rng.permutation(len(v))
+    for name, _, mesh in cohort(COHORTS["five"], seed):
+        perm = rng.permutation(mesh.n_vertices)
         faces = np.argsort(perm)[mesh.triangles][rng.permutation(mesh.n_triangles)]
-        save_mesh(Mesh((v @ _rotation(rng).T + shift)[perm], faces), folder / path.name)
+        save_mesh(Mesh(mesh.vertices[perm], faces), folder / f"{name}.stl")
 
 
 def _clusters(path: Path) -> dict[str, str]:

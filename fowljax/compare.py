@@ -49,7 +49,8 @@ from .errors import CohortError, SkippedSpecimenWarning
 from .io import write_bytes_atomic, write_csv
 from .io.saifile import SaiFileError
 
-__all__ = ["SAI_SUFFIX", "CompareResult", "compare_sais", "node_distances", "read_sai_folder",
+__all__ = ["SAI_SUFFIX", "CompareResult", "compare_sais", "node_distances", "resampled_sais",
+           "read_sai_folder",
            "groups_of_sais", "compare_folder"]
 
 SAI_SUFFIX = ".sai.npz"
@@ -63,7 +64,8 @@ class CompareResult:
     ``node_distances`` (n, n), the three clusterings ``by_distance`` (UPGMA of the
     distances), ``by_vector`` (PCA and the settings' linkage of ``matched``) and
     ``by_nodes`` (the node distances' tree), ``tree`` the name of the one the settings
-    lead with (``"distances"``, ``"vectors"`` or ``"nodes"``), ``typical`` (group -> members, result, steps, phi_rms;
+    lead with (``"distances"``, ``"vectors"`` or ``"nodes"``), ``typical`` (group ->
+    members, result, steps, phi_rms;
     empty when skipped), ``mirror``, the ``files`` written and the input files ``skipped``."""
 
     names: tuple[str, ...]
@@ -161,7 +163,7 @@ def compare_sais(sais: Sequence[tuple[str, Mapping]], groups: Sequence[str],
     files += write_cluster_outputs(by_distance, out / "distances",
                                    title="SAI distances (UPGMA)")
     medoid = int(np.argmin(dist.sum(axis=1)))
-    matched = np.asarray(_resampled_sais(phis, trans[medoid], level))
+    matched = np.asarray(resampled_sais(phis, trans[medoid], level))
     by_vector = cluster_features(names, matched, groups=groups, **options)
     files += write_cluster_outputs(by_vector, out / "vectors",
                                    title=f"matched SAIs ({by_vector.linkage})")
@@ -236,7 +238,7 @@ def _node_distances(nodes_a, nodes_b, transforms, level: int, scaled: bool):
 
 
 @functools.partial(jax.jit, static_argnums=2)
-def _resampled_sais(phis, transforms, level: int):
+def resampled_sais(phis, transforms, level: int) -> jax.Array:
     """Every SAI ``phis[i]`` in the reference's node order, phi_i(T_i s_m) (one vmapped call
     of :func:`~fowljax.core.match.resample_sai`)."""
     return jax.vmap(resample_sai, (0, 0, None))(phis, transforms, level)

@@ -20,8 +20,8 @@ from .errors import ConfigError
 
 __all__ = [
     "ScanSettings", "AlignSettings", "MergeSettings", "SectionSettings", "SaiSettings",
-    "InverseSettings", "CompareSettings", "RunSettings", "Settings", "load_settings", "parse_table", "read_toml",
-    "config_path", "data_dir", "setting",
+    "InverseSettings", "CompareSettings", "RunSettings", "Settings", "load_settings",
+    "parse_table", "read_toml", "config_path", "data_dir", "setting",
 ]
 
 _PACKAGE_DIR = Path(__file__).resolve().parent

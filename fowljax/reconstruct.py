@@ -33,8 +33,8 @@ from .io.saifile import SaiFileError, load_sai
 from .mesh import Mesh
 
 __all__ = ["Reconstruction", "read_sai", "reconstruct", "reconstruct_file", "match_files",
-           "match_result", "match_fits", "match_all", "interpolate", "interpolate_files", "typical_sai",
-           "FRAMES", "save_reconstruction"]
+           "match_result", "match_fits", "match_all", "interpolate", "interpolate_files",
+           "typical_sai", "FRAMES", "save_reconstruction"]
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""Issue 4's targets on the built-in cohort (thesis 3.2): the curvature features put every
+"""The targets on the built-in cohort (thesis 3.2): the curvature features put every
 breed in its own cluster, and PC1 of the heights measures specimen size.
 
 The reference is independent of the code under test: the known breed of every phantom, its

@@ -197,7 +197,7 @@ def _real_errors(fits, way):
 def test_least_squares_from_the_dome_reconstructs_real_fits(real_fits):
     # Measured at level 4 (RMS node distance after Umeyama, % of the diagonal). Plain fits
     # (not locally regular: mean |e - 1/3| 0.06-0.12): bunny 8.2, Max Planck 3.5, skulls
-    # 8.6-8.8. With the session-6 regularisation phase (500 steps, metric only): bunny 6.0,
+    # 8.6-8.8. With 500 steps of the regularisation phase on the metric alone: bunny 6.0,
     # Max Planck 1.4, skulls 7.0-7.5 (experiments/reconstruction.py). The solve from the
     # sphere stops in local minima; from the thesis iteration's result it does not.
     errors = _real_errors(real_fits, "least_squares_dome")
@@ -207,7 +207,7 @@ def test_least_squares_from_the_dome_reconstructs_real_fits(real_fits):
 @pytest.mark.heavy
 @pytest.mark.parametrize("way", ["thesis", "least_squares"])
 def test_reconstruction_of_real_fits_meets_one_percent(real_fits, way):
-    # Issue 6: <= 1 % of the diagonal at level 4 (node to its own fitted node, after the
+    # The target: <= 1 % of the diagonal at level 4 (node to its own fitted node, after the
     # similarity). The regularisation phase with the shape constraint (2000 steps) leaves
     # no needle node; measured 0.15-0.46 % on the bunny, Max Planck and cohort skulls.
     errors = _real_errors(real_fits, way)
@@ -250,7 +250,7 @@ def surface_rms_percent(x, fitted, level):
 
 
 def test_regularised_fit_of_a_real_mesh_is_rebuilt_from_angles_alone(max_planck_fits):
-    # Issue 6: <= 1 % of the diagonal. Measured: plain fit 6.2 % (node) / 3.3 % (surface),
+    # The target: <= 1 % of the diagonal. Measured: plain fit 6.2 % (node) / 3.3 % (surface),
     # regularised 0.56 % / 0.29 % (thesis iteration, 4000 steps).
     errors = {}
     for reg, fit in max_planck_fits.items():

@@ -205,7 +205,7 @@ def test_non_pinhole_views_take_the_closest_point_path(data_dir, finch, monkeypa
 def test_scan_align_merge_of_a_cohort_skull_within_half_a_percent(tmp_path):
     """A built-in skull through the virtual scanner (11 views, default noise, the configured
     turntable error), aligned from the nominal poses and merged: within 0.5 % of the
-    bounding-box diagonal (mean symmetric exact distance, 20k samples each way; issue 5)."""
+    bounding-box diagonal (mean symmetric exact distance, 20k samples each way)."""
     from fowljax.merge import merge_views
     from fowljax.phantom import load_cohort_spec, phantom_skull, sample_skulls
     from fowljax.scan import read_scan, scan_mesh

@@ -205,7 +205,7 @@ def test_the_25_finch_skulls_of_the_five_species_cohort(data_dir):
     paths = [p for s in species for p in sorted((data_dir / "finch-skulls").glob(f"{s}?.stl"))]
     assert len(paths) == 25
     meshes = [(p.stem, load_mesh(p)) for p in paths]
-    # the thesis's fit (issue 3): 5120 nodes, 1000 steps, without the regularisation phase
+    # the thesis's fit: 5120 nodes, 1000 steps, without the regularisation phase
     # beyond it (tests/test_deform.py and tests/test_inverse.py cover that phase)
     fits = fit_sais(meshes, load_settings().sai, regularise_steps=0)
     for (name, mesh), fit in zip(meshes, fits):

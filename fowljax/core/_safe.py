@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-__all__ = ["safe_norm", "safe_normalize", "safe_div"]
+__all__ = ["safe_norm", "safe_normalize", "safe_div", "safe_sqrt"]
 
 
 def safe_norm(x, axis=-1, keepdims=False, eps=1e-30):
@@ -24,3 +24,9 @@ def safe_div(a, b, eps=1e-30):
     """``a / b``, and 0 where ``|b| <= eps``; gradients finite everywhere."""
     ok = jnp.abs(b) > eps
     return jnp.where(ok, a / jnp.where(ok, b, 1.0), 0.0)
+
+
+def safe_sqrt(x):
+    """sqrt(max(x, 0)), with a zero (not infinite) gradient at 0."""
+    ok = x > 0.0
+    return jnp.where(ok, jnp.sqrt(jnp.where(ok, x, 1.0)), 0.0)

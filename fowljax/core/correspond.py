@@ -25,8 +25,9 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._safe import safe_div
+from ._safe import safe_div, safe_sqrt
 from .dome import simplex_mesh
+from .icp import kabsch
 from .match import _rotate, sample_sai
 
 __all__ = ["matched_nodes", "form_distance", "node_distance"]
@@ -40,12 +41,6 @@ def matched_nodes(nodes_b: Float[Array, "n 3"], transform: Float[Array, "3 3"],
     return jnp.stack([sample_sai(nodes_b[:, k], points, level) for k in range(3)], axis=1)
 
 
-def _sqrt0(x):
-    """sqrt(max(x, 0)) with a zero (not infinite) gradient at 0."""
-    ok = x > 0
-    return jnp.where(ok, jnp.sqrt(jnp.where(ok, x, 1.0)), 0.0)
-
-
 def _centred(x):
     return x - jnp.mean(x, axis=0)
 
@@ -54,23 +49,22 @@ def form_distance(a: Float[Array, "n 3"], b: Float[Array, "n 3"], *, reflect=Fal
                   scaled: bool = False) -> Float[Array, ""]:
     """The Procrustes distance of corresponding points ``a``, ``b`` (module docstring):
     the RMS residual after the best rotation (a reflection with ``reflect``) over the mean
-    centroid size; ``scaled``: each first divided by its own centroid size. R by Kabsch:
-    B^T A = U S V^T (A, B centred), R = V diag(1, 1, d) U^T with d = sign det(V U^T)
-    (-d with ``reflect``). R is held constant for the gradient, which is then exact (R is
-    optimal: the envelope theorem) and free of the SVD's singular cases. 0 when either
-    has no extent; gradients finite everywhere."""
+    centroid size; ``scaled``: each first divided by its own centroid size. R is
+    :func:`~fowljax.core.icp.kabsch`'s (``b`` reflected first with ``reflect``), held
+    constant for the gradient, which is then exact (R is optimal: the envelope theorem) and
+    free of the SVD's singular cases. 0 when either has no extent; gradients finite
+    everywhere."""
     a, b = _centred(a), _centred(b)
     n = a.shape[0]
-    size_a = _sqrt0(jnp.sum(a * a) / n)
-    size_b = _sqrt0(jnp.sum(b * b) / n)
+    size_a = safe_sqrt(jnp.sum(a * a) / n)
+    size_b = safe_sqrt(jnp.sum(b * b) / n)
     if scaled:
         a, b = safe_div(a, size_a), safe_div(b, size_b)
-    u, _, vt = jnp.linalg.svd(jax.lax.stop_gradient(b.T @ a))
-    d = jnp.sign(jnp.linalg.det(vt.T @ u.T))
-    d = jnp.where(d == 0, 1.0, d) * jnp.where(reflect, -1.0, 1.0)
-    r = vt.T @ jnp.diag(jnp.stack([1.0, 1.0, d]).astype(a.dtype)) @ u.T
+    b = b * jnp.stack([jnp.where(reflect, -1.0, 1.0), 1.0, 1.0]).astype(b.dtype)
+    r, _, _ = kabsch(jax.lax.stop_gradient(b), jax.lax.stop_gradient(a),
+                     jnp.ones(n, a.dtype))
     res = a - b @ r.T
-    rms = _sqrt0(jnp.sum(res * res) / n)
+    rms = safe_sqrt(jnp.sum(res * res) / n)
     norm = 2.0 if scaled else size_a + size_b
     return jnp.where((size_a > 0) & (size_b > 0), safe_div(2.0 * rms, norm), 0.0)
 

@@ -108,8 +108,9 @@ class DeformSolution(NamedTuple):
     """Result of :func:`deform`. ``positions`` (n, 3) and ``closest`` (n, 3) in model units,
     ``canonical`` (n, 3) the positions in the model's canonical frame (the fit's own
     coordinates, which :func:`regularise` continues from); ``steps`` taken; ``result`` a
-    :class:`RESULTS` code; per step (first ``steps`` entries valid, in diagonal units): ``error_mean`` and ``error_sum`` of the node-to-closest-point
-    distances (eq. 4.8), ``edge_variance`` and ``edge_cv`` (coefficient of variation) of the
+    :class:`RESULTS` code; per step (first ``steps`` entries valid, in diagonal units):
+    ``error_mean`` and ``error_sum`` of the node-to-closest-point distances (eq. 4.8),
+    ``edge_variance`` and ``edge_cv`` (coefficient of variation) of the
     mesh's edge lengths."""
 
     positions: Array
@@ -425,8 +426,8 @@ def regularise(model: SurfaceModel, positions: Float[Array, "n 3"],
                closest_point: str = "vertex", reverse_samples: int = 0,
                shape_weight: float = 0.0) -> DeformSolution:
     """A final regularisation phase after a fit (beyond the thesis): ``steps`` steps of eq.
-    4.7 from the fitted ``positions`` (the canonical frame, :attr:`DeformSolution.canonical`) with the spring force off (gamma = 0),
-    the internal force at ``beta`` and no stop rule.
+    4.7 from the fitted ``positions`` (the canonical frame, :attr:`DeformSolution.canonical`)
+    with the spring force off (gamma = 0), the internal force at ``beta`` and no stop rule.
 
     F_int = G - Q (eq. 4.5) lies in the plane of a node's neighbours and F_ext (eq. 4.3) along
     its normal, so the nodes slide along the surface toward local regularity (metric

@@ -11,7 +11,8 @@ with c the area centroid of the surface, the rows of A its principal axes (eigen
 the area-weighted second moment, largest first) and s the diagonal of its bounding box in
 those axes; each axis is signed so that the surface's third moment along it is positive
 (A may be a reflection, so a mirror image of a model gets the same fitting input too;
-:func:`proper_frame` and :func:`mirror_nodes` turn such a fit into one in a rotation frame). The moments are exact integrals over the triangles, so re-meshing the same surface
+:func:`proper_frame` and :func:`mirror_nodes` turn such a fit into one in a rotation
+frame). The moments are exact integrals over the triangles, so re-meshing the same surface
 moves them only by its change of shape.
 
 The canonical coordinates are then rounded to a grid of 2^-24 (about 6e-8 of the diagonal,

@@ -40,6 +40,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int, UInt32
 
 from ._results import RESULTS
+from ._safe import safe_sqrt
 
 __all__ = ["LINKAGE_METHODS", "LinkageSolution", "NJSolution", "squared_distances",
            "euclidean_distances", "linkage", "linkage_points", "neighbour_joining",
@@ -109,11 +110,6 @@ def _first_min_pair(values, mask):
     return jnp.minimum(a, b), jnp.maximum(a, b)
 
 
-def _sqrt0(x):
-    ok = x > 0.0
-    return jnp.where(ok, jnp.sqrt(jnp.where(ok, x, 1.0)), 0.0)
-
-
 @functools.partial(jax.jit, static_argnames="method")
 def linkage(distances: Float[Array, "n n"], method: str = "centroid") -> LinkageSolution:
     """Agglomerative clustering of a symmetric distance matrix by ``method`` (one of
@@ -151,7 +147,7 @@ def linkage(distances: Float[Array, "n n"], method: str = "centroid") -> Linkage
         dm = dm.at[i, :].set(new).at[:, i].set(new)
         merged = members[i] | members[j]
         pair = jnp.stack([jnp.minimum(ids[i], ids[j]), jnp.maximum(ids[i], ids[j])])
-        height = _sqrt0(dij) if squared else dij
+        height = safe_sqrt(dij) if squared else dij
         carry = (dm, active.at[j].set(False), size.at[i].set(ni + nj),
                  ids.at[i].set(n + t), members.at[i].set(merged))
         return carry, (pair, height, (ni + nj).astype(jnp.int32), merged)
