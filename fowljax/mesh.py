@@ -102,6 +102,11 @@ def surface_samples(vertices: np.ndarray, triangles: np.ndarray, n_samples: int,
     return (1 - su)[:, None] * a + (su * (1 - w))[:, None] * b + (su * w)[:, None] * c
 
 
+def _used_vertices(f: np.ndarray, n_vertices: int) -> np.ndarray:
+    """The sorted indices of the vertices that faces ``f`` use."""
+    return np.flatnonzero(np.bincount(f.ravel(), minlength=n_vertices))
+
+
 def unique_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Distinct rows of a 2-D array, by a stable lexicographic sort (much faster than
     ``np.unique(axis=0)``). Returns ``first`` (U,), the index of each distinct row's first
@@ -158,7 +163,7 @@ def mesh_from_arrays(vertices, triangles, *, path: str | os.PathLike | None = No
             path, f"{n_bad} faces index vertices outside 0..{len(v) - 1} "
                   f"(indices range {int(f.min())}..{int(f.max())})")
 
-    diag = float(np.linalg.norm(np.ptp(v[np.unique(f)], axis=0)))
+    diag = float(np.linalg.norm(np.ptp(v[_used_vertices(f, len(v))], axis=0)))
     repeated = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 2] == f[:, 0])
     degenerate = repeated | (face_areas(v, f) <= area_tolerance * diag**2)
     if degenerate.any():
@@ -173,7 +178,7 @@ def mesh_from_arrays(vertices, triangles, *, path: str | os.PathLike | None = No
     if f.shape[0] == 0:
         raise NoTrianglesError(path, "every face was degenerate; no triangles remain")
 
-    used = np.unique(f)
+    used = _used_vertices(f, len(v))
     if len(used) < len(v):
         remap = np.full(len(v), -1, dtype=np.int64)
         remap[used] = np.arange(len(used))

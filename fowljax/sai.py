@@ -273,13 +273,14 @@ def _fit_batch(specimens, settings: SaiSettings, dome, search: str, spring: bool
               "reverse_outward": bool(params.reverse_outward)}
     # Fits made in a reflected frame are turned into the proper frame (one axis reversed,
     # nodes renumbered), so every SAI is read in a rotation frame of its model.
+    sol = jax.device_get(sol)  # one transfer, not an eager slice per specimen and field
     canonical = np.array(sol.canonical[:n], dtype=np.float64)
     for i, frame in enumerate(frames):
         frames[i], axis = proper_frame(frame)
         if axis is not None:
             canonical[i, :, axis] *= -1.0
             canonical[i] = canonical[i][mirror_nodes(settings.dome_level, axis)]
-    phi, metric = _angles(jnp.asarray(canonical), jnp.asarray(dome.neighbours))
+    phi, metric = jax.device_get(_angles(jnp.asarray(canonical), jnp.asarray(dome.neighbours)))
     fits = []
     for i, (name, _) in enumerate(specimens):
         steps = int(sol.steps[i])

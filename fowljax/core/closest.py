@@ -105,6 +105,13 @@ def _pad_sets(owner: np.ndarray, member: np.ndarray, n_owners: int, pad: int,
     return idx, count.astype(np.int32), int(capacity), largest > capacity
 
 
+def _unique(keys: np.ndarray) -> np.ndarray:
+    """The sorted distinct values of an integer array (a sort and a neighbour comparison:
+    numpy's hash-based ``np.unique`` takes several times longer on these keys)."""
+    k = np.sort(keys)
+    return k[np.concatenate([[True], k[1:] != k[:-1]])] if len(k) else k
+
+
 def near_sets(triangles: ArrayLike, n_vertices: int, *, rings: int = 2,
               capacity: int | None = None) -> NearSets:
     """Each vertex's near set (4.7.2): itself and the vertices up to ``rings`` edges away.
@@ -119,7 +126,7 @@ def near_sets(triangles: ArrayLike, n_vertices: int, *, rings: int = 2,
     n = int(n_vertices)
     e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
     e = e[e[:, 0] != e[:, 1]]
-    key = np.unique(np.concatenate([e[:, 0] * n + e[:, 1], e[:, 1] * n + e[:, 0]]))
+    key = _unique(np.concatenate([e[:, 0] * n + e[:, 1], e[:, 1] * n + e[:, 0]]))
     src, dst = key // n, key % n  # sorted by source: a CSR adjacency
     start = np.searchsorted(src, np.arange(n + 1))
 
@@ -129,7 +136,7 @@ def near_sets(triangles: ArrayLike, n_vertices: int, *, rings: int = 2,
         owner, member = frontier // n, frontier % n
         deg = start[member + 1] - start[member]
         first = np.repeat(start[member] - (np.cumsum(deg) - deg), deg)
-        step = np.unique(np.repeat(owner, deg) * n + dst[first + np.arange(int(deg.sum()))])
+        step = _unique(np.repeat(owner, deg) * n + dst[first + np.arange(int(deg.sum()))])
         pos = np.minimum(np.searchsorted(known, step), len(known) - 1)
         frontier = step[known[pos] != step]  # sorted, not in an earlier ring
         known = np.sort(np.concatenate([known, frontier]), kind="stable")  # two sorted runs
@@ -148,7 +155,7 @@ def vertex_faces(triangles: ArrayLike, n_vertices: int, *,
     default capacity ceil(1.25 x the largest count)."""
     f = _check_triangles(triangles, n_vertices)
     n_faces = len(f)
-    keys = np.unique(f.reshape(-1) * max(n_faces, 1) + np.repeat(np.arange(n_faces), 3))
+    keys = _unique(f.reshape(-1) * max(n_faces, 1) + np.repeat(np.arange(n_faces), 3))
     owner, face = keys // max(n_faces, 1), keys % max(n_faces, 1)
     idx, count, cap, overflow = _pad_sets(owner, face, int(n_vertices), n_faces, capacity)
     return VertexFaces(idx, count, cap, overflow)
