@@ -5,9 +5,10 @@
 
 fowljax: the built-in cohort's first ``--specimens`` skulls written as PLY files, then the
 command ``fowljax sai DIR/*.ply -o OUT --level L`` timed as a subprocess (start-up, loading,
-host preparation, compilation, the fits, every output file), once with its pictures and once
-with ``--no-pictures``. Where the time goes: the compile time recorded in the SAI files, and
-the difference of the two runs (pictures).
+host preparation, compilation, the fits, every output file) three times: with an empty
+compilation cache (a first run), again with the cache it filled (every later run), and with
+the cache and ``--no-pictures``. Where the time goes: the compile time recorded in the SAI
+files, and the differences of the runs (compilation, pictures).
 
 The peer: ``benchmarks/numpy_deform.py``, the same update one specimen at a time with a k-d
 tree query every step, 1000 steps per skull (the thesis's step count), on the first
@@ -37,12 +38,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from numpy_deform import numpy_deform  # noqa: E402
 
 
-def _command(meshes, out, level, pictures):
+def _command(meshes, out, level, pictures, cache):
     exe = shutil.which("fowljax") or str(Path(sys.executable).with_name("fowljax"))
     args = [exe, "sai", *meshes, "-o", str(out), "--level", str(level)]
+    env = {**os.environ, "FOWLJAX_CACHE_DIR": str(cache)}
     t0 = time.perf_counter()
     proc = subprocess.run(args + ([] if pictures else ["--no-pictures"]),
-                          capture_output=True, text=True)
+                          capture_output=True, text=True, env=env)
     seconds = time.perf_counter() - t0
     if proc.returncode not in (0, 3):
         raise SystemExit(f"fowljax sai failed ({proc.returncode}): {proc.stderr}")
@@ -60,16 +62,19 @@ def main():
         folder = Path(tmp) / "cohort"
         write_cohort(cohort, folder)
         meshes = sorted(glob.glob(str(folder / "*.ply")))[:args.specimens]
-        with_pictures, code = _command(meshes, Path(tmp) / "a", args.level, True)
-        without, _ = _command(meshes, Path(tmp) / "b", args.level, False)
-        params = load_sai(next((Path(tmp) / "b").glob("*.sai.npz")))["params"]
+        cache = Path(tmp) / "cache"
+        first, code = _command(meshes, Path(tmp) / "a", args.level, True, cache)
+        cold_compile = _compile_seconds(Path(tmp) / "a")
+        with_pictures, _ = _command(meshes, Path(tmp) / "b", args.level, True, cache)
+        without, _ = _command(meshes, Path(tmp) / "c", args.level, False, cache)
+        compile_s = _compile_seconds(Path(tmp) / "c")
     n = len(meshes)
-    compile_s = float(params["compile_seconds"])
-    print(f"fowljax sai, {n} skulls, level {args.level} (exit code {code}): "
-          f"{with_pictures:.1f} s with pictures, {without:.1f} s without")
-    print(f"  compilation {compile_s:.1f} s; pictures {with_pictures - without:.1f} s; "
-          f"the rest (start-up, loading, host preparation, fits, files) "
-          f"{without - compile_s:.1f} s")
+    print(f"fowljax sai, {n} skulls, level {args.level} (exit code {code}): first run "
+          f"{first:.1f} s (compilation {cold_compile:.1f} s); later runs {with_pictures:.1f} s "
+          f"with pictures, {without:.1f} s without")
+    print(f"  later runs: compilation (from the cache) {compile_s:.1f} s; pictures "
+          f"{with_pictures - without:.1f} s; the rest (start-up, loading, host preparation, "
+          f"fits, files) {without - compile_s:.1f} s")
 
     settings = load_settings().sai
     dome = simplex_mesh(args.level)
@@ -85,8 +90,12 @@ def main():
     peer = per_skull * n
     print(f"NumPy + cKDTree, 1000 steps a skull: {per_skull:.1f} s a skull "
           f"({len(base)} run), {peer:.0f} s for {n}")
-    print(f"ratio (peer / fowljax sai): {peer / with_pictures:.1f}x with pictures, "
-          f"{peer / without:.1f}x without")
+    print(f"ratio (peer / fowljax sai): first run {peer / first:.1f}x, later runs "
+          f"{peer / with_pictures:.1f}x with pictures, {peer / without:.1f}x without")
+
+
+def _compile_seconds(out: Path) -> float:
+    return float(load_sai(next(out.glob("*.sai.npz")))["params"]["compile_seconds"])
 
 
 if __name__ == "__main__":

@@ -103,6 +103,23 @@ def _use_every_core() -> None:
         pass
 
 
+def _use_compilation_cache() -> None:
+    """Keep compiled programs on disk, so a command run again skips XLA's compilation of the
+    fits and solves (seconds each): in ``$FOWLJAX_CACHE_DIR``, by default
+    ``$XDG_CACHE_HOME/fowljax/jax`` (``~/.cache/fowljax/jax``); ``FOWLJAX_CACHE_DIR=`` (empty)
+    turns it off. Programs that compile in under a second are not stored."""
+    folder = os.environ.get("FOWLJAX_CACHE_DIR")
+    if folder is None:
+        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+        folder = os.path.join(base, "fowljax", "jax")
+    if not folder:
+        return
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", folder)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
 def _enable_x64() -> None:
     """Float64 for the stages whose accuracy needs it (Jacobi, NURBS, ICP, inverse maps)."""
     import jax
@@ -553,8 +570,10 @@ def _show_warning(message, category, filename, lineno, file=None, line=None):
 
 def console() -> int:
     """The ``fowljax`` command: :func:`main` in a process of its own, with every core a JAX
-    device (24 skulls fit 1.4x faster on two cores; docs/BENCHMARKS.md)."""
+    device (24 skulls fit 1.4x faster on two cores; docs/BENCHMARKS.md) and JAX's
+    persistent compilation cache on (:func:`_use_compilation_cache`)."""
     _use_every_core()
+    _use_compilation_cache()
     return main()
 
 

@@ -1,8 +1,10 @@
-"""Test setup: JAX on the CPU in float64, and the real data folder."""
+"""Test setup: JAX on the CPU in float64, the real data folder, and no compilation cache
+for the ``fowljax`` processes the tests start (unless a test names one)."""
 
 import os
 
 os.environ["JAX_PLATFORMS"] = "cpu"
+os.environ["FOWLJAX_CACHE_DIR"] = ""
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

@@ -1,19 +1,22 @@
 """The fowljax command: exit codes, one-line errors, and the outputs of each command."""
 
 import csv
+import os
 import shutil
 import subprocess
 import sys
 
+import numpy as np
+import pytest
 import trimesh
 
 from fowljax.cli import main
 from fowljax.config import config_path
 
 
-def _fowljax(*args):
+def _fowljax(*args, env=None):
     return subprocess.run([sys.executable, "-m", "fowljax", *args], capture_output=True,
-                          text=True, timeout=300)
+                          text=True, timeout=300, env=env)
 
 
 def test_help_of_every_command():
@@ -54,6 +57,26 @@ def test_usage_errors_exit_2(tmp_path):
     assert _fowljax("frobnicate").returncode == 2
     assert _fowljax("run", "--specimens", str(tmp_path)).returncode == 2  # needs groups
     assert _fowljax("run", "--group-by", "species").returncode == 2  # needs --specimens
+
+
+@pytest.mark.slow
+def test_a_second_run_compiles_from_the_cache_and_gives_the_same_sai(data_dir, tmp_path):
+    from fowljax.io.saifile import load_sai
+
+    mesh = data_dir / "finch-skulls" / "G.FortisA.stl"
+    env = {**os.environ, "FOWLJAX_CACHE_DIR": str(tmp_path / "cache")}
+    runs = []
+    for k in range(2):
+        out = tmp_path / f"sai{k}"
+        result = _fowljax("sai", str(mesh), "-o", str(out), "--level", "3", "--no-pictures",
+                          env=env)
+        assert result.returncode == 0, result.stderr
+        runs.append(load_sai(out / "G.FortisA.sai.npz"))
+        if k == 0:
+            stored = list((tmp_path / "cache").iterdir())
+            assert stored, "the first run stores its compiled programs"
+    np.testing.assert_array_equal(runs[0]["phi"], runs[1]["phi"])
+    assert sorted((tmp_path / "cache").iterdir()) == sorted(stored)  # all from the cache
 
 
 def test_bad_config_is_a_data_error(tmp_path, capsys):
