@@ -19,7 +19,7 @@ compatibility check), else by closest points (:func:`fowljax.core.icp.block_near
 
 Lengths in :class:`fowljax.config.AlignSettings` are millimetres; ``units_per_mm`` says what
 one millimetre is in the data (0.001 for the Stanford bunny, in metres; 1 for the finch
-skulls). :func:`align_directory` is the ``fowljax align DIR --conf IN.conf -o OUT.conf``
+skulls), read off the scans' extent unless given (:mod:`fowljax.units`). :func:`align_directory` is the ``fowljax align DIR --conf IN.conf -o OUT.conf``
 command's work.
 """
 
@@ -38,6 +38,7 @@ from .core._results import RESULTS
 from .core.icp import icp, point_blocks
 from .core.multiview import multiview_refine
 from .core.projective import multiview_projective, projective_icp
+from .units import Units, detect_units, extent_of
 from .errors import FowljaxError
 from .io.rangefile import read_conf, read_range_image, write_conf
 from .rangeimage import RangeImage, check_pose, fit_pinhole, grid_normals
@@ -79,7 +80,8 @@ class AlignResult:
     ``iterations`` of the multi-view loop, ``result`` its :class:`RESULTS` code;
     ``pairwise_iterations`` (k,) summed over the stages (0 for the fixed view),
     ``pairwise_results`` (k,) each view's last stage code; ``order`` the placement order;
-    ``pairs`` (P, 2) the (source, target) view pairs of the refinement."""
+    ``pairs`` (P, 2) the (source, target) view pairs of the refinement; ``units`` the
+    data's :class:`~fowljax.units.Units` the millimetre settings were read in."""
 
     poses: np.ndarray
     pairwise_poses: np.ndarray
@@ -91,6 +93,7 @@ class AlignResult:
     pairwise_results: np.ndarray
     order: list
     pairs: np.ndarray
+    units: Units | None = None
 
 
 class _Prepared:
@@ -444,7 +447,7 @@ def _align_projective(views, poses, settings, intrinsics, *, fixed, mm, schedule
 
 
 def align_views(views: list[RangeImage], poses, settings, *, fixed: int = 0,
-                units_per_mm: float = 1.0, schedule=DEFAULT_SCHEDULE,
+                units_per_mm: float | None = None, schedule=DEFAULT_SCHEDULE,
                 min_overlap: float = 0.05, multiview_distance_mm: float = 1.5,
                 multiview_source_step: int = 2, multiview_target_step: int = 2,
                 residual_distance_mm: float = 1.0, block: int = 64,
@@ -458,7 +461,8 @@ def align_views(views: list[RangeImage], poses, settings, *, fixed: int = 0,
     ``icp_max_iterations`` and ``icp_tolerance`` per pairwise stage, ``multiview_iterations``,
     ``icp_tolerance`` also for the multi-view loop, ``robust_loss``, ``robust_scale_mm``);
     ``fixed`` the view that keeps its pose (the gauge). ``units_per_mm``: one mm in the
-    data's units. ``schedule``: pairwise stages (mm, source step, target step).
+    data's units; None reads it off the scans' extent at the start poses
+    (:func:`~fowljax.units.detect_units`: metres or millimetres). ``schedule``: pairwise stages (mm, source step, target step).
     ``min_overlap``: pairs overlapping less (fraction of the source's points) are not used.
     ``multiview_distance_mm``, ``multiview_source_step``, ``multiview_target_step``: the
     refinement's correspondence distance and grid subsampling. ``residual_distance_mm``:
@@ -492,20 +496,22 @@ def align_views(views: list[RangeImage], poses, settings, *, fixed: int = 0,
         check_pose(p, source=views[i].name or None, what=f"pose of view {i}")
     if not 0 <= fixed < k:
         raise ValueError(f"fixed must be in 0..{k - 1}, got {fixed}")
-    mm = float(units_per_mm)
+    units = detect_units(_scans_extent(views, poses), units_per_mm)
+    mm = units.units_per_mm
     if association != "closest":
         intrinsics = view_intrinsics(views)
         if intrinsics is None and association == "projective":
             raise AlignError("projective association needs pinhole grids of one shape; some "
                              "view is not one (use association='closest')")
         if intrinsics is not None:
-            return _align_projective(views, poses, settings, intrinsics, fixed=fixed, mm=mm,
-                                     schedule=projective_schedule,
-                                     multiview_schedule=projective_multiview,
-                                     min_overlap=min_overlap,
-                                     residual_distance_mm=residual_distance_mm,
-                                     normal_cos=normal_cos, window=window,
-                                     step_tolerance_mm=step_tolerance_mm)
+            result = _align_projective(views, poses, settings, intrinsics, fixed=fixed, mm=mm,
+                                       schedule=projective_schedule,
+                                       multiview_schedule=projective_multiview,
+                                       min_overlap=min_overlap,
+                                       residual_distance_mm=residual_distance_mm,
+                                       normal_cos=normal_cos, window=window,
+                                       step_tolerance_mm=step_tolerance_mm)
+            return dataclasses.replace(result, units=units)
     prep = _Prepared(views)
     pw, iters, codes, order = _pairwise(
         prep, poses, fixed=fixed, schedule=schedule, mm=mm, method=settings.icp_method,
@@ -535,7 +541,13 @@ def align_views(views: list[RangeImage], poses, settings, *, fixed: int = 0,
 
     refined, pw = _rigid(refined), _rigid(pw)
     return AlignResult(refined, pw, view_rms(refined), view_rms(pw), int(sol.iterations),
-                       int(sol.result), iters, codes, order, pairs)
+                       int(sol.result), iters, codes, order, pairs, units)
+
+
+def _scans_extent(views: list[RangeImage], poses: np.ndarray) -> float:
+    """Bounding-box diagonal of the views' points (every 16th) at ``poses``, data units."""
+    return extent_of([v.sensor_points()[::16] @ p[:3, :3].T + p[:3, 3]
+                      for v, p in zip(views, poses)])
 
 
 def perturb_poses(poses, rotation_deg: float, translation: float, *, seed: int,
@@ -583,7 +595,7 @@ def pose_differences(poses, reference, *, fixed: int = 0) -> tuple[np.ndarray, n
 
 def align_directory(directory: str | os.PathLike, conf_in: str | os.PathLike,
                     conf_out: str | os.PathLike, settings, *, fixed: int = 0,
-                    units_per_mm: float = 1.0, **kwargs) -> AlignResult:
+                    units_per_mm: float | None = None, **kwargs) -> AlignResult:
     """``fowljax align DIR --conf IN.conf -o OUT.conf``: read the scans ``conf_in`` lists
     (file names relative to ``directory``), align them from its poses
     (:func:`align_views`, ``kwargs`` passed on), and write the refined poses to

@@ -231,9 +231,11 @@ def _cmd_align(args) -> int:
     result = align_directory(args.directory, args.conf, args.output,
                              load_settings(args.config).align, fixed=args.fixed,
                              units_per_mm=args.units_per_mm)
+    mm = result.units.units_per_mm
+    print(result.units.describe("the scans'"))
     print(f"{len(result.poses)} views aligned ({result.iterations} multi-view iterations); "
-          f"mean point-to-plane residual {np.mean(result.residuals):.4g} (pairwise ICP alone "
-          f"{np.mean(result.pairwise_residuals):.4g}); wrote {args.output}")
+          f"mean point-to-plane residual {np.mean(result.residuals) / mm:.4g} mm (pairwise "
+          f"ICP alone {np.mean(result.pairwise_residuals) / mm:.4g} mm); wrote {args.output}")
     return 0
 
 
@@ -246,8 +248,13 @@ def _cmd_merge(args) -> int:
                              load_settings(args.config).merge, voxel=args.voxel,
                              units_per_mm=args.units_per_mm)
     mesh, stats = result.mesh, result.stats
-    print(f"merged into {mesh.n_vertices} vertices, {mesh.n_triangles} triangles "
-          f"(voxel {stats.voxel:.4g}); wrote {args.output}")
+    if result.units is not None:
+        print(result.units.describe("the scans'"))
+        voxel = f"voxel {stats.voxel / result.units.units_per_mm:.4g} mm"
+    else:
+        voxel = f"voxel {stats.voxel:.4g} (data units, given)"
+    print(f"merged into {mesh.n_vertices} vertices, {mesh.n_triangles} triangles ({voxel}); "
+          f"wrote {args.output}")
     return 0
 
 
@@ -457,8 +464,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--conf", required=True, type=Path, metavar="IN.conf")
     p.add_argument("-o", "--output", required=True, type=Path, metavar="OUT.conf")
     p.add_argument("--fixed", type=int, default=0, help="the view that keeps its pose")
-    p.add_argument("--units-per-mm", type=float, default=1.0, metavar="F",
-                   help="data units per mm (the Stanford bunny, in metres: 0.001)")
+    p.add_argument("--units-per-mm", type=float, default=None, metavar="F",
+                   help="data units per mm (metres: 0.001); default: read off the scans' "
+                        "extent (under 5: metres, else millimetres)")
     _add_config(p)
     p.set_defaults(func=_cmd_align)
 
@@ -472,9 +480,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, type=Path, metavar="MESH.ply")
     p.add_argument("--voxel", type=float, default=None, metavar="SIZE",
                    help="voxel size in the data's units (default: the config's voxel_size_mm "
-                        "times --units-per-mm)")
-    p.add_argument("--units-per-mm", type=float, default=1.0, metavar="F",
-                   help="data units per mm (the Stanford bunny, in metres: 0.001)")
+                        "in the data's units)")
+    p.add_argument("--units-per-mm", type=float, default=None, metavar="F",
+                   help="data units per mm (metres: 0.001); default: read off the scans' "
+                        "extent (under 5: metres, else millimetres)")
     _add_config(p)
     p.set_defaults(func=_cmd_merge)
 

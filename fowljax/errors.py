@@ -17,6 +17,10 @@ class FowljaxWarning(UserWarning):
     """Base class of fowljax's warnings (repairs made to input, skipped files)."""
 
 
+class UnitsError(FowljaxError, ValueError):
+    """The data's length units cannot be read off it, or a given unit is not usable."""
+
+
 class MeshError(FowljaxError, ValueError):
     """A mesh file or mesh array is unusable. ``path`` names the file (or ``"<array>"``)."""
 

@@ -18,8 +18,9 @@ extracts the zero level set of the fused distance D with scikit-image's marching
   surfaces seen by a single view are kept (a voxel needs only one view's weight).
 
 Lengths are in the data's units; ``settings.voxel_size_mm`` is converted with
-``units_per_mm`` (1 for millimetre data, 1e-3 for the Stanford scans in metres), or ``voxel``
-gives the size directly in data units.
+``units_per_mm`` (1 for millimetre data, 1e-3 for the Stanford scans in metres; by default
+read off the scans' extent, :mod:`fowljax.units`), or ``voxel`` gives the size directly in
+data units.
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ from .core import tsdf
 from .errors import FowljaxError
 from .mesh import Mesh, face_areas
 from .rangeimage import RangeImage, check_pose
+from .units import Units, detect_units
 
 __all__ = ["MergeError", "MergeStats", "MergeResult", "merge_views", "merge_directory",
            "extract_surface"]
@@ -79,10 +81,12 @@ class MergeStats:
 
 @dataclasses.dataclass(frozen=True)
 class MergeResult:
-    """The merged ``mesh`` (:class:`fowljax.mesh.Mesh`, in world units) and its ``stats``."""
+    """The merged ``mesh`` (:class:`fowljax.mesh.Mesh`, in world units), its ``stats`` and
+    the data's ``units`` (None when the voxel size was given in data units)."""
 
     mesh: Mesh
     stats: MergeStats
+    units: Units | None = None
 
 
 def _size_bucket(n: float, m: int, *, half_steps: bool = False) -> int:
@@ -171,15 +175,16 @@ def _prepare(views: list[RangeImage], poses: np.ndarray):
 
 
 def merge_views(views: list[RangeImage], poses=None, settings: MergeSettings | None = None,
-                *, voxel: float | None = None, units_per_mm: float = 1.0,
+                *, voxel: float | None = None, units_per_mm: float | None = None,
                 block_capacity: int | None = None,
                 chunk: int = 128, max_reallocations: int = 4) -> MergeResult:
     """Fuse aligned range images into one mesh (thesis 2.3; see the module docstring).
 
     ``views``: the range images; ``poses`` (k, 4, 4) sensor-to-world poses replacing the
     views' own (None: use ``view.pose``). ``settings``: :class:`fowljax.config.MergeSettings`
-    (voxel size in mm, truncation in voxels, fragment fraction); ``voxel`` overrides the
-    voxel size, in data units. ``block_capacity``: initial block capacity (grown with the
+    (voxel size in mm, truncation in voxels, fragment fraction), the millimetres read in
+    the data's units (``units_per_mm``; None: read off the scans' extent,
+    :func:`~fowljax.units.detect_units`); ``voxel`` overrides the voxel size, in data units. ``block_capacity``: initial block capacity (grown with the
     true counts on overflow, at most ``max_reallocations`` times); ``chunk``: (view, block) pairs
     per fusion step. Raises :class:`MergeError` for no views, no valid point, or a voxel
     size that does not fit the data.
@@ -202,14 +207,6 @@ def merge_views(views: list[RangeImage], poses=None, settings: MergeSettings | N
     if settings is None:
         from .config import load_settings
         settings = load_settings().merge
-    if voxel is None:
-        voxel = settings.voxel_size_mm * units_per_mm
-    voxel = float(voxel)
-    if not np.isfinite(voxel) or voxel <= 0:
-        raise MergeError(f"voxel size must be positive, got {voxel}")
-    truncation = settings.truncation_voxels * voxel
-    behind = (jnp.float32(settings.behind_voxels * voxel) if settings.behind_voxels > 0
-              else None)
     if sum(v.n_points for v in views) == 0:
         names = ", ".join(v.name or "?" for v in views)
         raise MergeError(f"no valid points in any of the {len(views)} views ({names})")
@@ -219,6 +216,16 @@ def merge_views(views: list[RangeImage], poses=None, settings: MergeSettings | N
     if n_points == 0:
         raise MergeError(f"none of the {len(views)} views has a valid point with a grid "
                          f"normal (a pixel needs its four grid neighbours)")
+    units = None
+    if voxel is None:
+        units = detect_units(float(np.linalg.norm(hi - lo)), units_per_mm)
+        voxel = settings.voxel_size_mm * units.units_per_mm
+    voxel = float(voxel)
+    if not np.isfinite(voxel) or voxel <= 0:
+        raise MergeError(f"voxel size must be positive, got {voxel}")
+    truncation = settings.truncation_voxels * voxel
+    behind = (jnp.float32(settings.behind_voxels * voxel) if settings.behind_voxels > 0
+              else None)
     extent = float(np.max(hi - lo))
     if voxel > 0.25 * max(extent, 1e-300):
         raise MergeError(f"voxel size {voxel:g} is more than a quarter of the data's extent "
@@ -292,7 +299,7 @@ def merge_views(views: list[RangeImage], poses=None, settings: MergeSettings | N
         overflow=overflow, reallocations=reallocations, fragments_dropped=dropped,
         timings=timings,
         peak_device_bytes=int(2 * sol.sdf.nbytes + planes.planes.nbytes))
-    return MergeResult(mesh, stats)
+    return MergeResult(mesh, stats, units)
 
 
 def _dev(fv: tsdf.FusionViews) -> tsdf.FusionViews:
@@ -493,7 +500,8 @@ def _edge_vertices(verts, start, mosaic_flat, mask_flat, corner, dims):
 
 def merge_directory(directory: str | os.PathLike, conf: str | os.PathLike,
                     out_path: str | os.PathLike, settings: MergeSettings | None = None, *,
-                    voxel: float | None = None, units_per_mm: float = 1.0) -> MergeResult:
+                    voxel: float | None = None, units_per_mm: float | None = None
+                    ) -> MergeResult:
     """``fowljax merge DIR --conf POSES.conf -o MESH [--voxel SIZE]``: read every scan the
     conf lists from ``directory`` at its pose, merge (:func:`merge_views`) and write the mesh
     (any format :func:`fowljax.io.save_mesh` knows) atomically."""

@@ -359,16 +359,18 @@ def _stage_align(ctx: _Context) -> None:
         result = align_views(read_scan(folder), conf.poses, ctx.settings.align)
         path = store.path(f"{s.name}.conf")
         write_conf(path, conf.names, result.poses, camera=conf.camera)
-        info = {"iterations": int(result.iterations), "result": int(result.result),
-                "residual_rms": float(np.mean(result.residuals)),
-                "pairwise_residual_rms": float(np.mean(result.pairwise_residuals))}
+        mm = result.units.units_per_mm
+        info = {"units": result.units.name, "iterations": int(result.iterations),
+                "result": int(result.result),
+                "residual_rms_mm": float(np.mean(result.residuals)) / mm,
+                "pairwise_residual_rms_mm": float(np.mean(result.pairwise_residuals)) / mm}
         true = ctx.diagnostics.get(s.name, {}).get("scan", {}).get("true_poses")
         if true is not None:  # the virtual rig knows the truth: audit the alignment
             deg, shift = pose_differences(result.poses, np.asarray(true))
             start, _ = pose_differences(conf.poses, np.asarray(true))
             info.update({"pose_error_median_deg": float(np.median(deg[1:])),
                          "pose_error_max_deg": float(deg.max()),
-                         "pose_shift_median": float(np.median(shift[1:])),
+                         "pose_shift_median_mm": float(np.median(shift[1:])) / mm,
                          "nominal_error_max_deg": float(start.max())})
         return [path], info
 
@@ -385,15 +387,16 @@ def _stage_merge(ctx: _Context) -> None:
         result = merge_views(views, None, ctx.settings.merge)
         path = store.path(f"{s.name}.ply")
         save_mesh(result.mesh, path)
-        info = {"vertices": result.mesh.n_vertices, "triangles": result.mesh.n_triangles,
-                "voxel": float(result.stats.voxel),
+        info = {"units": result.units.name, "vertices": result.mesh.n_vertices,
+                "triangles": result.mesh.n_triangles,
+                "voxel_mm": float(result.stats.voxel) / result.units.units_per_mm,
                 "fragments_dropped": int(result.stats.fragments_dropped)}
         return [path], info
 
     _per_specimen(ctx, "merge", _merge_key, work, "align")
     ctx.merged = {}
     columns = {"scan": ("views", "retries"),
-               "align": ("iterations", "residual_rms", "nominal_error_max_deg",
+               "align": ("iterations", "residual_rms_mm", "nominal_error_max_deg",
                          "pose_error_median_deg", "pose_error_max_deg"),
                "merge": ("vertices", "triangles", "fragments_dropped")}
     rows = [{"name": s.name, **{f"{stage}_{k}": ctx.diagnostics.get(s.name, {}).get(

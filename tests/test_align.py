@@ -1,6 +1,11 @@
 """The alignment stage on the real bunny scans (thesis 2.2; SPEC 1): pairwise ICP and the
 simultaneous multi-view refinement from perturbed bun.conf poses, compared with bun.conf."""
 
+import dataclasses
+import os
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -97,3 +102,88 @@ def test_align_directory_round_trip_and_errors(bunny, tmp_path):
     moved[1, :3, 3] += 1.0  # a metre away: overlaps nothing
     with pytest.raises(AlignError, match="overlap"):
         align_views(far, moved, SETTINGS, units_per_mm=MM)
+
+
+# --- `fowljax align` with the units read off the scans (the bunny is in metres) ---------
+
+@pytest.fixture(scope="module")
+def bunny_in_mm(bunny, tmp_path_factory):
+    """The bunny scans and bun.conf rescaled to millimetres, as .npz files."""
+    views, conf = bunny
+    folder = tmp_path_factory.mktemp("bunny_mm")
+    names = []
+    for v in views:
+        name = v.name.replace(".ply", ".npz")
+        write_range_npz(folder / name, dataclasses.replace(v, points=v.points * 1e3))
+        names.append(name)
+    poses = conf.poses.copy()
+    poses[:, :3, 3] *= 1e3
+    write_conf(folder / "bun.conf", names, poses, camera=conf.camera)
+    return folder, poses
+
+
+def _align_cli(directory, conf_in, conf_out):
+    """``fowljax align`` with no unit flag: the refined poses and what it printed."""
+    result = subprocess.run([sys.executable, "-m", "fowljax", "align", str(directory), "--conf",
+                             str(conf_in), "-o", str(conf_out)], capture_output=True,
+                            text=True, timeout=900, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert result.returncode == 0, result.stderr
+    return read_conf(conf_out).poses, result.stdout
+
+
+@pytest.fixture(scope="module")
+def from_perturbed(data_dir, bunny, tmp_path_factory):
+    """bun.conf's poses moved by 5 degrees about the world origin and 5 mm, aligned."""
+    views, conf = bunny
+    folder = tmp_path_factory.mktemp("perturbed")
+    start = perturb_poses(conf.poses, 5.0, 5 * MM, seed=0, fixed=0)
+    write_conf(folder / "start.conf", conf.names, start, camera=conf.camera)
+    poses, out = _align_cli(data_dir / "stanford-bunny", folder / "start.conf",
+                            folder / "out.conf")
+    return start, poses, out
+
+
+@pytest.mark.slow
+def test_align_reads_metres_off_the_bunny_scans_and_reaches_bun_conf(bunny, from_perturbed):
+    _, conf = bunny
+    _, poses, out = from_perturbed
+    assert "units: metres, from the scans' extent 0." in out and " mm (pairwise" in out
+    ang, tr = pose_differences(poses, conf.poses)
+    assert np.median(ang[1:]) <= 0.25 and np.median(tr[1:]) <= 0.35 * MM, (
+        np.median(ang[1:]), np.median(tr[1:]) / MM)
+
+
+@pytest.mark.slow
+def test_align_started_at_bun_conf_ends_where_the_perturbed_start_does(data_dir, bunny,
+                                                                       from_perturbed,
+                                                                       tmp_path):
+    # bun.conf is not the minimum of the multi-view residual: the alignment moves its poses
+    # (median 0.22 deg, 0.22 mm) to a lower residual, the same poses from either start.
+    views, conf = bunny
+    _, perturbed, _ = from_perturbed
+    poses, _ = _align_cli(data_dir / "stanford-bunny", data_dir / "stanford-bunny" / "bun.conf",
+                          tmp_path / "out.conf")
+    ang, tr = pose_differences(poses, perturbed)
+    assert ang.max() <= 1e-3 and tr.max() <= 1e-3 * MM, (ang.max(), tr.max() / MM)
+    pairs, _ = overlapping_pairs(views, conf.poses, max_distance=1.5 * MM)
+    residual = [pair_residuals(views, p, pairs, max_distance=MM, source_step=4).mean()
+                for p in (conf.poses, poses)]
+    assert residual[1] < residual[0], residual
+
+
+@pytest.mark.slow
+def test_the_bunny_in_millimetres_gives_the_same_poses_scaled(bunny, bunny_in_mm,
+                                                              from_perturbed, tmp_path):
+    _, conf = bunny
+    start, poses, _ = from_perturbed
+    folder, reference_mm = bunny_in_mm
+    start_mm = start.copy()
+    start_mm[:, :3, 3] *= 1e3
+    write_conf(tmp_path / "start.conf", read_conf(folder / "bun.conf").names, start_mm,
+               camera=conf.camera)
+    poses_mm, out = _align_cli(folder, tmp_path / "start.conf", tmp_path / "out.conf")
+    assert "units: millimetres, from the scans' extent 2" in out
+    scaled = poses.copy()
+    scaled[:, :3, 3] *= 1e3
+    ang, tr = pose_differences(poses_mm, scaled)
+    assert ang.max() <= 1e-4 and tr.max() <= 1e-4, (ang.max(), tr.max())
