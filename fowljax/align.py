@@ -19,8 +19,9 @@ compatibility check), else by closest points (:func:`fowljax.core.icp.block_near
 
 Lengths in :class:`fowljax.config.AlignSettings` are millimetres; ``units_per_mm`` says what
 one millimetre is in the data (0.001 for the Stanford bunny, in metres; 1 for the finch
-skulls), read off the scans' extent unless given (:mod:`fowljax.units`). :func:`align_directory` is the ``fowljax align DIR --conf IN.conf -o OUT.conf``
-command's work.
+skulls), read off the scans' extent unless given (:mod:`fowljax.units`).
+:func:`align_directory` is the ``fowljax align DIR --conf IN.conf -o OUT.conf`` command's
+work.
 """
 
 from __future__ import annotations
@@ -462,7 +463,8 @@ def align_views(views: list[RangeImage], poses, settings, *, fixed: int = 0,
     ``icp_tolerance`` also for the multi-view loop, ``robust_loss``, ``robust_scale_mm``);
     ``fixed`` the view that keeps its pose (the gauge). ``units_per_mm``: one mm in the
     data's units; None reads it off the scans' extent at the start poses
-    (:func:`~fowljax.units.detect_units`: metres or millimetres). ``schedule``: pairwise stages (mm, source step, target step).
+    (:func:`~fowljax.units.detect_units`: metres or millimetres). ``schedule``: pairwise
+    stages (mm, source step, target step).
     ``min_overlap``: pairs overlapping less (fraction of the source's points) are not used.
     ``multiview_distance_mm``, ``multiview_source_step``, ``multiview_target_step``: the
     refinement's correspondence distance and grid subsampling. ``residual_distance_mm``:

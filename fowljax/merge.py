@@ -184,10 +184,11 @@ def merge_views(views: list[RangeImage], poses=None, settings: MergeSettings | N
     views' own (None: use ``view.pose``). ``settings``: :class:`fowljax.config.MergeSettings`
     (voxel size in mm, truncation in voxels, fragment fraction), the millimetres read in
     the data's units (``units_per_mm``; None: read off the scans' extent,
-    :func:`~fowljax.units.detect_units`); ``voxel`` overrides the voxel size, in data units. ``block_capacity``: initial block capacity (grown with the
-    true counts on overflow, at most ``max_reallocations`` times); ``chunk``: (view, block) pairs
-    per fusion step. Raises :class:`MergeError` for no views, no valid point, or a voxel
-    size that does not fit the data.
+    :func:`~fowljax.units.detect_units`); ``voxel`` overrides the voxel size, in data units.
+    ``block_capacity``: initial block capacity (grown with the true counts on overflow, at
+    most ``max_reallocations`` times); ``chunk``: (view, block) pairs per fusion step.
+    Raises :class:`MergeError` for no views, no valid point, or a voxel size that does not
+    fit the data.
     """
     t_start = time.perf_counter()
     timings = {}

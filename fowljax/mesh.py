@@ -189,15 +189,17 @@ def mesh_from_arrays(vertices, triangles, *, path: str | os.PathLike | None = No
 def _as_triangle_array(triangles, path) -> np.ndarray:
     if isinstance(triangles, (list, tuple)) and triangles and len({len(t) for t in triangles}) > 1:
         sizes = sorted({len(t) for t in triangles})
-        raise NonTriangularFacesError(path, f"faces have {sizes} corners; only triangles are "
-                                            f"supported (triangulate the mesh first)")
+        raise NonTriangularFacesError(path, f"faces have {sizes} corners; a Mesh holds "
+                                            f"triangles (fowljax.polygons."
+                                            f"triangulate_polygons makes them)")
     f = np.asarray(triangles)
     if f.size == 0:
         return np.zeros((0, 3), dtype=np.int64)
     if f.ndim != 2 or f.shape[1] != 3:
         corners = f.shape[1] if f.ndim == 2 else "ragged"
-        raise NonTriangularFacesError(path, f"faces have {corners} corners; only triangles "
-                                            f"are supported (triangulate the mesh first)")
+        raise NonTriangularFacesError(path, f"faces have {corners} corners; a Mesh holds "
+                                            f"triangles (fowljax.polygons."
+                                            f"triangulate_polygons makes them)")
     if not np.issubdtype(f.dtype, np.integer):
         if not np.all(np.isfinite(f)) or np.any(f != np.round(f)):
             raise FaceIndexError(path, "face indices are not integers")

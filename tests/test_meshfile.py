@@ -13,6 +13,7 @@ import types
 import numpy as np
 import pytest
 import trimesh
+from scipy.spatial.transform import Rotation
 
 from fowljax import Mesh, mesh_info
 from fowljax.errors import (
@@ -260,16 +261,15 @@ BAD_FILES = {
         r.obj_text, "f ", "f 1 2 999999"), FaceIndexError, "outside"),
     "obj_index_zero": ("zero.obj", lambda r: _replace_first_face(r.obj_text, "f ", "f 0 1 2"),
                        FaceIndexError, "1-based"),
-    "ply_quads_ascii": ("quads.ply", lambda r: _ply_text(r.mesh.vertices, _quad_rows(r.mesh, 5)),
-                        NonTriangularFacesError, "5 faces have 4 corners"),
-    "ply_quads_binary": ("quads_binary.ply", lambda r: _binary_ply(
-        r.mesh.vertices, np.column_stack([r.mesh.triangles, r.mesh.triangles[:, 0]])),
-        NonTriangularFacesError, "4206 faces have 4 corners (of 4206 faces)"),
-    "off_polygons": ("polygons.off", lambda r: _replace_first_face(
-        _replace_first_face(r.off_text, "3 ", "4 0 1 2 3"), "3 ", "5 0 1 2 3 4"),
-        NonTriangularFacesError, "1 face has 4 corners, 1 face has 5 corners"),
-    "obj_quad": ("quad.obj", lambda r: _replace_first_face(r.obj_text, "f ", "f 1 2 3 4"),
-                 NonTriangularFacesError, "1 face has 4 corners"),
+    "obj_line_face": ("line.obj", lambda r: "v 0 0 0\nv 1 0 0\nv 1 1 0\nf 1 2\nl 2 3\n",
+                      NoTrianglesError, "3 vertices and no faces with 3 or more corners"),
+    "off_two_corner_face": ("edge.off", lambda r: "OFF\n3 2 0\n0 0 0\n1 0 0\n0 1 0\n"
+                                                  "3 0 1 2\n2 0 1\n",
+                            NonTriangularFacesError, "1 face has 2 corners (of 2 faces)"),
+    "off_more_faces_than_promised": ("extra.off", lambda r: _off_text(
+        r.mesh.vertices, r.mesh.triangles).replace(f" {r.mesh.n_triangles} 0",
+                                                   f" {r.mesh.n_triangles - 2} 0", 1),
+        MeshParseError, "data lines follow"),
     "ply_point_cloud": ("points.ply", lambda r: _ply_text(r.mesh.vertices, [], n_faces=0),
                         NoTrianglesError, "point cloud"),
     "off_no_faces": ("points.off", lambda r: _off_text(r.mesh.vertices, []),
@@ -376,3 +376,135 @@ def test_save_refuses_other_suffixes(real, tmp_path):
         with pytest.raises(UnsupportedMeshFormatError, match=re.escape(name)):
             save_mesh(real.mesh, tmp_path / name)
     assert list(tmp_path.iterdir()) == []
+
+
+# --- polygon faces as other tools write them: triangulated on load ------------------------
+
+
+def _uv_sphere(rings=6, segments=10):
+    """A UV sphere as Blender builds one: triangle fans at the poles, quads between rings
+    (each quad planar), faces counter-clockwise seen from outside."""
+    theta = np.pi * np.arange(1, rings) / rings
+    phi = 2 * np.pi * np.arange(segments) / segments
+    ring = np.stack([np.sin(theta)[:, None] * np.cos(phi), np.sin(theta)[:, None] * np.sin(phi),
+                     np.cos(theta)[:, None] * np.ones_like(phi)], axis=2).reshape(-1, 3)
+    v = np.vstack([[0, 0, 1], ring, [0, 0, -1]])
+    at = lambda r, s: 1 + r * segments + s % segments  # noqa: E731
+    faces = [[0, at(0, s), at(0, s + 1)] for s in range(segments)]
+    faces += [[at(r, s), at(r + 1, s), at(r + 1, s + 1), at(r, s + 1)]
+              for r in range(rings - 2) for s in range(segments)]
+    faces += [[len(v) - 1, at(rings - 2, s + 1), at(rings - 2, s)] for s in range(segments)]
+    return v, faces
+
+
+def _quad_torus(n=12, m=8):
+    """A torus of n x m planar quads (the kind of all-quad mesh a subdivision tool writes)."""
+    u, w = np.meshgrid(2 * np.pi * np.arange(n) / n, 2 * np.pi * np.arange(m) / m,
+                       indexing="ij")
+    v = np.stack([(2 + np.cos(w)) * np.cos(u), (2 + np.cos(w)) * np.sin(u), np.sin(w)],
+                 axis=2).reshape(-1, 3)
+    at = lambda i, j: (i % n) * m + j % m  # noqa: E731
+    faces = [[at(i, j), at(i + 1, j), at(i + 1, j + 1), at(i, j + 1)]
+             for i in range(n) for j in range(m)]
+    return v, np.array(faces)
+
+
+def _blender_obj(v, faces):
+    lines = ["# Blender 4.1.1", "# www.blender.org", "mtllib sphere.mtl", "o Sphere"]
+    lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in v]
+    lines += [f"vn {x:.4f} {y:.4f} {z:.4f}" for x, y, z in v]
+    lines += ["vt 0.5 0.5", "s 0", "usemtl Material"]
+    lines += ["f " + " ".join(f"{i + 1}/1/{i + 1}" for i in f) for f in faces]
+    return "\n".join(lines) + "\n"
+
+
+def _coff_indented(v, faces):
+    rows = [" ".join(repr(float(x)) for x in p) + " 200 200 200 255" for p in v]
+    rows += [" ".join(str(i) for i in (len(f), *f)) + " 0.5 0.5 0.5" for f in faces]
+    return "\n".join(["  COFF", f"  {len(v)} {len(faces)} 0", *rows]) + "\n"
+
+
+def _continued_obj(v, faces):
+    lines = ["v " + " ".join(repr(float(x)) for x in p) for p in v]
+    for f in faces:
+        refs = [str(i + 1) for i in f]
+        lines.append("f " + " ".join(refs[:2]) + " \\\n  " + " ".join(refs[2:]))
+    return "\n".join(lines) + "\n"
+
+
+def _obj_with_a_line_face(v, faces):
+    return _continued_obj(v, faces).replace("\nf ", "\nf 1 2\nf ", 1)
+
+
+POLYGON_FILES = {
+    # name: (file name, builder(vertices, faces) -> bytes or str, mesh, polygons in the file)
+    "blender_uv_sphere_obj": ("sphere.obj", _blender_obj, _uv_sphere, 40),
+    "meshlab_mixed_ascii_ply": ("mixed.ply", _ply_text, _uv_sphere, 40),
+    "all_quads_binary_ply": ("torus.ply", _binary_ply, _quad_torus, 96),
+    "indented_coff_polygons": ("sphere.off", _coff_indented, _uv_sphere, 40),
+    "obj_continued_face_lines": ("continued.obj", _continued_obj, _uv_sphere, 40),
+    "obj_with_a_two_corner_face": ("line_face.obj", _obj_with_a_line_face, _uv_sphere, 40),
+}
+
+
+@pytest.mark.parametrize("case", list(POLYGON_FILES))
+def test_polygon_files_load_as_trimesh_reads_them(tmp_path, case):
+    name, write, shape, n_polygons = POLYGON_FILES[case]
+    v, faces = shape()
+    content = write(v, faces)
+    path = tmp_path / name
+    path.write_bytes(content.encode() if isinstance(content, str) else content)
+    with pytest.warns(MeshRepairWarning) as record:
+        mesh = load_mesh(path)
+    ref = trimesh.load(path, process=False, maintain_order=True)
+    assert mesh.n_triangles == len(ref.faces) == sum(len(f) - 2 for f in faces)
+    assert mesh.n_vertices == len(ref.vertices)
+    # planar convex polygons: the same surface, area and orientation as trimesh's fans
+    np.testing.assert_allclose(mesh_info(mesh).area, ref.area, rtol=1e-9)
+    assert mesh_info(mesh).winding_consistent
+    messages = " ".join(str(w.message) for w in record)
+    assert name in messages and f"triangulated {n_polygons} polygon faces" in messages
+    if case == "obj_with_a_two_corner_face":
+        assert "skipped 1 face with fewer than 3 corners" in messages
+
+
+def test_concave_polygon_is_triangulated_by_ear_clipping(tmp_path):
+    # An L-shaped hexagon (area 4) tilted out of the axis planes: a fan from its first corner
+    # would cover the notch; ear clipping gives 4 triangles inside it, wound like the polygon.
+    flat = np.array([[0, 0], [3, 0], [3, 1], [1, 1], [1, 2], [0, 2]], float)
+    rot = Rotation.from_rotvec([0.3, -0.5, 0.2]).as_matrix()
+    v = np.column_stack([flat, np.zeros(6)]) @ rot.T + [5.0, -2.0, 1.0]
+    path = tmp_path / "notch.obj"
+    path.write_text("".join("v " + " ".join(repr(float(x)) for x in p) + "\n" for p in v)
+                    + "f 1 2 3 4 5 6\n")
+    with pytest.warns(MeshRepairWarning, match="triangulated 1 polygon face of 6 corners"):
+        mesh = load_mesh(path)
+    assert mesh.n_triangles == 4
+    corners = mesh.vertices[mesh.triangles]
+    normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]) / 2
+    up = rot @ [0.0, 0.0, 1.0]
+    np.testing.assert_allclose(normals @ up, np.linalg.norm(normals, axis=1), atol=1e-12)
+    assert (normals @ up).sum() == pytest.approx(4.0, abs=1e-12)
+    centroids = (corners.mean(axis=1) - [5.0, -2.0, 1.0]) @ rot  # back in the plane
+    assert not ((centroids[:, 0] > 1) & (centroids[:, 1] > 1)).any()  # none in the notch
+
+
+def test_ply_triangle_strips_are_decoded(tmp_path):
+    # A 3 x 2 grid of squares as two strips (the second after a restart, index -1), in a
+    # PLY 'tristrips' element as scanner software writes it; trimesh reads it as points.
+    x, y = np.meshgrid(np.arange(4.0), np.arange(3.0), indexing="xy")
+    v = np.column_stack([x.ravel(), y.ravel(), np.zeros(12)])
+    rows = [[4 * r + c + 4 * k for c in range(4) for k in (1, 0)] for r in range(2)]
+    strip = rows[0] + [-1] + rows[1]
+    head = ["ply", "format ascii 1.0", "element vertex 12", "property float x",
+            "property float y", "property float z", "element tristrips 1",
+            "property list int int vertex_indices", "end_header"]
+    path = tmp_path / "strips.ply"
+    path.write_text("\n".join(head + [" ".join(f"{c:g}" for c in p) for p in v]
+                              + [" ".join(map(str, [len(strip), *strip]))]) + "\n")
+    assert isinstance(trimesh.load(path, process=False), trimesh.PointCloud)
+    with pytest.warns(MeshRepairWarning, match="decoded 1 triangle strip into 12 triangles"):
+        mesh = load_mesh(path)
+    info = mesh_info(mesh)
+    assert mesh.n_triangles == 12 and info.area == pytest.approx(6.0, abs=1e-12)
+    assert info.winding_consistent and info.n_components == 1

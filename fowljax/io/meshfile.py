@@ -1,12 +1,13 @@
 """Read and write triangle mesh files (PLY, STL, OBJ, OFF) as validated :class:`Mesh` objects.
 
-Host side only: parsing goes through trimesh with ``process=False`` so nothing is repaired
-silently, and every problem is raised as a typed :mod:`fowljax.errors` error naming the file.
-trimesh is lenient where this module must not be: it triangulates quads and polygons, reads
-a truncated ASCII PLY or OFF as fewer (or shifted) elements, and drops or crashes on bad face
-indices. So each format gets a light structural check of the raw data before or after trimesh
-parses it; the arrays then go through :func:`fowljax.mesh.mesh_from_arrays`, which checks
-coordinates, index range, and degenerate and duplicate faces.
+Host side only; every problem is raised as a typed :mod:`fowljax.errors` error naming the
+file. PLY and STL are parsed by trimesh with ``process=False`` (so nothing is repaired
+silently), after a structural check of the raw data trimesh lacks (a truncated PLY or STL
+reads as fewer elements); OBJ and OFF, whose variants trimesh reads loosely or not at all,
+are parsed here. Polygon faces are triangulated (:mod:`fowljax.polygons`) with a warning that
+counts them, PLY triangle strips decoded; the arrays then go through
+:func:`fowljax.mesh.mesh_from_arrays`, which checks coordinates, index range, and degenerate
+and duplicate faces.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import io
 import os
 import pathlib
 import re
+import warnings
 
 import numpy as np
 import trimesh
@@ -24,11 +26,13 @@ from ..errors import (
     FaceIndexError,
     MeshFileNotFoundError,
     MeshParseError,
+    MeshRepairWarning,
     NonTriangularFacesError,
     NoTrianglesError,
     UnsupportedMeshFormatError,
 )
 from ..mesh import Mesh, mesh_from_arrays, unique_rows
+from ..polygons import strip_triangles, triangulate_polygons
 from .files import write_bytes_atomic
 
 __all__ = ["MESH_SUFFIXES", "load_mesh", "save_mesh"]
@@ -52,7 +56,8 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
     Raises (each names the file): :class:`MeshFileNotFoundError`,
     :class:`EmptyMeshFileError`, :class:`UnsupportedMeshFormatError`,
     :class:`MeshParseError` (truncated or unparseable data), :class:`NoTrianglesError`
-    (point cloud, no faces), :class:`NonTriangularFacesError`,
+    (point cloud, no faces), :class:`NonTriangularFacesError` (faces of one or two corners;
+    polygons of more than three are triangulated with a :class:`MeshRepairWarning`),
     :class:`NonFiniteVertexError`, :class:`FaceIndexError`. Degenerate and duplicate faces
     are removed with a :class:`MeshRepairWarning`.
     """
@@ -146,8 +151,42 @@ def _read_ply(data: bytes, path) -> tuple[np.ndarray, np.ndarray]:
             raise MeshParseError(
                 path, f"PLY header promises {element['length']} '{name}' elements but "
                       f"{rows} are present (truncated?)")
-    _require_triangles(_ply_corners(elements, path), path)
-    return _to_arrays(loaded, path)
+    vertices = np.asarray(loaded.vertices, dtype=np.float64)
+    polygons = _ply_lists(elements, "face", path)
+    strips = _ply_lists(elements, "tristrips", path)
+    if not len(polygons) and not len(strips):
+        raise NoTrianglesError(path, f"the file holds a point cloud of {len(vertices)} "
+                                     f"points, no faces")
+    faces = _triangulated(vertices, polygons, path)
+    if len(strips):
+        faces = np.concatenate([faces, _strips(strips, path)])
+    return vertices, faces
+
+
+def _ply_lists(elements, name: str, path) -> list:
+    """The index lists of a PLY element (``face`` or ``tristrips``): an (F, k) array when
+    every list has k entries, else one array each ([] for no element)."""
+    element = elements.get(name)
+    if element is None or not element["length"]:
+        return []
+    key = next((n for n in ("vertex_indices", "vertex_index") if n in element["properties"]),
+               None)
+    if key is None:
+        raise MeshParseError(path, f"PLY {name} element has no 'vertex_indices' list")
+    lists = element["data"][key]
+    if lists.dtype.names:  # binary: (count, indices) records of one length
+        lists = lists[lists.dtype.names[1]]
+    if lists.dtype != object:  # one length: an (F, k) array
+        return np.asarray(lists, dtype=np.int64).reshape(len(lists), -1)
+    return [np.asarray(x, dtype=np.int64) for x in lists]
+
+
+def _strips(strips: list, path) -> np.ndarray:
+    """PLY ``tristrips`` (index -1 restarts a strip) into triangles, with a warning."""
+    faces = np.concatenate([strip_triangles(s) for s in strips])
+    warnings.warn(f"{path}: decoded {len(strips)} triangle strip{'' if len(strips) == 1 else 's'} "
+                  f"into {len(faces)} triangles", MeshRepairWarning, stacklevel=4)
+    return faces
 
 
 def _n_rows(data) -> int:
@@ -158,32 +197,10 @@ def _n_rows(data) -> int:
     return len(data)  # binary: one structured array
 
 
-def _ply_corners(elements, path) -> np.ndarray:
-    """Corner count of every face in the raw PLY face element."""
-    face = elements.get("face")
-    if face is None or not face["length"]:
-        return np.zeros(0, dtype=np.int64)
-    name = next((n for n in ("vertex_indices", "vertex_index") if n in face["properties"]),
-                None)
-    if name is None:
-        raise MeshParseError(path, "PLY face element has no 'vertex_indices' list")
-    lists = face["data"][name]
-    if lists.dtype.names:  # binary: (count, indices) records
-        return lists[lists.dtype.names[0]].astype(np.int64)
-    if lists.dtype == object:  # ASCII with lists of differing lengths
-        return np.array([len(x) for x in lists], dtype=np.int64)
-    return np.full(len(lists), lists.shape[1] if lists.ndim == 2 else 1, dtype=np.int64)
-
-
 def _read_off(data: bytes, path) -> tuple[np.ndarray, np.ndarray]:
+    """OFF (and COFF, NOFF, ...: the first three numbers of a vertex line are x y z; a face
+    line is its corner count, the indices, then an optional colour)."""
     text = _decode(data, "OFF", path)
-    _check_off(text, path)
-    return _to_arrays(_trimesh_load(text.encode("utf-8"), "off", path), path)
-
-
-def _check_off(text: str, path) -> None:
-    """trimesh reads missing face lines as no faces, reads a face line as a vertex when
-    vertex lines are missing, and fans polygons into triangles: check the raw lines."""
     rows = [r for r in (line.split("#", 1)[0].split() for line in text.splitlines()) if r]
     if not rows or not rows[0][0].upper().endswith("OFF"):
         raise MeshParseError(path, "the file does not start with an OFF header")
@@ -200,58 +217,68 @@ def _check_off(text: str, path) -> None:
         raise MeshParseError(
             path, f"OFF header promises {n_vertices} vertices and {n_faces} faces but only "
                   f"{len(body)} data lines follow (truncated?)")
-    face_rows = body[n_vertices:n_vertices + n_faces]
+    if len(body) > n_vertices + n_faces:
+        raise MeshParseError(
+            path, f"OFF header promises {n_vertices} vertices and {n_faces} faces but "
+                  f"{len(body)} data lines follow")
     try:
-        corners = np.array([int(r[0]) for r in face_rows], dtype=np.int64)
-        if any(len(r) < 1 + k for r, k in zip(face_rows, corners)):
-            raise ValueError("a face line lists fewer indices than its corner count")
+        vertices = np.array([r[:3] for r in body[:n_vertices]], dtype=np.float64)
     except ValueError as e:
-        raise MeshParseError(path, f"malformed OFF face line: {e}") from e
-    _require_triangles(corners, path)
-    try:
-        indices = np.array([r[1:4] for r in face_rows], dtype=np.int64).reshape(-1, 3)
-    except ValueError as e:
-        raise MeshParseError(path, f"malformed OFF face index: {e}") from e
-    bad = ((indices < 0) | (indices >= n_vertices)).any(axis=1)
-    if bad.any():
-        raise FaceIndexError(path, f"{int(bad.sum())} faces index vertices outside "
-                                   f"0..{n_vertices - 1}")
+        raise MeshParseError(path, f"malformed OFF vertex line: {e}") from e
+    if vertices.shape != (n_vertices, 3):
+        raise MeshParseError(path, "an OFF vertex line has fewer than 3 coordinates")
+    polygons = []
+    for r in body[n_vertices:]:
+        try:
+            k = int(r[0])
+            if len(r) < 1 + k:
+                raise ValueError("a face line lists fewer indices than its corner count")
+            polygons.append(np.array(r[1:1 + k], dtype=np.int64))
+        except ValueError as e:
+            raise MeshParseError(path, f"malformed OFF face line {' '.join(r)!r}: {e}") from e
+    _check_indices(polygons, n_vertices, path, "0..")
+    return vertices, _triangulated(vertices, polygons, path)
 
 
 def _read_obj(data: bytes, path) -> tuple[np.ndarray, np.ndarray]:
-    text = _check_obj(_decode(data, "OBJ", path), path)
-    loaded = _trimesh_load(text.encode("utf-8"), "obj", path,
-                           maintain_order=True, skip_materials=True)
-    return _to_arrays(loaded, path)
-
-
-def _check_obj(text: str, path) -> str:
-    """Check the ``f`` lines' corner counts and 1-based (or negative, relative) vertex
-    references, which trimesh triangulates, drops (index 0) or crashes on. Returns the text
-    without ``usemtl`` lines, which would make trimesh split the surface into pieces."""
-    lines = text.splitlines()
-    n_vertices = sum(1 for line in lines if line.split()[:1] == ["v"])
-    kept, corners, seen, n_bad = [], [], 0, 0
-    for line in lines:
-        tokens = line.split()
-        key = tokens[0] if tokens else ""
-        if key == "usemtl":
+    """OBJ geometry: ``v`` lines (x y z, an optional w or colour ignored) and ``f`` lines
+    (1-based or negative, relative references; ``v/vt/vn`` forms), lines continued with a
+    backslash; texture, normal, line, group and material records are ignored, so the
+    surface keeps the file's vertex order and is not split by material."""
+    text = re.sub(r"\\[ \t]*\r?\n", " ", _decode(data, "OBJ", path))
+    vertices, polygons, short, n_bad = [], [], 0, 0
+    for number, line in enumerate(text.splitlines(), 1):
+        tokens = line.split("#", 1)[0].split()
+        if not tokens or tokens[0] not in ("v", "f"):
             continue
-        kept.append(line)
-        if key == "v":
-            seen += 1
-        elif key == "f":
-            corners.append(len(tokens) - 1)
-            try:
-                refs = [int(t.split("/", 1)[0]) for t in tokens[1:]]
-            except ValueError as e:
-                raise MeshParseError(path, f"malformed OBJ face line {line.strip()!r}") from e
-            n_bad += any(r == 0 or r > n_vertices or r < -seen for r in refs)
-    _require_triangles(np.array(corners, dtype=np.int64), path)
+        try:
+            if tokens[0] == "v":
+                vertices.append([float(t) for t in tokens[1:4]])
+                if len(vertices[-1]) < 3:
+                    raise ValueError("fewer than 3 coordinates")
+                continue
+            refs = [int(t.split("/", 1)[0]) for t in tokens[1:]]
+        except ValueError as e:
+            raise MeshParseError(path, f"malformed OBJ line {number} {line.strip()!r}: "
+                                       f"{e}") from e
+        n_bad += any(r == 0 or r > len(vertices) or r < -len(vertices) for r in refs)
+        if len(refs) < 3:
+            short += 1
+            continue
+        polygons.append(np.array([r - 1 if r > 0 else len(vertices) + r for r in refs],
+                                 dtype=np.int64))
     if n_bad:
-        raise FaceIndexError(path, f"{n_bad} faces reference vertices outside 1..{n_vertices} "
-                                   f"(OBJ indices are 1-based, or negative and relative)")
-    return "\n".join(kept)
+        raise FaceIndexError(path, f"{n_bad} faces reference vertices outside "
+                                   f"1..{len(vertices)} (OBJ indices are 1-based, or negative "
+                                   f"and relative to the vertices before the face)")
+    if not polygons:
+        raise NoTrianglesError(path, f"the file holds {len(vertices)} vertices and no faces "
+                                     f"with 3 or more corners")
+    if short:
+        warnings.warn(f"{path}: skipped {short} face{'' if short == 1 else 's'} with fewer "
+                      f"than 3 corners (lines, not surface)", MeshRepairWarning, stacklevel=3)
+    return np.array(vertices, dtype=np.float64).reshape(-1, 3), _triangulated(
+        np.array(vertices, dtype=np.float64), polygons, path)
 
 
 _READERS = {".ply": _read_ply, ".stl": _read_stl, ".obj": _read_obj, ".off": _read_off}
@@ -292,14 +319,39 @@ def _to_arrays(loaded, path) -> tuple[np.ndarray, np.ndarray]:
     return vertices, faces
 
 
-def _require_triangles(corners: np.ndarray, path) -> None:
-    sizes, counts = np.unique(corners[corners != 3], return_counts=True)
-    if len(sizes):
-        detail = ", ".join(f"{n} face{'s have' if n != 1 else ' has'} {k} corners"
+def _check_indices(polygons: list, n_vertices: int, path, what: str) -> None:
+    bad = sum(bool(((p < 0) | (p >= n_vertices)).any()) for p in polygons)
+    if bad:
+        raise FaceIndexError(path, f"{bad} faces index vertices outside {what}"
+                                   f"{n_vertices - 1}")
+
+
+def _triangulated(vertices: np.ndarray, polygons, path) -> np.ndarray:
+    """Triangles of the file's faces (an (F, k) array or a list of index arrays): polygons
+    of 4 or more corners triangulated (:func:`fowljax.polygons.triangulate_polygons`) with a
+    warning that counts them; faces with fewer than 3 corners are refused."""
+    if isinstance(polygons, np.ndarray):
+        corners = np.full(len(polygons), polygons.shape[1], dtype=np.int64)
+    else:
+        corners = np.array([len(p) for p in polygons], dtype=np.int64)
+    if (corners < 3).any():
+        sizes, counts = np.unique(corners[corners < 3], return_counts=True)
+        detail = ", ".join(f"{n} face{'s have' if n != 1 else ' has'} {k} corner"
+                           f"{'' if k == 1 else 's'}"
                            for k, n in zip(sizes.tolist(), counts.tolist()))
-        raise NonTriangularFacesError(
-            path, f"{detail} (of {len(corners)} faces); only triangles are supported "
-                  f"(triangulate the mesh first)")
+        raise NonTriangularFacesError(path, f"{detail} (of {len(corners)} faces): a face "
+                                            f"needs 3 or more")
+    if (corners == 3).all():
+        return np.asarray(np.array(polygons, dtype=np.int64)).reshape(-1, 3)
+    _check_indices(list(polygons), len(vertices), path, "0..")
+    triangles = triangulate_polygons(vertices, polygons)
+    big = corners > 3
+    sizes = f"{corners[big].min()}" if corners[big].min() == corners[big].max() else \
+        f"{corners[big].min()}-{corners[big].max()}"
+    warnings.warn(f"{path}: triangulated {int(big.sum())} polygon face"
+                  f"{'' if big.sum() == 1 else 's'} of {sizes} corners into "
+                  f"{int((corners[big] - 2).sum())} triangles", MeshRepairWarning, stacklevel=4)
+    return triangles
 
 
 def _merge_identical(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
