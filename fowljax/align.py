@@ -490,7 +490,7 @@ def align_views(views: list[RangeImage], poses, settings, *, fixed: int = 0,
         raise ValueError(f"association must be one of {ASSOCIATIONS}, got {association!r}")
     k = len(views)
     if k < 2:
-        raise ValueError(f"need at least 2 views, got {k}")
+        raise AlignError(f"alignment needs 2 or more views, got {k}")
     poses = np.asarray(poses, dtype=np.float64)
     if poses.shape != (k, 4, 4):
         raise ValueError(f"poses must be ({k}, 4, 4), got {poses.shape}")
@@ -603,6 +603,9 @@ def align_directory(directory: str | os.PathLike, conf_in: str | os.PathLike,
     (:func:`align_views`, ``kwargs`` passed on), and write the refined poses to
     ``conf_out`` (same names and camera line)."""
     conf = read_conf(conf_in)
+    if len(conf.names) < 2:
+        raise AlignError(f"{conf_in}: lists {len(conf.names)} view"
+                         f"{'' if len(conf.names) == 1 else 's'}; alignment needs 2 or more")
     folder = pathlib.Path(directory)
     views = [read_range_image(folder / name, pose=pose)
              for name, pose in zip(conf.names, conf.poses)]

@@ -18,6 +18,7 @@ import numpy as np
 import warnings
 from pathlib import Path
 
+from . import __version__
 from .errors import FowljaxError
 
 __all__ = ["main", "build_parser", "EXIT_OK", "EXIT_ERROR", "EXIT_FLAGGED"]
@@ -73,9 +74,23 @@ def _error(args, exc: Exception) -> None:
 
 def _load_meshes(args) -> tuple[list, int]:
     """``(stem, Mesh)`` of every loadable ``args.meshes``, and how many failed (each
-    printed)."""
+    printed). Raises :class:`~fowljax.errors.CohortError` before any work when two files
+    share a stem (their outputs would overwrite each other) or a name is not UTF-8."""
+    from .errors import CohortError
     from .io import load_mesh
 
+    first = {}
+    for path in args.meshes:
+        try:
+            path.stem.encode("utf-8")
+        except UnicodeEncodeError:
+            shown = os.fsencode(path).decode("utf-8", errors="backslashreplace")
+            raise CohortError(f"{shown}: the file name is not UTF-8 text, which the output "
+                              f"tables need; rename the file") from None
+        other = first.setdefault(path.stem, path)
+        if other is not path:
+            raise CohortError(f"{other} and {path} have the same name {path.stem!r}, which "
+                              f"names their outputs; rename one")
     specimens, failed = [], 0
     for path in args.meshes:
         try:
@@ -362,6 +377,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="3D skull shape to phylogenetic evidence (Uehara 2004, in JAX).")
     parser.add_argument("--debug", action="store_true",
                         help="show the full traceback of an error")
+    parser.add_argument("--version", action="version", version=f"fowljax {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("cohort", help="write the built-in cohort of phantom fowl skulls",
@@ -514,7 +530,8 @@ def build_parser() -> argparse.ArgumentParser:
                                    "rebuild the shape by inverse mapping.")
     p.add_argument("a", type=Path, metavar="A.sai.npz")
     p.add_argument("b", type=Path, metavar="B.sai.npz")
-    p.add_argument("--s", type=float, default=0.5, help="0 gives A, 1 gives B (default 0.5)")
+    p.add_argument("--s", type=_fraction, default=0.5,
+                   help="in [0, 1]: 0 gives A, 1 gives B (default 0.5)")
     p.add_argument("-o", "--output", required=True, type=Path, metavar="C.ply")
     p.add_argument("--mirror", action="store_true", help="also try the mirror image")
     p.add_argument("--picture", action="store_true", help="also write a PNG beside it")
@@ -570,7 +587,39 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--progress", default="auto", choices=("auto", "bar", "lines", "quiet"),
                    help="progress bars on a terminal, one line per stage otherwise (auto)")
     p.set_defaults(func=_cmd_run)
+    for name, p in sub.choices.items():
+        # --debug after the command too (the top level's value stands when it is not given)
+        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                       help="show the full traceback of an error")
+        for action in p._actions:
+            if "--output" in action.option_strings and action.help is None:
+                action.help = ("the output folder" if action.metavar in ("DIR", "OUT")
+                               else "the output file")
     return parser
+
+
+def _check_writable(path: Path) -> None:
+    """Refuse, before any work, an output path that cannot be written: below a file, or in
+    a folder the process may not write to."""
+    target = Path(path).absolute()
+    place = target
+    while not place.exists() and place != place.parent:
+        place = place.parent
+    if place != target and not place.is_dir():
+        raise FowljaxError(f"{path}: cannot write there: {place} is a file, not a folder")
+    if not os.access(place, os.W_OK | (os.X_OK if place.is_dir() else 0)):
+        raise FowljaxError(f"{path}: cannot write there: {place} is not writable")
+
+
+def _fraction(text: str) -> float:
+    """An argparse type: a number in [0, 1]."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text}")
+    return value
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None):
@@ -598,6 +647,8 @@ def main(argv: list[str] | None = None) -> int:
     if not args.debug:
         warnings.showwarning = _show_warning
     try:
+        if getattr(args, "output", None) is not None:
+            _check_writable(args.output)
         return args.func(args)
     except KeyboardInterrupt:
         print("fowljax: interrupted", file=sys.stderr)

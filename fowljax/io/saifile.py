@@ -53,18 +53,29 @@ def save_sai(path: str | os.PathLike, arrays: dict, params: dict) -> None:
 
 
 def load_sai(path: str | os.PathLike) -> dict:
-    """Read an SAI file: a dict of the arrays, ``params`` decoded from JSON."""
+    """Read an SAI file: a dict of the arrays, ``params`` decoded from JSON. Only the arrays
+    of the format are read (another array in the file is never decompressed); a file that is
+    not an npz archive, a ``format_version`` or ``level`` that is not an integer, or
+    ``params`` that are not a JSON object raise :class:`SaiFileError`."""
     p = Path(path)
+    wanted = {"format_version", "params", *SAI_ARRAYS}
     try:
-        with np.load(p, allow_pickle=False) as data:
-            contents = {k: data[k] for k in data.files}
+        data = np.load(p, allow_pickle=False)
     except FileNotFoundError:
         raise SaiFileError(f"{p}: SAI file not found") from None
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
         raise SaiFileError(f"{p}: not a readable SAI file: {exc}") from None
+    if not isinstance(data, np.lib.npyio.NpzFile):
+        raise SaiFileError(f"{p}: not an SAI file: it holds one array (a .npy file), not an "
+                           f"npz archive")
+    try:
+        with data:
+            contents = {k: data[k] for k in data.files if k in wanted}
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+        raise SaiFileError(f"{p}: not a readable SAI file: {exc}") from None
     if "format_version" not in contents:
         raise SaiFileError(f"{p}: SAI file lacks format_version")
-    version = int(contents["format_version"])
+    version = _integer(contents, "format_version", p)
     if version not in (1, SAI_FORMAT_VERSION):
         raise SaiFileError(f"{p}: SAI format version {version}, this fowljax reads 1 and "
                            f"{SAI_FORMAT_VERSION}")
@@ -72,10 +83,26 @@ def load_sai(path: str | os.PathLike) -> dict:
     missing = [k for k in (*required, "params") if k not in contents]
     if missing:
         raise SaiFileError(f"{p}: SAI file lacks {', '.join(missing)}")
+    contents["level"] = np.asarray(_integer(contents, "level", p))
     if version == 1:
         positions = np.asarray(contents["positions"], np.float64).reshape(-1, 3)
         contents.update(frame_centre=positions.mean(axis=0) if len(positions) else np.zeros(3),
                         frame_axes=np.eye(3), frame_spread=np.full(3, np.nan),
                         frame_skewness=np.full(3, np.nan))
-    contents["params"] = json.loads(str(contents["params"]))
+    try:
+        params = json.loads(str(contents["params"]))
+    except json.JSONDecodeError as exc:
+        raise SaiFileError(f"{p}: params is not JSON ({exc})") from None
+    if not isinstance(params, dict):
+        raise SaiFileError(f"{p}: params is not a JSON object")
+    contents["params"] = params
     return contents
+
+
+def _integer(contents: dict, key: str, path: Path) -> int:
+    """The integer scalar ``contents[key]`` (SaiFileError otherwise)."""
+    value = np.asarray(contents[key])
+    if value.shape != () or not np.issubdtype(value.dtype, np.integer):
+        raise SaiFileError(f"{path}: {key} must be an integer, got {value.dtype} "
+                           f"{value.tolist()!r}"[:200])
+    return int(value)
