@@ -195,7 +195,8 @@ def cluster_features(names: Sequence[str], features=None, *, scores=None, propor
         q = min(x.shape)
         if not 1 <= n_components <= q:
             raise TableError(f"n_components = {n_components} must be in 1..{q} for "
-                             f"{x.shape[0]} specimens x {x.shape[1]} features")
+                             f"{x.shape[0]} specimens x {x.shape[1]} features (the command "
+                             f"takes --pcs N; [section] n_components in a --config file)")
         k = n_components
         sol = pca(jnp.asarray(x), k, tol=tol, max_sweeps=sweeps)
         pca_result = RESULTS(int(sol.result))
@@ -515,5 +516,9 @@ def cluster_files(out_dir: str | os.PathLike, *, features_csv=None, scores_csv=N
     groups = None
     if groups_csv is not None:
         groups = groups_for(names, read_groups_csv(groups_csv), str(groups_csv))
-    result = cluster_features(names, groups=groups, **inputs, **options)
+    table = next(t for t in (features_csv, scores_csv, distances_csv) if t is not None)
+    try:
+        result = cluster_features(names, groups=groups, **inputs, **options)
+    except TableError as exc:
+        raise TableError(f"{table}: {exc}") from None
     return result, write_cluster_outputs(result, out_dir, title=title)

@@ -16,13 +16,14 @@ import scipy.sparse.csgraph
 
 from .errors import (
     FaceIndexError,
+    MeshError,
     MeshRepairWarning,
     NonFiniteVertexError,
     NonTriangularFacesError,
     NoTrianglesError,
 )
 
-__all__ = ["Mesh", "MeshInfo", "mesh_from_arrays", "mesh_info", "face_areas", "surface_samples",
+__all__ = ["LARGEST_COORDINATE", "Mesh", "MeshInfo", "mesh_from_arrays", "mesh_info", "face_areas", "surface_samples",
            "edges_unique", "face_components", "unique_rows"]
 
 
@@ -133,12 +134,17 @@ def edges_unique(triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return e[first], counts
 
 
+LARGEST_COORDINATE = 1e100
+"""Coordinates beyond this magnitude are refused: areas and squared distances of such
+values overflow float64 (a corrupt binary file, or a unit mistake)."""
+
+
 def mesh_from_arrays(vertices, triangles, *, path: str | os.PathLike | None = None,
                      area_tolerance: float = 1e-12) -> Mesh:
     """Validate and repair raw arrays into a :class:`Mesh`.
 
     Errors (each names ``path``): faces that are not (F, 3), no faces, NaN or infinite
-    coordinates, face indices out of range. Repairs (one :class:`MeshRepairWarning` each,
+    coordinates, coordinates beyond :data:`LARGEST_COORDINATE`, face indices out of range. Repairs (one :class:`MeshRepairWarning` each,
     with the count): degenerate faces (a repeated corner, or area below
     ``area_tolerance`` x bounding-box diagonal squared) and duplicate faces (the same three
     vertices in any order) are removed. Vertices no face uses are dropped silently and the
@@ -154,6 +160,11 @@ def mesh_from_arrays(vertices, triangles, *, path: str | os.PathLike | None = No
         raise NonFiniteVertexError(
             path, f"{int(bad.sum())} of {len(v)} vertices have NaN or infinite coordinates "
                   f"(first at indices {first})")
+    largest = float(np.abs(v).max()) if v.size else 0.0
+    if largest > LARGEST_COORDINATE:
+        raise MeshError(path, f"coordinates up to {largest:.3g}, beyond "
+                              f"{LARGEST_COORDINATE:.0e}, are too large to compute with "
+                              f"(squares and areas overflow); rescale the mesh")
     f = _as_triangle_array(triangles, path)
     if f.shape[0] == 0:
         raise NoTrianglesError(path, "the mesh has no triangles")

@@ -187,6 +187,7 @@ def scan_mesh(mesh: Mesh | None, out_dir: str | os.PathLike, settings, *,
     out = pathlib.Path(out_dir)
     if out.exists() and not out.is_dir():
         raise ScanDirectoryError(f"{out}: exists and is not a directory")
+    created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     device = None
@@ -246,6 +247,11 @@ def scan_mesh(mesh: Mesh | None, out_dir: str | os.PathLike, settings, *,
                 e.add_note(f"{len(done)} of {len(plan)} views are on disk in {out}")
                 raise
             stats = client.stats
+    except BaseException:
+        # a failure before anything was written (a port that does not open) leaves no folder
+        if created and out.is_dir() and not any(out.iterdir()):
+            out.rmdir()
+        raise
     finally:
         if device is not None:
             device.stop()

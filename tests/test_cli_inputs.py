@@ -157,3 +157,13 @@ def test_an_off_file_with_more_faces_than_its_header_says(tmp_path):
     (tmp_path / "extra.off").write_text(text)
     result = _fowljax("info", "extra.off", cwd=tmp_path)
     _one_line_error(result, 1, "extra.off", "2 faces but 8 data lines follow")
+
+
+def test_cluster_of_fewer_specimens_than_its_pcs_names_the_option(tmp_path):
+    rows = ["name,a,b,c,d,e,f,g"] + [f"x{i},{i},{2 * i % 5},{i * i % 7},1,{i % 2},3,{i}"
+                                      for i in range(1, 4)]
+    (tmp_path / "small.csv").write_text("\n".join(rows) + "\n")
+    result = _fowljax("cluster", "small.csv", "-o", "out", cwd=tmp_path)
+    _one_line_error(result, 1, "small.csv", "n_components = 5 must be in 1..3", "--pcs")
+    assert _fowljax("cluster", "small.csv", "-o", "out", "--pcs", "2",
+                    cwd=tmp_path).returncode == 0

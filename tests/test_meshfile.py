@@ -19,6 +19,7 @@ from fowljax import Mesh, mesh_info
 from fowljax.errors import (
     EmptyMeshFileError,
     FaceIndexError,
+    MeshError,
     MeshFileNotFoundError,
     MeshParseError,
     MeshRepairWarning,
@@ -244,6 +245,8 @@ BAD_FILES = {
                           MeshParseError, "data lines follow"),
     "off_header_only": ("header.off", lambda r: "OFF\n", MeshParseError, "count line"),
     "stl_nan": ("nan.stl", _stl_with_nan, NonFiniteVertexError, "NaN"),
+    "ply_huge_coordinates": ("huge.ply", lambda r: _binary_ply(
+        r.mesh.vertices * 1e298, r.mesh.triangles), MeshError, "too large to compute with"),
     "ply_nan": ("nan.ply", lambda r: _ply_text(_nan_vertices(r.mesh), r.mesh.triangles),
                 NonFiniteVertexError, "NaN"),
     "off_nan": ("nan.off", lambda r: _off_text(_nan_vertices(r.mesh), r.mesh.triangles),
@@ -295,9 +298,18 @@ def test_bad_file_gives_typed_error(real, tmp_path, case):
 
 
 def test_missing_file_and_directory(tmp_path):
+    import os
+
     folder = tmp_path / "skull.ply"
     folder.mkdir()
-    for path, fragment in [(tmp_path / "absent.stl", "no such file"), (folder, "directory")]:
+    os.mkfifo(tmp_path / "pipe.ply")
+    (tmp_path / "loop_a.ply").symlink_to(tmp_path / "loop_b.ply")
+    (tmp_path / "loop_b.ply").symlink_to(tmp_path / "loop_a.ply")
+    (tmp_path / "dangling.stl").symlink_to(tmp_path / "absent.stl")
+    for path, fragment in [(tmp_path / "absent.stl", "no such file"), (folder, "directory"),
+                           (tmp_path / "pipe.ply", "a named pipe"),
+                           (tmp_path / "loop_a.ply", "symbolic link that leads nowhere"),
+                           (tmp_path / "dangling.stl", "symbolic link that leads nowhere")]:
         with pytest.raises(MeshFileNotFoundError) as info:
             load_mesh(path)
         assert path.name in str(info.value) and fragment in str(info.value)

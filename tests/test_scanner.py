@@ -291,5 +291,6 @@ def test_scan_from_a_missing_port_is_a_clear_fowljax_error(tmp_path):
     with pytest.raises(ScannerDisconnected, match="nonexistent-scanner: cannot open") as e:
         scan_mesh(None, tmp_path / "x", SCAN, port="/dev/nonexistent-scanner")
     assert isinstance(e.value, FowljaxError) and isinstance(e.value, ScannerError)
+    assert not (tmp_path / "x").exists()  # no empty output folder is left
     with pytest.raises(ValueError, match="only applies to the virtual scanner"):
         scan_mesh(None, tmp_path / "x", SCAN, port="loop://", turntable_error_deg=1.0)

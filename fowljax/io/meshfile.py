@@ -16,6 +16,7 @@ import io
 import os
 import pathlib
 import re
+import stat
 import warnings
 
 import numpy as np
@@ -63,8 +64,7 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
     """
     p = pathlib.Path(path)
     if not p.is_file():
-        problem = "is a directory, not a mesh file" if p.is_dir() else "no such file"
-        raise MeshFileNotFoundError(path, problem)
+        raise MeshFileNotFoundError(path, _not_a_file(p))
     reader = _READERS.get(p.suffix.lower())
     if reader is None:
         raise UnsupportedMeshFormatError(
@@ -78,6 +78,22 @@ def load_mesh(path: str | os.PathLike) -> Mesh:
         raise EmptyMeshFileError(path, "the file is empty (0 bytes)")
     vertices, faces = reader(data, path)
     return mesh_from_arrays(vertices, faces, path=path)
+
+
+def _not_a_file(p: pathlib.Path) -> str:
+    """What a path that is not a regular file is, for the error message."""
+    try:
+        mode = p.stat().st_mode
+    except OSError as e:
+        if p.is_symlink():
+            return f"is a symbolic link that leads nowhere ({e.strerror})"
+        return "no such file"
+    if stat.S_ISDIR(mode):
+        return "is a directory, not a mesh file"
+    kind = {stat.S_ISFIFO: "a named pipe", stat.S_ISSOCK: "a socket",
+            stat.S_ISCHR: "a character device", stat.S_ISBLK: "a block device"}
+    return f"is {next((k for test, k in kind.items() if test(mode)), 'not a regular file')}" \
+        f", not a mesh file"
 
 
 def save_mesh(mesh: Mesh, path: str | os.PathLike, *,
