@@ -23,8 +23,8 @@ from .errors import (
     NoTrianglesError,
 )
 
-__all__ = ["LARGEST_COORDINATE", "Mesh", "MeshInfo", "mesh_from_arrays", "mesh_info", "face_areas", "surface_samples",
-           "edges_unique", "face_components", "unique_rows"]
+__all__ = ["LARGEST_COORDINATE", "Mesh", "MeshInfo", "mesh_from_arrays", "mesh_info",
+           "face_areas", "surface_samples", "edges_unique", "face_components", "unique_rows"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -144,11 +144,12 @@ def mesh_from_arrays(vertices, triangles, *, path: str | os.PathLike | None = No
     """Validate and repair raw arrays into a :class:`Mesh`.
 
     Errors (each names ``path``): faces that are not (F, 3), no faces, NaN or infinite
-    coordinates, coordinates beyond :data:`LARGEST_COORDINATE`, face indices out of range. Repairs (one :class:`MeshRepairWarning` each,
-    with the count): degenerate faces (a repeated corner, or area below
-    ``area_tolerance`` x bounding-box diagonal squared) and duplicate faces (the same three
-    vertices in any order) are removed. Vertices no face uses are dropped silently and the
-    faces re-indexed, so counts and the Euler characteristic describe the surface.
+    coordinates, coordinates beyond :data:`LARGEST_COORDINATE`, face indices out of range.
+    Repairs (one :class:`MeshRepairWarning` each, with the count): degenerate faces (a
+    repeated corner, or area below ``area_tolerance`` x bounding-box diagonal squared) and
+    duplicate faces (the same three vertices in any order) are removed. Vertices no face
+    uses are dropped silently and the faces re-indexed, so counts and the Euler
+    characteristic describe the surface.
     """
     v = np.asarray(vertices)
     if v.ndim != 2 or v.shape[1] != 3:
