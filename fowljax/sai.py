@@ -11,10 +11,10 @@ Beyond the thesis, every method can end with a regularisation phase
 makes the fitted mesh locally regular, with no needle node, while it stays on the surface, so
 that the SAI's simplex angles alone give the shape back (inverse mapping);
 ``regularise_steps = 0`` keeps the thesis's plain fit. Also beyond the thesis, the
-external force can have a reverse, model -> mesh part (settings ``reverse_samples``,
-``reverse_weight``, ``reverse_outward``, ``reverse_threshold``;
-:func:`~fowljax.core.deform.reverse_force`), in both phases, so the fit reaches thin
-protrusions (beak tips) that F_ext alone leaves out; :func:`fit_coverage` measures that.
+external force can have a reverse, model -> mesh part (settings ``reverse_samples`` and
+``reverse_weight``; :func:`~fowljax.core.deform.reverse_force`), in both phases, so the
+fit reaches thin protrusions (beak tips) that F_ext alone leaves out; :func:`fit_coverage`
+measures that.
 """
 
 from __future__ import annotations
