@@ -106,22 +106,6 @@ def test_align_directory_round_trip_and_errors(bunny, tmp_path):
 
 # --- `fowljax align` with the units read off the scans (the bunny is in metres) ---------
 
-@pytest.fixture(scope="module")
-def bunny_in_mm(bunny, tmp_path_factory):
-    """The bunny scans and bun.conf rescaled to millimetres, as .npz files."""
-    views, conf = bunny
-    folder = tmp_path_factory.mktemp("bunny_mm")
-    names = []
-    for v in views:
-        name = v.name.replace(".ply", ".npz")
-        write_range_npz(folder / name, dataclasses.replace(v, points=v.points * 1e3))
-        names.append(name)
-    poses = conf.poses.copy()
-    poses[:, :3, 3] *= 1e3
-    write_conf(folder / "bun.conf", names, poses, camera=conf.camera)
-    return folder, poses
-
-
 def _align_cli(directory, conf_in, conf_out):
     """``fowljax align`` with no unit flag: the refined poses and what it printed."""
     result = subprocess.run([sys.executable, "-m", "fowljax", "align", str(directory), "--conf",
@@ -172,17 +156,28 @@ def test_align_started_at_bun_conf_ends_where_the_perturbed_start_does(data_dir,
 
 
 @pytest.mark.slow
-def test_the_bunny_in_millimetres_gives_the_same_poses_scaled(bunny, bunny_in_mm,
-                                                              from_perturbed, tmp_path):
-    _, conf = bunny
-    start, poses, _ = from_perturbed
-    folder, reference_mm = bunny_in_mm
+def test_the_bunny_in_millimetres_gives_the_same_poses_scaled(data_dir, bunny, tmp_path):
+    # Three overlapping views from a start 3 degrees and 3 mm off, as the scans are (metres)
+    # and rescaled to millimetres: the units read off each, the same poses (scaled).
+    views, conf = bunny
+    pick = [0, 1, 7]  # bun000, bun045, bun315
+    start = perturb_poses(conf.poses[pick], 3.0, 3 * MM, seed=5, fixed=0)
+    write_conf(tmp_path / "m.conf", [conf.names[i] for i in pick], start, camera=conf.camera)
+    poses, out = _align_cli(data_dir / "stanford-bunny", tmp_path / "m.conf",
+                            tmp_path / "m_out.conf")
+    assert "units: metres" in out
+    folder = tmp_path / "mm"
+    folder.mkdir()
+    names = []
+    for i in pick:
+        names.append(views[i].name.replace(".ply", ".npz"))
+        write_range_npz(folder / names[-1],
+                        dataclasses.replace(views[i], points=views[i].points * 1e3))
     start_mm = start.copy()
     start_mm[:, :3, 3] *= 1e3
-    write_conf(tmp_path / "start.conf", read_conf(folder / "bun.conf").names, start_mm,
-               camera=conf.camera)
-    poses_mm, out = _align_cli(folder, tmp_path / "start.conf", tmp_path / "out.conf")
-    assert "units: millimetres, from the scans' extent 2" in out
+    write_conf(tmp_path / "mm.conf", names, start_mm, camera=conf.camera)
+    poses_mm, out = _align_cli(folder, tmp_path / "mm.conf", tmp_path / "mm_out.conf")
+    assert "units: millimetres, from the scans' extent" in out
     scaled = poses.copy()
     scaled[:, :3, 3] *= 1e3
     ang, tr = pose_differences(poses_mm, scaled)

@@ -440,9 +440,8 @@ def regularise(model: SurfaceModel, positions: Float[Array, "n 3"],
     Delingette's shape constraint (:func:`~fowljax.core.forces.shape_force` toward the mean
     of the neighbours' simplex angles) at that weight: without it a few nodes stay as
     needles far off their neighbours' plane (|t| / r up to 2.8 on the cohort skulls), which
-    no inverse mapping rebuilds; with 0.3 (the shipped 1000 steps at ``beta`` 1.0, or 2000
-    at 0.5) level-4 reconstructions come within 0.5 % of the diagonal
-    (experiments/README.md)."""
+    no inverse mapping rebuilds; with 0.3 over 2000 steps, none above 0.8 and level-4
+    reconstructions within 0.5 % of the diagonal (experiments/README.md)."""
     reg = params._replace(beta=beta, gamma=0.0, stop_error=0.0, stall_tolerance=0.0)
     return deform(model, jnp.zeros_like(positions), neighbours, reg, max_steps=steps,
                   search=search, full_search_every=full_search_every,
