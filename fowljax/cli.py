@@ -587,7 +587,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--progress", default="auto", choices=("auto", "bar", "lines", "quiet"),
                    help="progress bars on a terminal, one line per stage otherwise (auto)")
     p.set_defaults(func=_cmd_run)
-    for name, p in sub.choices.items():
+    for p in sub.choices.values():
         # --debug after the command too (the top level's value stands when it is not given)
         p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                        help="show the full traceback of an error")

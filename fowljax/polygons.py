@@ -21,28 +21,30 @@ def triangulate_polygons(vertices: np.ndarray, polygons: Sequence[Sequence[int]]
     (F, k) array) over ``vertices`` (V, 3), in the polygons' order, each k-gon as k - 2
     triangles."""
     v = np.asarray(vertices, dtype=np.float64)
-    pieces: list[np.ndarray | None] = [None] * len(polygons)
     if isinstance(polygons, np.ndarray):
-        by_size = {polygons.shape[1]: list(range(len(polygons)))}
-    else:
-        by_size: dict[int, list[int]] = {}
-        for i, poly in enumerate(polygons):
-            by_size.setdefault(len(poly), []).append(i)
+        return _triangulated_group(v, polygons.astype(np.int64)).reshape(-1, 3)
+    by_size: dict[int, list[int]] = {}
+    for i, poly in enumerate(polygons):
+        by_size.setdefault(len(poly), []).append(i)
+    pieces: list[np.ndarray] = [np.zeros((0, 3), np.int64)] * len(polygons)
     for k, rows in by_size.items():
-        if k < 3:
-            raise ValueError(f"a polygon needs 3 or more corners, got {k}")
-        idx = np.asarray(polygons if isinstance(polygons, np.ndarray) else
-                         [polygons[i] for i in rows], dtype=np.int64).reshape(len(rows), k)
-        tris = np.stack([np.repeat(idx[:, :1], k - 2, axis=1), idx[:, 1:-1], idx[:, 2:]],
-                        axis=2)  # fans
-        if k > 3:
-            for j in np.flatnonzero(~_convex(v[idx])):
-                tris[j] = idx[j][_ear_clip(_plane_coordinates(v[idx[j]]))]
-        if isinstance(polygons, np.ndarray):
-            return tris.reshape(-1, 3)
-        for row, t in zip(rows, tris):
+        idx = np.array([polygons[i] for i in rows], dtype=np.int64).reshape(len(rows), k)
+        for row, t in zip(rows, _triangulated_group(v, idx)):
             pieces[row] = t
     return np.concatenate(pieces) if pieces else np.zeros((0, 3), np.int64)
+
+
+def _triangulated_group(v: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """Triangles (F, k - 2, 3) of polygons (F, k) of one size: fans, and ear clipping for
+    the polygons that are not convex."""
+    k = idx.shape[1]
+    if k < 3:
+        raise ValueError(f"a polygon needs 3 or more corners, got {k}")
+    tris = np.stack([np.repeat(idx[:, :1], k - 2, axis=1), idx[:, 1:-1], idx[:, 2:]], axis=2)
+    if k > 3:
+        for j in np.flatnonzero(~_convex(v[idx])):
+            tris[j] = idx[j][_ear_clip(_plane_coordinates(v[idx[j]]))]
+    return tris
 
 
 def strip_triangles(strip: Sequence[int]) -> np.ndarray:

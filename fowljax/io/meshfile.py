@@ -252,7 +252,6 @@ def _read_off(data: bytes, path) -> tuple[np.ndarray, np.ndarray]:
             polygons.append(np.array(r[1:1 + k], dtype=np.int64))
         except ValueError as e:
             raise MeshParseError(path, f"malformed OFF face line {' '.join(r)!r}: {e}") from e
-    _check_indices(polygons, n_vertices, path, "0..")
     return vertices, _triangulated(vertices, polygons, path)
 
 
@@ -293,8 +292,8 @@ def _read_obj(data: bytes, path) -> tuple[np.ndarray, np.ndarray]:
     if short:
         warnings.warn(f"{path}: skipped {short} face{'' if short == 1 else 's'} with fewer "
                       f"than 3 corners (lines, not surface)", MeshRepairWarning, stacklevel=3)
-    return np.array(vertices, dtype=np.float64).reshape(-1, 3), _triangulated(
-        np.array(vertices, dtype=np.float64), polygons, path)
+    points = np.array(vertices, dtype=np.float64).reshape(-1, 3)
+    return points, _triangulated(points, polygons, path)
 
 
 _READERS = {".ply": _read_ply, ".stl": _read_stl, ".obj": _read_obj, ".off": _read_off}
@@ -335,17 +334,22 @@ def _to_arrays(loaded, path) -> tuple[np.ndarray, np.ndarray]:
     return vertices, faces
 
 
-def _check_indices(polygons: list, n_vertices: int, path, what: str) -> None:
-    bad = sum(bool(((p < 0) | (p >= n_vertices)).any()) for p in polygons)
+def _check_indices(polygons, n_vertices: int, path) -> None:
+    """FaceIndexError when a face (a row of an (F, k) array, or an index array) names a
+    vertex outside 0..n_vertices - 1."""
+    if isinstance(polygons, np.ndarray):
+        bad = int(((polygons < 0) | (polygons >= n_vertices)).any(axis=1).sum())
+    else:
+        bad = sum(bool(((p < 0) | (p >= n_vertices)).any()) for p in polygons)
     if bad:
-        raise FaceIndexError(path, f"{bad} faces index vertices outside {what}"
-                                   f"{n_vertices - 1}")
+        raise FaceIndexError(path, f"{bad} faces index vertices outside 0..{n_vertices - 1}")
 
 
 def _triangulated(vertices: np.ndarray, polygons, path) -> np.ndarray:
     """Triangles of the file's faces (an (F, k) array or a list of index arrays): polygons
     of 4 or more corners triangulated (:func:`fowljax.polygons.triangulate_polygons`) with a
-    warning that counts them; faces with fewer than 3 corners are refused."""
+    warning that counts them; faces with fewer than 3 corners are refused. Triangles are
+    returned as they are (:func:`fowljax.mesh.mesh_from_arrays` checks their indices)."""
     if isinstance(polygons, np.ndarray):
         corners = np.full(len(polygons), polygons.shape[1], dtype=np.int64)
     else:
@@ -358,8 +362,8 @@ def _triangulated(vertices: np.ndarray, polygons, path) -> np.ndarray:
         raise NonTriangularFacesError(path, f"{detail} (of {len(corners)} faces): a face "
                                             f"needs 3 or more")
     if (corners == 3).all():
-        return np.asarray(np.array(polygons, dtype=np.int64)).reshape(-1, 3)
-    _check_indices(list(polygons), len(vertices), path, "0..")
+        return np.array(polygons, dtype=np.int64).reshape(-1, 3)
+    _check_indices(polygons, len(vertices), path)
     triangles = triangulate_polygons(vertices, polygons)
     big = corners > 3
     sizes = f"{corners[big].min()}" if corners[big].min() == corners[big].max() else \
