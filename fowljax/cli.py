@@ -5,12 +5,14 @@ configuration error (one line on stderr naming the file; the traceback only with
 ``--debug``; what could be finished is still written); 2 a usage error (argparse);
 3 (:data:`EXIT_FLAGGED`) the outputs are written but flagged: a fit or reconstruction that
 did not converge, or a result built on one (each named on stderr and in the status columns);
-130 interrupted.
+130 interrupted. Outputs are staged and moved into place when a command ends
+(:func:`_outputs`), so an error or Ctrl-C leaves none of them half written.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 
@@ -24,6 +26,8 @@ from .errors import FowljaxError
 __all__ = ["main", "build_parser", "EXIT_OK", "EXIT_ERROR", "EXIT_FLAGGED"]
 
 EXIT_OK, EXIT_ERROR, EXIT_FLAGGED = 0, 1, 3
+# The commands whose -o is a folder (the others write one file, and its picture beside it).
+_FOLDER_OUTPUTS = ("cohort", "sai", "profile", "cluster", "scan", "compare", "run")
 
 
 def _exit_code(failed: int, flagged) -> int:
@@ -39,9 +43,10 @@ def _cmd_cohort(args) -> int:
 
     spec = load_cohort_spec(args.spec)
     cohort = builtin_cohort(args.seed, spec)
-    table = write_cohort(cohort, args.output)
+    with _outputs(args, folder=True) as out:
+        table = write_cohort(cohort, out)
     counts = ", ".join(f"{g} {n}" for g, n in cohort.group_counts().items())
-    print(f"wrote {len(cohort)} specimens ({counts}) and {table}")
+    print(f"wrote {len(cohort)} specimens ({counts}) and {args.output / table.name}")
     return 0
 
 
@@ -72,6 +77,30 @@ def _error(args, exc: Exception) -> None:
     print(f"fowljax: error: {exc}", file=sys.stderr)
 
 
+@contextlib.contextmanager
+def _outputs(args, *, folder: bool):
+    """Where a command writes: a staging place that becomes ``args.output`` only when the
+    command ends normally (:class:`~fowljax.io.files.StagedOutput`; an error or Ctrl-C
+    leaves ``args.output`` as it was), with a note of the existing files it replaced."""
+    from .io.files import StagedOutput
+
+    staged = StagedOutput(args.output, folder=folder)
+    out = None
+    try:
+        with staged as out:
+            yield out
+    except (FowljaxError, OSError) as exc:
+        # A message names the place the file would have had, not the staging place.
+        text = str(exc) if out is None else str(exc).replace(str(out), str(args.output))
+        if text == str(exc):
+            raise
+        raise FowljaxError(text) from exc
+    if staged.replaced:
+        where = args.output if folder else args.output.parent
+        print(f"fowljax: note: replaced {len(staged.replaced)} existing file(s) in {where}",
+              file=sys.stderr)
+
+
 def _load_meshes(args) -> tuple[list, int]:
     """``(stem, Mesh)`` of every loadable ``args.meshes``, and how many failed (each
     printed). Raises :class:`~fowljax.errors.CohortError` before any work when two files
@@ -92,12 +121,16 @@ def _load_meshes(args) -> tuple[list, int]:
             raise CohortError(f"{other} and {path} have the same name {path.stem!r}, which "
                               f"names their outputs; rename one")
     specimens, failed = [], 0
-    for path in args.meshes:
-        try:
-            specimens.append((path.stem, load_mesh(path)))
-        except FowljaxError as exc:
-            _error(args, exc)
-            failed += 1
+    with _progress(args, "load", len(args.meshes)) as bar:
+        for path in args.meshes:
+            try:
+                specimens.append((path.stem, load_mesh(path)))
+            except FowljaxError as exc:
+                _error(args, exc)
+                failed += 1
+                bar.update(path.name, failed=True)
+            else:
+                bar.update(path.name)
     return specimens, failed
 
 
@@ -156,21 +189,25 @@ def _cmd_sai(args) -> int:
     if not specimens:
         return 1
     flagged, rows = [], []
-    for fit in fit_sais(specimens, settings, method=args.method):
-        rows.append(fit.summary())
-        if fit.ok:
-            write_sai_outputs(fit, args.output, picture=not args.no_pictures)
-            print(f"{fit.name}: {fit.steps} steps, {fit.result.message}; mean distance "
-                  f"{100 * fit.error_mean[-1]:.3f} % of the diagonal, edge CV "
-                  f"{fit.edge_cv[-1]:.3f}")
-            if fit.status != "converged":
-                flagged.append(f"{fit.name}: SAI fit {fit.result.message}")
-        else:
-            print(f"fowljax: error: {fit.name}: SAI fit failed: {fit.result.message}",
-                  file=sys.stderr)
-            failed += 1
-    Path(args.output).mkdir(parents=True, exist_ok=True)
-    write_csv(Path(args.output) / "sai.csv", rows, SUMMARY_COLUMNS)
+    with _progress(args, "sai", len(specimens)) as bar:
+        fits = fit_sais(specimens, settings, method=args.method)
+        bar.update(n=len(fits))
+    with _outputs(args, folder=True) as out, _progress(args, "write", len(fits)) as bar:
+        for fit in fits:
+            bar.update(fit.name)
+            rows.append(fit.summary())
+            if fit.ok:
+                write_sai_outputs(fit, out, picture=not args.no_pictures)
+                print(f"{fit.name}: {fit.steps} steps, {fit.result.message}; mean distance "
+                      f"{100 * fit.error_mean[-1]:.3f} % of the diagonal, edge CV "
+                      f"{fit.edge_cv[-1]:.3f}")
+                if fit.status != "converged":
+                    flagged.append(f"{fit.name}: SAI fit {fit.result.message}")
+            else:
+                print(f"fowljax: error: {fit.name}: SAI fit failed: {fit.result.message}",
+                      file=sys.stderr)
+                failed += 1
+        write_csv(out / "sai.csv", rows, SUMMARY_COLUMNS)
     return _exit_code(failed, flagged)
 
 
@@ -183,8 +220,12 @@ def _cmd_profile(args) -> int:
     specimens, failed = _load_meshes(args)
     if not specimens:
         return 1
-    results = profile_specimens(specimens, settings)
-    write_profile_outputs(results, args.output, degree=settings.nurbs_degree)
+    with _progress(args, "profile", len(specimens)) as bar:
+        results = profile_specimens(specimens, settings)
+        bar.update(n=len(results))
+    with _outputs(args, folder=True) as out, _progress(args, "write", 1) as bar:
+        write_profile_outputs(results, out, degree=settings.nurbs_degree)
+        bar.update()
     for r in results:
         if r.ok:
             print(f"{r.name}: plane {r.plane.rule} (axis w{r.plane.chosen + 1}), horizontal "
@@ -206,10 +247,12 @@ def _cmd_cluster(args) -> int:
                        ("bootstrap_replicates", args.bootstrap), ("seed", args.seed)):
         if value is not None:
             options[key] = value
-    result, paths = cluster_files(
-        args.output, features_csv=args.features, scores_csv=args.scores,
-        proportions=args.proportions, distances_csv=args.distances, groups_csv=args.groups,
-        title=(args.features or args.scores or args.distances).stem, **options)
+    with _outputs(args, folder=True) as out:
+        result, paths = cluster_files(
+            out, features_csv=args.features, scores_csv=args.scores,
+            proportions=args.proportions, distances_csv=args.distances,
+            groups_csv=args.groups, title=(args.features or args.scores or args.distances).stem,
+            **options)
     if result.proportions is not None:
         shown = ", ".join(f"{p:.2f}" for p in result.proportions[:result.n_components])
         print(f"PC proportions (%): {shown}")
@@ -243,9 +286,10 @@ def _cmd_align(args) -> int:
     from .config import load_settings
 
     _enable_x64()
-    result = align_directory(args.directory, args.conf, args.output,
-                             load_settings(args.config).align, fixed=args.fixed,
-                             units_per_mm=args.units_per_mm)
+    with _outputs(args, folder=False) as out:
+        result = align_directory(args.directory, args.conf, out,
+                                 load_settings(args.config).align, fixed=args.fixed,
+                                 units_per_mm=args.units_per_mm)
     mm = result.units.units_per_mm
     print(result.units.describe("the scans'"))
     print(f"{len(result.poses)} views aligned ({result.iterations} multi-view iterations); "
@@ -259,9 +303,10 @@ def _cmd_merge(args) -> int:
     from .merge import merge_directory
 
     _enable_x64()
-    result = merge_directory(args.directory, args.conf, args.output,
-                             load_settings(args.config).merge, voxel=args.voxel,
-                             units_per_mm=args.units_per_mm)
+    with _outputs(args, folder=False) as out:
+        result = merge_directory(args.directory, args.conf, out,
+                                 load_settings(args.config).merge, voxel=args.voxel,
+                                 units_per_mm=args.units_per_mm)
     mesh, stats = result.mesh, result.stats
     if result.units is not None:
         print(result.units.describe("the scans'"))
@@ -278,8 +323,11 @@ def _cmd_reconstruct(args) -> int:
     from .reconstruct import reconstruct_file
 
     _enable_x64()
-    rec = reconstruct_file(args.sai, args.output, method=args.method,
-                           settings=load_settings(args.config).inverse, picture=args.picture)
+    with _outputs(args, folder=False) as out, _progress(args, "rebuild", 1) as bar:
+        rec = reconstruct_file(args.sai, out, method=args.method,
+                               settings=load_settings(args.config).inverse,
+                               picture=args.picture)
+        bar.update(args.sai.name)
     print(f"{rec.method}: {rec.steps} steps, {rec.result.message}; simplex-angle RMS "
           f"{rec.phi_rms:.3g} rad, metric RMS {rec.metric_rms:.3g}; wrote {args.output}")
     return _exit_code(0, [] if rec.converged else
@@ -292,7 +340,9 @@ def _cmd_match(args) -> int:
     from .reconstruct import match_files
 
     _enable_x64()
-    result = match_files(args.a, args.b, mirror=args.mirror)
+    with _progress(args, "match", 1) as bar:
+        result = match_files(args.a, args.b, mirror=args.mirror)
+        bar.update()
     if args.json:
         print(json.dumps(result))
     else:
@@ -309,9 +359,11 @@ def _cmd_interpolate(args) -> int:
     from .reconstruct import interpolate_files
 
     _enable_x64()
-    rec, match = interpolate_files(args.a, args.b, args.s, args.output, mirror=args.mirror,
-                                   settings=load_settings(args.config).inverse,
-                                   picture=args.picture)
+    with _outputs(args, folder=False) as out, _progress(args, "interpolate", 1) as bar:
+        rec, match = interpolate_files(args.a, args.b, args.s, out, mirror=args.mirror,
+                                       settings=load_settings(args.config).inverse,
+                                       picture=args.picture)
+        bar.update()
     print(f"s = {args.s:g}: match distance {match['distance']:.4g}; {rec.method} "
           f"reconstruction {rec.result.message}; wrote {args.output}")
     return _exit_code(0, [f"{p}: SAI fit did not converge" for p in match["unconverged"]]
@@ -326,12 +378,12 @@ def _cmd_compare(args) -> int:
 
     _enable_x64()
     settings = load_settings(args.config)
-    result = compare_folder(args.directory, args.groups, args.output, section=settings.section,
-                            inverse=settings.inverse, compare=settings.compare,
-                            mirror=args.mirror,
-                            typical=not args.no_typical,
-                            progress=lambda total: Progress("compare", total,
-                                                            mode=args.progress))
+    with _outputs(args, folder=True) as out:
+        result = compare_folder(args.directory, args.groups, out, section=settings.section,
+                                inverse=settings.inverse, compare=settings.compare,
+                                mirror=args.mirror, typical=not args.no_typical,
+                                progress=lambda total: Progress("compare", total,
+                                                                mode=args.progress))
     print(f"{len(result.names)} specimens in {len(set(result.groups))} groups, "
           f"{result.n_pairs} pairs matched (dome level {result.level}, mirror "
           f"{'on' if result.mirror else 'off'}); medoid {result.names[result.medoid]}")
@@ -364,6 +416,19 @@ def _cmd_run(args) -> int:
                   scan=args.scan, stages=stages, redo=redo,
                   progress=args.progress)
     return _exit_code(len(summary.failures), [f"{f.path}: {f.reason}" for f in summary.flagged])
+
+
+def _add_progress(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--progress", default="auto", choices=("auto", "bar", "lines", "quiet"),
+                   help="a progress bar on a terminal, one line per step when it ends "
+                        "otherwise (auto)")
+
+
+def _progress(args, stage: str, total: int):
+    """A :class:`~fowljax.progress.Progress` of the command's mode (``--progress``)."""
+    from .progress import Progress
+
+    return Progress(stage, total, mode=args.progress)
 
 
 def _add_config(p: argparse.ArgumentParser) -> None:
@@ -414,6 +479,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="thesis: exact search, no spring force; spring: + spring force; "
                         "fast: + fast search; both: spring force and fast search (default: "
                         "what the config's search and gamma say, shipped: both)")
+    _add_progress(p)
     _add_config(p)
     p.set_defaults(func=_cmd_sai)
 
@@ -425,6 +491,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "per specimen the curve, control points and a picture.")
     p.add_argument("meshes", nargs="+", type=Path, metavar="MESH")
     p.add_argument("-o", "--output", required=True, type=Path, metavar="DIR")
+    _add_progress(p)
     _add_config(p)
     p.set_defaults(func=_cmd_profile)
 
@@ -511,6 +578,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, type=Path, metavar="A.rec.ply")
     p.add_argument("--method", default=None, choices=("thesis", "least_squares"))
     p.add_argument("--picture", action="store_true", help="also write a PNG beside it")
+    _add_progress(p)
     _add_config(p)
     p.set_defaults(func=_cmd_reconstruct)
 
@@ -523,6 +591,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mirror", action="store_true", help="also try the mirror image")
     p.add_argument("--json", action="store_true",
                    help="print a JSON object (distance, rotation, mirrored, ...)")
+    _add_progress(p)
     p.set_defaults(func=_cmd_match)
 
     p = sub.add_parser("interpolate", help="a shape between two SAIs (eq. 4.11)",
@@ -535,6 +604,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", required=True, type=Path, metavar="C.ply")
     p.add_argument("--mirror", action="store_true", help="also try the mirror image")
     p.add_argument("--picture", action="store_true", help="also write a PNG beside it")
+    _add_progress(p)
     _add_config(p)
     p.set_defaults(func=_cmd_interpolate)
 
@@ -598,10 +668,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _check_writable(path: Path) -> None:
-    """Refuse, before any work, an output path that cannot be written: below a file, or in
-    a folder the process may not write to."""
+def _check_writable(path: Path, folder: bool) -> None:
+    """Refuse, before any work, an output path that cannot be written: below a file, a
+    file where a folder goes (``folder``) or a folder where a file goes, or in a folder the
+    process may not write to."""
     target = Path(path).absolute()
+    if target.exists() and target.is_dir() != folder:
+        want, found = ("a folder", "a file") if folder else ("a file", "a folder")
+        raise FowljaxError(f"{path}: cannot write there: the output is {want} and {path} is "
+                           f"{found}")
     place = target
     while not place.exists() and place != place.parent:
         place = place.parent
@@ -648,10 +723,11 @@ def main(argv: list[str] | None = None) -> int:
         warnings.showwarning = _show_warning
     try:
         if getattr(args, "output", None) is not None:
-            _check_writable(args.output)
+            _check_writable(args.output, folder=args.command in _FOLDER_OUTPUTS)
         return args.func(args)
-    except KeyboardInterrupt:
-        print("fowljax: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as exc:
+        note = f" ({exc})" if str(exc) else ""
+        print(f"fowljax: interrupted{note}", file=sys.stderr)
         return 130
     except (FowljaxError, OSError) as exc:
         if args.debug:

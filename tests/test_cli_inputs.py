@@ -167,3 +167,71 @@ def test_cluster_of_fewer_specimens_than_its_pcs_names_the_option(tmp_path):
     _one_line_error(result, 1, "small.csv", "n_components = 5 must be in 1..3", "--pcs")
     assert _fowljax("cluster", "small.csv", "-o", "out", "--pcs", "2",
                     cwd=tmp_path).returncode == 0
+
+
+def test_a_folder_output_that_is_a_file_and_a_file_output_that_is_a_folder(skull, tmp_path):
+    (tmp_path / "taken.txt").write_text("a file")
+    result = _fowljax("profile", skull / "skull.stl", "-o", "taken.txt", cwd=tmp_path)
+    _one_line_error(result, 1, "taken.txt", "the output is a folder", "is a file")
+    assert (tmp_path / "taken.txt").read_text() == "a file"
+    (tmp_path / "r.ply").mkdir()
+    result = _fowljax("reconstruct", skull / "sai" / "skull.sai.npz", "-o", "r.ply",
+                      cwd=tmp_path)
+    _one_line_error(result, 1, "r.ply", "the output is a file", "is a folder")
+
+
+def test_outputs_written_again_say_what_they_replaced(skull, tmp_path):
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "mine.txt").write_text("the user's own file")
+    args = ("profile", skull / "skull.stl", "-o", "out")
+    first = _fowljax(*args, cwd=tmp_path)
+    assert first.returncode == 0 and "replaced" not in first.stderr, first.stderr
+    written = sorted(p.name for p in (tmp_path / "out").rglob("*") if p.is_file())
+    second = _fowljax(*args, cwd=tmp_path)
+    assert second.returncode == 0, second.stderr
+    assert f"replaced {len(written) - 1} existing file(s) in out" in second.stderr
+    assert (tmp_path / "out" / "mine.txt").read_text() == "the user's own file"
+    assert not list(tmp_path.glob(".fowljax-staging-*"))
+
+
+def _interrupted_while_writing(args, cwd, target, first_file):
+    """Run ``fowljax ARGS`` and send SIGINT once its staging folder holds ``first_file``
+    (a glob): the outputs are being written. Returns (exit code, stderr)."""
+    import signal
+    import time
+
+    from fowljax.io.files import staging_folders
+
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "FOWLJAX_CACHE_DIR": ""}
+    proc = subprocess.Popen([sys.executable, "-m", "fowljax", *map(os.fsdecode, args)],
+                            cwd=cwd, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 300
+    while not any(next(s.glob(first_file), None) for s in staging_folders(cwd / target)):
+        assert proc.poll() is None, "finished before any output was staged"
+        assert time.monotonic() < deadline
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    return proc.returncode, err
+
+
+@pytest.mark.slow
+def test_ctrl_c_while_the_outputs_are_written_leaves_none_of_them(tmp_path):
+    from fowljax.cohort import write_cohort
+    from fowljax.io.files import staging_folders
+    from fowljax.phantom import builtin_cohort
+
+    write_cohort(builtin_cohort(), tmp_path / "cohort")
+    meshes = sorted((tmp_path / "cohort").glob("*.ply"))[:8]
+    code, err = _interrupted_while_writing(["sai", *meshes, "-o", "out", "--level", "2"],
+                                           tmp_path, "out", "*.sai.png")
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert code == 130 and "Traceback" not in err, err
+    assert lines[-1].startswith("fowljax: interrupted"), lines
+    if "after the outputs were written" in lines[-1]:  # the signal came during the moves
+        assert (tmp_path / "out" / "sai.csv").exists()
+        assert len(list((tmp_path / "out").glob("*.sai.npz"))) == len(meshes)
+    else:
+        assert not (tmp_path / "out").exists()
+    assert not staging_folders(tmp_path / "out")
