@@ -240,7 +240,8 @@ BAD_FILES = {
         r.mesh.vertices, r.mesh.triangles, n_vertices=r.mesh.n_vertices + 5),
         MeshParseError, "truncated"),
     "ply_binary_truncated": ("cut_binary.ply", lambda r: _binary_ply(
-        r.mesh.vertices, r.mesh.triangles)[:-9], MeshParseError, "unexpected length"),
+        r.mesh.vertices, r.mesh.triangles)[:-9], MeshParseError,
+        "data ends before them (truncated?)"),
     "off_too_few_lines": ("short.off", lambda r: "\n".join(r.off_text.splitlines()[:-25]),
                           MeshParseError, "data lines follow"),
     "off_header_only": ("header.off", lambda r: "OFF\n", MeshParseError, "count line"),
@@ -478,6 +479,42 @@ def test_polygon_files_load_as_trimesh_reads_them(tmp_path, case):
     assert name in messages and f"triangulated {n_polygons} polygon faces" in messages
     if case == "obj_with_a_two_corner_face":
         assert "skipped 1 face with fewer than 3 corners" in messages
+
+
+def _binary_mixed_ply(vertices, faces, order="<") -> bytes:
+    """Binary PLY as MeshLab writes one with polygons of mixed sizes (which trimesh cannot
+    read): per vertex x, y, z as float and a colour, per face its list and a flags int."""
+    head = (f"ply\nformat binary_{'little' if order == '<' else 'big'}_endian 1.0\n"
+            f"comment written by a test\nelement vertex {len(vertices)}\n"
+            "property float x\nproperty float y\nproperty float z\nproperty uchar red\n"
+            "property uchar green\nproperty uchar blue\n"
+            f"element face {len(faces)}\nproperty list uchar int vertex_indices\n"
+            "property int flags\nend_header\n")
+    body = b"".join(struct.pack(order + "3f3B", *p, 200, 100, 50) for p in vertices)
+    body += b"".join(struct.pack(f"{order}B{len(f)}ii", len(f), *f, 0) for f in faces)
+    return head.encode() + body
+
+
+@pytest.mark.parametrize("order", ["<", ">"])
+def test_binary_ply_with_polygons_of_mixed_sizes(tmp_path, order):
+    v, faces = _uv_sphere()
+    faces.append([1, 2, 3, 4, 5, 6, 7, 8, 9, 10][::-1])  # a decagon: close the top ring
+    (tmp_path / "mixed.ply").write_bytes(_binary_mixed_ply(v, faces, order))
+    (tmp_path / "ascii.ply").write_text(_ply_text(np.float32(v), faces))  # what trimesh reads
+    with pytest.raises(ValueError):
+        trimesh.load(tmp_path / "mixed.ply", process=False)
+    with pytest.warns(MeshRepairWarning, match="triangulated 41 polygon faces"):
+        mesh = load_mesh(tmp_path / "mixed.ply")
+    ref = trimesh.load(tmp_path / "ascii.ply", process=False, maintain_order=True)
+    assert mesh.n_triangles == len(ref.faces) == sum(len(f) - 2 for f in faces)
+    np.testing.assert_array_equal(mesh.vertices, ref.vertices)
+    np.testing.assert_allclose(mesh_info(mesh).area, ref.area, rtol=1e-6)
+    for cut, why in ((-7, "ends before them"), (None, "bytes follow")):
+        data = _binary_mixed_ply(v, faces, order)
+        data = data[:cut] if cut else data + b"\0\0\0"
+        (tmp_path / "bad.ply").write_bytes(data)
+        with pytest.raises(MeshParseError, match=f"bad.ply.*{why}"):
+            load_mesh(tmp_path / "bad.ply")
 
 
 def test_concave_polygon_is_triangulated_by_ear_clipping(tmp_path):

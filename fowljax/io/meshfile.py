@@ -3,8 +3,9 @@
 Host side only; every problem is raised as a typed :mod:`fowljax.errors` error naming the
 file. PLY and STL are parsed by trimesh with ``process=False`` (so nothing is repaired
 silently), after a structural check of the raw data trimesh lacks (a truncated PLY or STL
-reads as fewer elements); OBJ and OFF, whose variants trimesh reads loosely or not at all,
-are parsed here. Polygon faces are triangulated (:mod:`fowljax.polygons`) with a warning that
+reads as fewer elements). Parsed here: a binary PLY with lists of several lengths
+(polygons of mixed sizes), which trimesh cannot read, and OBJ and OFF, whose variants
+trimesh reads loosely or not at all. Polygon faces are triangulated (:mod:`fowljax.polygons`) with a warning that
 counts them, PLY triangle strips decoded; the arrays then go through
 :func:`fowljax.mesh.mesh_from_arrays`, which checks coordinates, index range, and degenerate
 and duplicate faces.
@@ -17,6 +18,7 @@ import os
 import pathlib
 import re
 import stat
+import struct
 import warnings
 
 import numpy as np
@@ -158,18 +160,25 @@ def _check_stl(data: bytes, path) -> None:
 
 
 def _read_ply(data: bytes, path) -> tuple[np.ndarray, np.ndarray]:
-    loaded = _trimesh_load(data, "ply", path)
-    # trimesh keeps the elements as parsed, before it triangulates polygons
-    elements = loaded.metadata["_ply_raw"]
-    for name, element in elements.items():
-        rows = _n_rows(element.get("data"))
-        if rows != element["length"]:
-            raise MeshParseError(
-                path, f"PLY header promises {element['length']} '{name}' elements but "
-                      f"{rows} are present (truncated?)")
-    vertices = np.asarray(loaded.vertices, dtype=np.float64)
-    polygons = _ply_lists(elements, "face", path)
-    strips = _ply_lists(elements, "tristrips", path)
+    try:
+        loaded = _trimesh_load(data, "ply", path)
+    except MeshParseError:
+        # trimesh reads binary lists of one length only; polygons of mixed sizes are read here
+        if b"format binary_" not in data[:data.find(b"end_header")]:
+            raise
+        vertices, polygons, strips = _read_binary_ply(data, path)
+    else:
+        # trimesh keeps the elements as parsed, before it triangulates polygons
+        elements = loaded.metadata["_ply_raw"]
+        for name, element in elements.items():
+            rows = _n_rows(element.get("data"))
+            if rows != element["length"]:
+                raise MeshParseError(
+                    path, f"PLY header promises {element['length']} '{name}' elements but "
+                          f"{rows} are present (truncated?)")
+        vertices = np.asarray(loaded.vertices, dtype=np.float64)
+        polygons = _ply_lists(elements, "face", path)
+        strips = _ply_lists(elements, "tristrips", path)
     if not len(polygons) and not len(strips):
         raise NoTrianglesError(path, f"the file holds a point cloud of {len(vertices)} "
                                      f"points, no faces")
@@ -203,6 +212,91 @@ def _strips(strips: list, path) -> np.ndarray:
     warnings.warn(f"{path}: decoded {len(strips)} triangle strip{'' if len(strips) == 1 else 's'} "
                   f"into {len(faces)} triangles", MeshRepairWarning, stacklevel=4)
     return faces
+
+
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2",
+              "int16": "i2", "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4",
+              "uint": "u4", "uint32": "u4", "float": "f4", "float32": "f4", "double": "f8",
+              "float64": "f8"}
+
+
+def _read_binary_ply(data: bytes, path) -> tuple[np.ndarray, list, list]:
+    """Vertices (x, y, z), face lists and triangle-strip lists of a binary PLY, any list
+    lengths. The rows of an element with list properties are walked once for their offsets
+    (a Python loop over the rows), the list entries then gathered in one numpy step."""
+    end = data.find(b"end_header")
+    head = data[:end].decode("ascii", errors="replace").splitlines()
+    body = end + len(b"end_header") + (2 if data[end + 10:end + 12] == b"\r\n" else 1)
+    order = ">" if any(x.startswith("format binary_big_endian") for x in head) else "<"
+    counts = {"i1": "b", "u1": "B", "i2": "h", "u2": "H", "i4": "i", "u4": "I"}
+    elements = []  # (name, count, [(property, count type or None, item type)])
+    try:
+        for line in head[2:]:
+            words = line.split()
+            if words[:1] == ["element"]:
+                elements.append((words[1], int(words[2]), []))
+            elif words[:2] == ["property", "list"]:
+                elements[-1][2].append((words[4], _PLY_TYPES[words[2]], _PLY_TYPES[words[3]]))
+            elif words[:1] == ["property"]:
+                elements[-1][2].append((words[2], None, _PLY_TYPES[words[1]]))
+    except (IndexError, KeyError, ValueError) as e:
+        raise MeshParseError(path, f"PLY header line {line!r} is not understood") from e
+    raw = np.frombuffer(data, np.uint8)
+    offset, found = body, {}
+    for name, count, props in elements:
+        if all(kind is None for _, kind, _ in props):
+            dtype = np.dtype([(p, order + t) for p, _, t in props])
+            if offset + count * dtype.itemsize > len(data):
+                raise MeshParseError(path, f"PLY header promises {count} '{name}' elements "
+                                           f"but the data ends before them (truncated?)")
+            found[name] = np.frombuffer(data, dtype, count, offset)
+            offset += count * dtype.itemsize
+            continue
+        starts = {p: [] for p, kind, _ in props if kind is not None}
+        lengths = {p: [] for p in starts}
+        try:
+            for _ in range(count):
+                for prop, kind, item in props:
+                    if kind is None:
+                        offset += int(item[1])
+                        continue
+                    n = struct.unpack_from(order + counts[kind], data, offset)[0]
+                    starts[prop].append(offset + int(kind[1]))
+                    lengths[prop].append(n)
+                    offset += int(kind[1]) + n * int(item[1])
+        except (struct.error, KeyError):  # past the end, or a count that is not an integer
+            offset = len(data) + 1
+        if offset > len(data):
+            raise MeshParseError(path, f"PLY header promises {count} '{name}' elements but "
+                                       f"the data ends before them (truncated?)")
+        found[name] = {}
+        for prop, kind, item in props:
+            if kind is None:
+                continue
+            size, n = int(item[1]), np.asarray(lengths[prop], np.int64)
+            first = np.repeat(np.asarray(starts[prop], np.int64), n)
+            within = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
+            at = (first + within * size)[:, None] + np.arange(size)
+            values = raw[at].view(order + item).ravel().astype(np.int64)
+            found[name][prop] = np.split(values, np.cumsum(n)[:-1]) if len(n) else []
+    if offset != len(data):
+        raise MeshParseError(path, f"{len(data) - offset} bytes follow the PLY's last element")
+    vertex = found.get("vertex")
+    if vertex is None or not isinstance(vertex, np.ndarray) or not {"x", "y", "z"} <= set(
+            vertex.dtype.names or ()):
+        raise MeshParseError(path, "PLY has no 'vertex' element with x, y and z")
+    vertices = np.stack([vertex[c].astype(np.float64) for c in "xyz"], axis=1)
+
+    def lists(element):
+        table = found.get(element)
+        if not isinstance(table, dict):
+            return []
+        key = next((k for k in ("vertex_indices", "vertex_index") if k in table), None)
+        if key is None:
+            raise MeshParseError(path, f"PLY {element} element has no 'vertex_indices' list")
+        return table[key]
+
+    return vertices, lists("face"), lists("tristrips")
 
 
 def _n_rows(data) -> int:
