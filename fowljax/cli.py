@@ -213,7 +213,7 @@ def _cmd_sai(args) -> int:
 
 def _cmd_profile(args) -> int:
     from .config import load_settings
-    from .section import profile_specimens, write_profile_outputs
+    from .section import profile_specimens, profile_units, write_profile_outputs
 
     _enable_x64()
     settings = load_settings(args.config).section
@@ -223,13 +223,16 @@ def _cmd_profile(args) -> int:
     with _progress(args, "profile", len(specimens)) as bar:
         results = profile_specimens(specimens, settings)
         bar.update(n=len(results))
+    units = profile_units(results)
+    print(units.describe("the profiles' median", option=None))
     with _outputs(args, folder=True) as out, _progress(args, "write", 1) as bar:
-        write_profile_outputs(results, out, degree=settings.nurbs_degree)
+        write_profile_outputs(results, out, degree=settings.nurbs_degree, units=units)
         bar.update()
     for r in results:
         if r.ok:
             print(f"{r.name}: plane {r.plane.rule} (axis w{r.plane.chosen + 1}), horizontal "
-                  f"line {r.profile.line_length:.3f}, NURBS fit RMS {r.fit_rms:.2e}")
+                  f"line {r.profile.line_length:.3f} {units.symbol}, NURBS fit RMS "
+                  f"{r.fit_rms:.2e} {units.symbol}")
         else:
             print(f"fowljax: error: {r.reason}", file=sys.stderr)
             failed += 1
@@ -414,7 +417,7 @@ def _cmd_run(args) -> int:
     summary = run(settings, args.output, specimens=args.specimens, groups_csv=args.groups,
                   group_by=args.group_by, seed=args.seed, cohort_spec=args.cohort_spec,
                   scan=args.scan, stages=stages, redo=redo,
-                  progress=args.progress)
+                  progress=args.progress, units_per_mm=args.units_per_mm)
     return _exit_code(len(summary.failures), [f"{f.path}: {f.reason}" for f in summary.flagged])
 
 
@@ -656,6 +659,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="comma-separated stages whose finished work is recomputed anyway")
     p.add_argument("--progress", default="auto", choices=("auto", "bar", "lines", "quiet"),
                    help="progress bars on a terminal, one line per stage otherwise (auto)")
+    p.add_argument("--units-per-mm", type=float, default=None, metavar="F",
+                   help="the meshes' (and scans') units per mm (metres: 0.001); default: read "
+                        "off their size (under 5 across: metres, else millimetres)")
     p.set_defaults(func=_cmd_run)
     for p in sub.choices.values():
         # --debug after the command too (the top level's value stands when it is not given)

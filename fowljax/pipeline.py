@@ -40,6 +40,7 @@ from .mesh import mesh_info
 from .phantom import builtin_cohort, load_cohort_spec
 from .progress import Progress
 from .store import Store, content_key
+from .units import Units, detect_units
 
 __all__ = ["STAGES", "RunSummary", "StageError", "run", "cohort_table"]
 
@@ -63,22 +64,28 @@ class RunSummary:
     flagged: tuple[LoadFailure, ...] = ()
 
 
-def cohort_table(cohort: Cohort) -> list[dict]:
-    """One row per specimen: name, group and the mesh facts of :func:`mesh_info`, with a
-    pose-free ``size``: the cube root of the volume (closed meshes) or the square root of the
-    area (open ones)."""
+def cohort_table(cohort: Cohort, units_per_mm: float | None = None
+                 ) -> tuple[list[dict], Units]:
+    """One row per specimen: name, group and the mesh facts of :func:`mesh_info` in
+    millimetres, with a pose-free ``size_mm``: the cube root of the volume (closed meshes)
+    or the square root of the area (open ones); and the meshes' :class:`~fowljax.units.
+    Units`, read off their median bounding-box diagonal (:func:`~fowljax.units.
+    detect_units`) unless ``units_per_mm`` is given."""
+    infos = [mesh_info(s.mesh) for s in cohort]
+    units = detect_units(float(np.median([i.diagonal for i in infos])), units_per_mm)
+    mm = units.units_per_mm
     rows = []
-    for s in cohort:
-        info = mesh_info(s.mesh)
+    for s, info in zip(cohort, infos):
+        size = info.volume ** (1 / 3) if info.volume else info.area ** 0.5
         rows.append({
             "name": s.name, "group": s.group, "vertices": info.n_vertices,
             "triangles": info.n_triangles, "watertight": info.watertight,
             "components": info.n_components, "genus": "" if info.genus is None else info.genus,
-            "size": round(info.volume ** (1 / 3) if info.volume else info.area ** 0.5, 4),
-            "diagonal": round(info.diagonal, 4), "area": round(info.area, 4),
-            "volume": "" if info.volume is None else round(info.volume, 4),
+            "size_mm": round(size / mm, 4), "diagonal_mm": round(info.diagonal / mm, 4),
+            "area_mm2": round(info.area / mm**2, 4),
+            "volume_mm3": "" if info.volume is None else round(info.volume / mm**3, 4),
         })
-    return rows
+    return rows, units
 
 
 @dataclasses.dataclass
@@ -91,6 +98,8 @@ class _Context:
     progress: str
     redo: frozenset
     scan: bool = False
+    units_per_mm: float | None = None  # given; None: read off the data
+    units: Units | None = None  # the cohort's, once it is loaded
     cohort: Cohort | None = None
     merged: dict = dataclasses.field(default_factory=dict)    # specimen -> merged Mesh
     analysis_keys: dict = dataclasses.field(default_factory=dict)  # of the analysed meshes
@@ -124,7 +133,8 @@ def run(settings: Settings, out_dir: str | os.PathLike = "results", *,
         group_by: str | None = None, seed: int | None = None,
         cohort_spec: str | os.PathLike | None = None, scan: bool | None = None,
         stages: tuple[str, ...] = STAGES,
-        redo: tuple[str, ...] = (), progress: str = "auto", log=print) -> RunSummary:
+        redo: tuple[str, ...] = (), progress: str = "auto", units_per_mm: float | None = None,
+        log=print) -> RunSummary:
     """Run ``stages`` (default all) on the built-in cohort or on the folder ``specimens``.
 
     ``cohort_spec``: the built-in cohort's spec (default ``configs/cohort.toml``).
@@ -134,7 +144,8 @@ def run(settings: Settings, out_dir: str | os.PathLike = "results", *,
     selected one needs must have finished in an earlier run into the same ``out_dir``
     (else :class:`StageError`).
     ``redo``: stages whose finished work is recomputed anyway. ``progress``: see
-    :class:`Progress`.
+    :class:`Progress`. ``units_per_mm``: one millimetre in the meshes' (and scans') units;
+    None: read off their size (:func:`~fowljax.units.detect_units`).
     """
     unknown = sorted(set(stages) - set(STAGES)) + sorted(set(redo) - set(STAGES))
     if unknown:
@@ -148,7 +159,7 @@ def run(settings: Settings, out_dir: str | os.PathLike = "results", *,
         scan = specimens is None
     if not scan:
         stages = tuple(s for s in stages if s not in SCAN_STAGES)
-    ctx = _Context(settings, out, log, progress, frozenset(redo), scan)
+    ctx = _Context(settings, out, log, progress, frozenset(redo), scan, units_per_mm)
     ctx.record = {"fowljax": __version__, "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                   "command": sys.argv, "settings": dataclasses.asdict(settings),
                   "versions": _versions(), "platform": platform.platform()}
@@ -252,20 +263,23 @@ def _stage_cohort(ctx: _Context, specimens, groups_csv, group_by, seed, spec_pat
     ctx.cohort = cohort
     ctx.failures.extend(cohort.failures)
     ctx.keys = {s.name: content_key(s.mesh.vertices, s.mesh.triangles) for s in cohort}
-    rows = cohort_table(cohort)
+    rows, units = cohort_table(cohort, ctx.units_per_mm)
+    ctx.units = units
     write_csv(ctx.out / "meshes.csv", rows, list(rows[0]))
     log(f"cohort: {len(cohort)} specimens in {len(cohort.group_names())} groups from {source}")
+    log("  " + units.describe("the meshes'"))
     for group in cohort.group_names():
         g = [r for r in rows if r["group"] == group]
-        size = np.array([r["size"] for r in g])
+        size = np.array([r["size_mm"] for r in g])
         tris = np.array([r["triangles"] for r in g])
         genus = sorted({r["genus"] for r in g}, key=str)
-        log(f"  {group:<16} n={len(g):<3} size {size.min():8.2f} .. {size.max():8.2f}   "
+        log(f"  {group:<16} n={len(g):<3} size {size.min():8.2f} .. {size.max():8.2f} mm   "
             f"triangles {tris.min()} .. {tris.max()}   genus {', '.join(map(str, genus))}")
     for failure in cohort.failures:
         log(f"  FAILED {failure.path}: {failure.reason}")
     ctx.record["cohort"] = {"source": source, "specimens": cohort.names,
-                            "groups": dict(zip(cohort.names, cohort.groups))}
+                            "groups": dict(zip(cohort.names, cohort.groups)),
+                            "units": units.name, "units_per_mm": units.units_per_mm}
 
 
 def _analysis_meshes(ctx: _Context) -> list[Specimen]:
@@ -288,11 +302,11 @@ def _scan_key(ctx: _Context, name: str) -> str:
 
 
 def _align_key(ctx: _Context, name: str) -> str:
-    return content_key("align", _scan_key(ctx, name), ctx.settings.align)
+    return content_key("align", _scan_key(ctx, name), ctx.settings.align, ctx.units_per_mm)
 
 
 def _merge_key(ctx: _Context, name: str) -> str:
-    return content_key("merge", _align_key(ctx, name), ctx.settings.merge)
+    return content_key("merge", _align_key(ctx, name), ctx.settings.merge, ctx.units_per_mm)
 
 
 def _per_specimen(ctx: _Context, stage: str, key_fn, work, needs: str | None) -> None:
@@ -356,7 +370,8 @@ def _stage_align(ctx: _Context) -> None:
     def work(s: Specimen, store: Store):
         folder = ctx.out / "scan" / s.name
         conf = read_conf(folder / "scan.conf")
-        result = align_views(read_scan(folder), conf.poses, ctx.settings.align)
+        result = align_views(read_scan(folder), conf.poses, ctx.settings.align,
+                             units_per_mm=ctx.units_per_mm)
         path = store.path(f"{s.name}.conf")
         write_conf(path, conf.names, result.poses, camera=conf.camera)
         mm = result.units.units_per_mm
@@ -384,7 +399,7 @@ def _stage_merge(ctx: _Context) -> None:
 
     def work(s: Specimen, store: Store):
         views = read_scan(ctx.out / "scan" / s.name, ctx.out / "align" / f"{s.name}.conf")
-        result = merge_views(views, None, ctx.settings.merge)
+        result = merge_views(views, None, ctx.settings.merge, units_per_mm=ctx.units_per_mm)
         path = store.path(f"{s.name}.ply")
         save_mesh(result.mesh, path)
         info = {"units": result.units.name, "vertices": result.mesh.n_vertices,
@@ -439,14 +454,15 @@ def _stage_section(ctx: _Context) -> None:
     settings = ctx.settings.section
     store = ctx.store("section")
     specimens = _analysis_meshes(ctx)
-    key = content_key("section", [ctx.analysis_keys[s.name] for s in specimens], settings)
+    key = content_key("section", [ctx.analysis_keys[s.name] for s in specimens], settings,
+                      ctx.units.name)
     manifest = None if "section" in ctx.redo else store.load("section", key)
     if manifest is None:
         with ctx.progress_bar("section", len(specimens)) as bar:
             results = profile_specimens([(s.name, s.mesh) for s in specimens], settings)
             bar.update(n=len(specimens))
         files = write_profile_outputs(results, store.root / "profiles",
-                                      degree=settings.nurbs_degree)
+                                      degree=settings.nurbs_degree, units=ctx.units)
         groups = dict(zip(ctx.cohort.names, ctx.cohort.groups))
         ok = [r for r in results if r.ok]
         info = {"failed": {r.name: r.reason for r in results if not r.ok}, "trees": {}}

@@ -35,8 +35,9 @@ class Section:
 
 
 SECTIONS = (
-    Section("Cohort", "The specimens, their groups and mesh facts (size: cube root of the "
-            "volume).", tables=("meshes.csv",)),
+    Section("Cohort", "The specimens, their groups and mesh facts in millimetres (the "
+            "meshes' units read off their size; size_mm: cube root of the volume).",
+            tables=("meshes.csv",)),
     Section("Scan, alignment, merging (thesis ch. 2)",
             "Per specimen: views captured and line retries; the alignment's multi-view "
             "iterations, RMS point-to-plane residual (data units) and, for the virtual rig, "

@@ -45,10 +45,11 @@ from .core.frame import canonical_frame, canonical_order, proper_frame, to_frame
 from .errors import FowljaxError
 from .io.files import write_bytes_atomic, write_csv
 from .mesh import Mesh, face_areas, surface_samples
+from .units import Units, detect_units, extent_of
 
 __all__ = ["SectionError", "CharacteristicPlane", "Profile", "ProfileResult",
            "characteristic_plane", "mirror_asymmetry", "plane_section", "extract_profile",
-           "profile_specimens", "write_profile_outputs", "profile_picture"]
+           "profile_specimens", "write_profile_outputs", "profile_picture", "profile_units"]
 
 
 class SectionError(FowljaxError, ValueError):
@@ -555,7 +556,7 @@ def profile_specimens(specimens: list[tuple[str, Mesh]], settings: SectionSettin
     return results
 
 
-def _feature_rows(results, attr: str, prefix: str):
+def _feature_rows(results, attr: str, prefix: str, suffix: str = ""):
     ok = [r for r in results if r.ok]
     if not ok:
         return [], ["name"]
@@ -563,77 +564,95 @@ def _feature_rows(results, attr: str, prefix: str):
     if attr == "semilandmarks":
         cols = [f"{c}{j + 1}" for j in range(n // 2) for c in ("x", "y")]
     else:
-        cols = [f"{prefix}{j + 1}" for j in range(n)]
+        cols = [f"{prefix}{j + 1}{suffix}" for j in range(n)]
     rows = [{"name": r.name, **dict(zip(cols, (f"{x:.10g}" for x in
                                                np.asarray(getattr(r, attr)).reshape(-1))))}
             for r in ok]
     return rows, ["name", *cols]
 
 
-def _plane_row(r: ProfileResult) -> dict:
+def _plane_row(r: ProfileResult, u: str) -> dict:
+    """One row of ``planes.csv``; lengths are in the data's unit ``u`` (named in the
+    columns: :func:`_plane_fields`)."""
     row = {"name": r.name, "ok": int(r.ok), "reason": r.reason}
     if r.plane is not None:
         p = r.plane
         row.update(rule=p.rule, chosen_axis=f"w{p.chosen + 1}", score=f"{p.score:.6g}",
                    **{f"score_w{k + 1}": f"{p.scores[k]:.6g}" for k in range(3)},
-                   **{f"variance{k + 1}": f"{p.variances[k]:.6g}" for k in range(3)},
+                   **{f"variance{k + 1}_{u}2": f"{p.variances[k]:.6g}" for k in range(3)},
                    **{f"normal_{c}": f"{x:.9f}" for c, x in zip("xyz", p.normal)},
-                   **{f"origin_{c}": f"{x:.9g}" for c, x in zip("xyz", p.origin)},
+                   **{f"origin_{c}_{u}": f"{x:.9g}" for c, x in zip("xyz", p.origin)},
                    refine_evaluations=p.refine_iterations, jacobi_sweeps=p.jacobi_sweeps)
     if r.profile is not None:
         q = r.profile
-        row.update(line_length=f"{q.line_length:.9g}", orientation=q.orientation,
-                   beak_score=f"{q.beak_score:.4f}", dorsal_score=f"{q.dorsal_score:.4f}",
-                   **{f"beak_{c}": f"{x:.9g}" for c, x in zip("xyz", q.origin)},
-                   **{f"t_axis_{c}": f"{x:.9f}" for c, x in zip("xyz", q.t_axis)},
-                   **{f"h_axis_{c}": f"{x:.9f}" for c, x in zip("xyz", q.h_axis)})
+        row.update({f"line_length_{u}": f"{q.line_length:.9g}", "orientation": q.orientation,
+                    "beak_score": f"{q.beak_score:.4f}", "dorsal_score": f"{q.dorsal_score:.4f}",
+                    **{f"beak_{c}_{u}": f"{x:.9g}" for c, x in zip("xyz", q.origin)},
+                    **{f"t_axis_{c}": f"{x:.9f}" for c, x in zip("xyz", q.t_axis)},
+                    **{f"h_axis_{c}": f"{x:.9f}" for c, x in zip("xyz", q.h_axis)}})
     if r.fit_result is not None:
-        row.update(fit_rms=f"{r.fit_rms:.6g}", fit_result=r.fit_result.name)
+        row.update({f"fit_rms_{u}": f"{r.fit_rms:.6g}", "fit_result": r.fit_result.name})
     return row
 
 
-_PLANE_FIELDS = (["name", "ok", "rule", "chosen_axis", "score", "score_w1", "score_w2",
-                  "score_w3", "variance1", "variance2", "variance3"]
-                 + [f"normal_{c}" for c in "xyz"] + [f"origin_{c}" for c in "xyz"]
-                 + ["refine_evaluations", "jacobi_sweeps", "line_length", "orientation",
-                    "beak_score", "dorsal_score"]
-                 + [f"{k}_{c}" for k in ("beak", "t_axis", "h_axis") for c in "xyz"]
-                 + ["fit_rms", "fit_result", "reason"])
+def _plane_fields(u: str) -> list[str]:
+    return (["name", "ok", "rule", "chosen_axis", "score", "score_w1", "score_w2", "score_w3"]
+            + [f"variance{k}_{u}2" for k in (1, 2, 3)]
+            + [f"normal_{c}" for c in "xyz"] + [f"origin_{c}_{u}" for c in "xyz"]
+            + ["refine_evaluations", "jacobi_sweeps", f"line_length_{u}", "orientation",
+               "beak_score", "dorsal_score"] + [f"beak_{c}_{u}" for c in "xyz"]
+            + [f"{k}_{c}" for k in ("t_axis", "h_axis") for c in "xyz"]
+            + [f"fit_rms_{u}", "fit_result", "reason"])
+
+
+def profile_units(results: list[ProfileResult]) -> Units:
+    """The data's :class:`~fowljax.units.Units`, read off the median extent of the
+    profiles (:func:`~fowljax.units.detect_units`; a skull's profile is about as long as
+    the skull); millimetres when no profile was found."""
+    extents = [extent_of(r.profile.to_mesh_frame(r.profile.points)) for r in results
+               if r.profile is not None]
+    extent = float(np.median(extents)) if extents else 0.0
+    return detect_units(extent) if extent > 0 else detect_units(0.0, 1.0)
 
 
 def write_profile_outputs(results: list[ProfileResult], out_dir: str | Path, *,
-                          pictures: bool = True, degree: int | None = None) -> list[Path]:
+                          pictures: bool = True, degree: int | None = None,
+                          units: Units | None = None) -> list[Path]:
     """Write the stage's tables into ``out_dir``: ``heights.csv``, ``curvatures.csv``,
     ``size_free_heights.csv``, ``semilandmarks.csv`` (rows = specimens with features, first
     column ``name``), ``planes.csv`` (every specimen: plane rule, scores, orientation, fit,
     failure reason), and per specimen ``NAME.profile.csv`` (profile points ``t, h`` and
     ``x, y, z`` in the mesh frame), ``NAME.control.csv`` (NURBS control points and weights),
-    ``NAME.knots.csv`` and, with ``pictures``, ``NAME.profile.png``. ``degree``: the NURBS
-    degree, needed to draw the fitted curve. Returns the paths written."""
+    ``NAME.knots.csv`` and, with ``pictures``, ``NAME.profile.png``. Lengths are in the
+    meshes' units, named in the column (``h1_mm``, ``line_length_m``): ``units``, by default
+    :func:`profile_units`; the size-free heights, curvatures and Procrustes semilandmarks
+    have none. ``degree``: the NURBS degree, needed to draw the fitted curve. Returns the
+    paths written."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    u = (units or profile_units(results)).symbol
     paths = []
-    for attr, prefix, fname in (("heights", "h", "heights.csv"),
-                                ("curvatures", "c", "curvatures.csv"),
-                                ("size_free_heights", "h", "size_free_heights.csv"),
-                                ("semilandmarks", "", "semilandmarks.csv")):
-        rows, cols = _feature_rows(results, attr, prefix)
+    for attr, prefix, suffix, fname in (("heights", "h", f"_{u}", "heights.csv"),
+                                        ("curvatures", "c", "", "curvatures.csv"),
+                                        ("size_free_heights", "h", "", "size_free_heights.csv"),
+                                        ("semilandmarks", "", "", "semilandmarks.csv")):
+        rows, cols = _feature_rows(results, attr, prefix, suffix)
         write_csv(out / fname, rows, cols)
         paths.append(out / fname)
-    write_csv(out / "planes.csv", [_plane_row(r) for r in results], _PLANE_FIELDS)
+    write_csv(out / "planes.csv", [_plane_row(r, u) for r in results], _plane_fields(u))
     paths.append(out / "planes.csv")
     for r in results:
         if r.profile is not None:
             p = r.profile.points
             xyz = r.profile.to_mesh_frame(p)
-            rows = [{"t": f"{a:.9g}", "h": f"{b:.9g}", "x": f"{x:.9g}", "y": f"{y:.9g}",
-                     "z": f"{z:.9g}"} for (a, b), (x, y, z) in zip(p, xyz)]
-            write_csv(out / f"{r.name}.profile.csv", rows, ["t", "h", "x", "y", "z"])
+            names = [f"{c}_{u}" for c in ("t", "h", "x", "y", "z")]
+            rows = [dict(zip(names, (f"{x:.9g}" for x in (*th, *pt)))) for th, pt in zip(p, xyz)]
+            write_csv(out / f"{r.name}.profile.csv", rows, names)
             paths.append(out / f"{r.name}.profile.csv")
         if r.control is not None:
-            rows = [{"index": j, "t": f"{c[0]:.12g}", "h": f"{c[1]:.12g}", "weight": f"{w:.12g}"}
-                    for j, (c, w) in enumerate(zip(r.control, r.weights))]
-            write_csv(out / f"{r.name}.control.csv", rows, ["index", "t", "h", "weight"])
+            rows = [{"index": j, f"t_{u}": f"{c[0]:.12g}", f"h_{u}": f"{c[1]:.12g}",
+                     "weight": f"{w:.12g}"} for j, (c, w) in enumerate(zip(r.control, r.weights))]
+            write_csv(out / f"{r.name}.control.csv", rows, ["index", f"t_{u}", f"h_{u}", "weight"])
             write_csv(out / f"{r.name}.knots.csv", [{"knot": f"{k:.15g}"} for k in r.knots],
                       ["knot"])
             paths += [out / f"{r.name}.control.csv", out / f"{r.name}.knots.csv"]

@@ -32,11 +32,19 @@ class Units:
     extent: float
     detected: bool
 
-    def describe(self, whose: str = "the data's") -> str:
-        """One line for the user, e.g. ``units: metres, from the scans' extent 0.16``."""
+    @property
+    def symbol(self) -> str:
+        """``mm``, ``m``, or ``units`` for another given scale: the suffix of a length's
+        column name."""
+        return {"millimetres": "mm", "metres": "m"}.get(self.name, "units")
+
+    def describe(self, whose: str = "the data's", option: str | None = "--units-per-mm"
+                 ) -> str:
+        """One line for the user, e.g. ``units: metres, from the scans' extent 0.16``, and
+        the command's ``option`` that overrides them (None: no such option)."""
         if self.detected:
-            return (f"units: {self.name}, from {whose} extent {self.extent:.3g} "
-                    f"(--units-per-mm overrides)")
+            return (f"units: {self.name}, from {whose} extent {self.extent:.3g}"
+                    + (f" ({option} overrides)" if option else ""))
         return f"units: {self.units_per_mm:g} data units per mm (given)"
 
 

@@ -12,6 +12,7 @@ import trimesh
 
 from fowljax.cli import main
 from fowljax.config import config_path
+from fowljax.io import load_mesh
 
 
 def _fowljax(*args, env=None):
@@ -126,6 +127,9 @@ def test_run_on_a_folder_with_a_corrupt_mesh_names_it_and_exits_1(data_dir, tmp_
     assert code == 1
     assert "T.BicolorB.stl" in captured.out and "FAILED" in captured.out
     assert "3 specimens in 2 groups" in captured.out
+    assert "units: millimetres, from the meshes' extent" in captured.out
     rows = list(csv.DictReader((tmp_path / "out" / "meshes.csv").open()))
+    assert float(rows[0]["diagonal_mm"]) == pytest.approx(
+        np.linalg.norm(np.ptp(load_mesh(folder / "G.FortisA.stl").vertices, axis=0)), abs=1e-4)
     assert [r["name"] for r in rows] == ["G.FortisA", "G.FortisB", "T.BicolorA"]
     assert (tmp_path / "out" / "report.html").is_file(), "the run went on to the end"

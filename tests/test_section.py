@@ -1,6 +1,7 @@
 """The cross-section stage (SPEC 2.1-2.2, 2.4): plane, section, profile, orientation, outputs."""
 
 import csv
+import dataclasses
 
 import numpy as np
 import pytest
@@ -19,8 +20,10 @@ from fowljax.section import (
     extract_profile,
     plane_section,
     profile_specimens,
+    profile_units,
     write_profile_outputs,
 )
+from fowljax.units import detect_units
 
 SETTINGS = load_settings().section
 FINCH_SPECIES = ["C.flaveola", "E.campestris", "G.Fortis", "L.violacea", "T.Bicolor"]
@@ -181,6 +184,15 @@ def test_size_free_heights_do_not_depend_on_size(batch):
     np.testing.assert_allclose(b.centroid_size, 2.5 * a.centroid_size, rtol=1e-9)
 
 
+def test_the_units_are_read_off_the_profiles(batch):
+    a = batch["base"]  # a finch skull in millimetres
+    assert profile_units([a]).name == "millimetres"
+    q = a.profile
+    small = dataclasses.replace(a, profile=dataclasses.replace(
+        q, points=q.points / 1000, origin=q.origin / 1000))  # the same skull in metres
+    assert profile_units([small]).name == "metres"
+
+
 def test_fit_follows_the_profile(batch):
     for r in batch.values():
         if r.ok:
@@ -241,7 +253,7 @@ def test_outputs(batch, tmp_path):
         assert [row[0] for row in rows[1:]] == [r.name for r in ok]
     with open(tmp_path / "heights.csv") as f:
         row = next(csv.DictReader(f))
-    np.testing.assert_allclose([float(row[f"h{j + 1}"]) for j in range(100)], ok[0].heights,
+    np.testing.assert_allclose([float(row[f"h{j + 1}_mm"]) for j in range(100)], ok[0].heights,
                                rtol=1e-9)
     with open(tmp_path / "planes.csv") as f:
         planes = {row["name"]: row for row in csv.DictReader(f)}
@@ -250,9 +262,18 @@ def test_outputs(batch, tmp_path):
     assert planes["syamo01"]["rule"] == "symmetric"
     with open(tmp_path / "syamo01.control.csv") as f:
         assert len(list(csv.DictReader(f))) == SETTINGS.nurbs_control_points
+    assert float(planes["syamo01"]["line_length_mm"]) == pytest.approx(
+        batch["syamo01"].profile.line_length, rel=1e-8)
     with open(tmp_path / "syamo01.profile.csv") as f:
         pts = list(csv.DictReader(f))
     assert len(pts) == len(batch["syamo01"].profile.points)
+    np.testing.assert_allclose([[float(p["t_mm"]), float(p["h_mm"])] for p in pts],
+                               batch["syamo01"].profile.points, rtol=1e-8)
+    # the same profiles of a skull given in metres: the columns say so
+    write_profile_outputs(results, tmp_path / "m", pictures=False,
+                          units=detect_units(0.1))
+    with open(tmp_path / "m" / "heights.csv") as f:
+        assert next(csv.reader(f))[1] == "h1_m"
     assert (tmp_path / "syamo01.profile.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 

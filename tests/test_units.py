@@ -44,3 +44,29 @@ def test_given_units_override_and_bad_values_are_refused():
     for extent in (0.0, float("nan")):
         with pytest.raises(UnitsError, match="units-per-mm"):
             detect_units(extent)
+
+
+def test_the_cohort_table_is_in_millimetres_whatever_the_meshes_units(data_dir):
+    import trimesh
+
+    from fowljax.cohort import Cohort, Specimen
+    from fowljax.io import load_mesh
+    from fowljax.mesh import Mesh
+    from fowljax.pipeline import cohort_table
+
+    paths = sorted((data_dir / "finch-skulls").glob("G.Fortis*.stl"))[:3]
+    meshes = [load_mesh(p) for p in paths]
+    in_mm = Cohort([Specimen(p.stem, "G", m) for p, m in zip(paths, meshes)])
+    in_m = Cohort([Specimen(p.stem, "G", Mesh(m.vertices / 1000, m.triangles))
+                   for p, m in zip(paths, meshes)])
+    rows_mm, units_mm = cohort_table(in_mm)
+    rows_m, units_m = cohort_table(in_m)
+    assert (units_mm.name, units_m.name) == ("millimetres", "metres")
+    for path, a, b in zip(paths, rows_mm, rows_m):
+        ref = trimesh.load(path)  # trimesh merges STL's repeated corners itself
+        assert a["volume_mm3"] == pytest.approx(abs(ref.volume), rel=1e-6)
+        assert a["area_mm2"] == pytest.approx(ref.area, rel=1e-6)
+        for key in ("size_mm", "diagonal_mm", "area_mm2", "volume_mm3"):
+            assert b[key] == pytest.approx(a[key], rel=1e-6, abs=1e-4), key
+    rows, units = cohort_table(in_m, units_per_mm=1.0)  # given: taken as it is
+    assert units.name == "millimetres" and rows[0]["diagonal_mm"] < 1
