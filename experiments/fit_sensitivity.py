@@ -6,10 +6,12 @@ size), fitted together at dome ``--level`` under several settings.
 Per skull and setting: the mean and largest |phi - phi_copy| over the nodes (rad) and the RMS
 distance between the two fits' nodes in their canonical frames (units of the diagonal). In
 exact arithmetic the two would be equal (the fit runs in each model's canonical frame); what
-is left is what the fit makes of a 1e-7 change.
+is left is what the fit makes of a 1e-7 change. Then where it grows: the node RMS after a
+given number of fitting steps (no stop rule, no regularisation), and after 200 fitting
+steps and a given number of regularisation steps.
 
-Writes ``OUT/fit_sensitivity.csv``; prints the table. Run (about 9 minutes on 2 cores,
-most of it the triangle closest points):
+Writes ``OUT/fit_sensitivity.csv`` and ``OUT/fit_divergence.csv``; prints both tables. Run
+(about 12 minutes on 2 cores, most of it the triangle closest points):
 ``JAX_PLATFORMS=cpu python experiments/fit_sensitivity.py [--level 4] [--out DIR]``
 """
 
@@ -53,6 +55,28 @@ def pairs(seed: int) -> list[tuple[str, Mesh]]:
     return out
 
 
+def node_rms(fits) -> list[float]:
+    """Per skull: RMS distance of its fit's nodes from its copy's, in canonical frames."""
+    return [float(np.sqrt(((to_frame(a.positions, a.frame) - to_frame(b.positions, b.frame))
+                           ** 2).sum(1).mean())) for a, b in zip(fits[::2], fits[1::2])]
+
+
+def divergence(specimens, base) -> list[dict]:
+    """Node RMS between each skull's and its copy's fits after n fitting steps, and after
+    200 fitting steps and n regularisation steps."""
+    free = dataclasses.replace(base, stall_tolerance=0.0, stop_error=0.0)
+    runs = [("fit", n, dict(max_steps=n, regularise_steps=0))
+            for n in (1, 10, 30, 100, 200, 1000)]
+    runs += [("fit 200, regularise", n, dict(max_steps=200, regularise_steps=n))
+             for n in (100, 500, 2000, 4000)]
+    rows = []
+    for phase, n, change in runs:
+        gaps = node_rms(fit_sais(specimens, dataclasses.replace(free, **change)))
+        rows.append({"phase": phase, "steps": n,
+                     **{skull: f"{g:.2g}" for skull, g in zip(SKULLS, gaps)}})
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--level", type=int, default=4)
@@ -67,13 +91,12 @@ def main() -> None:
         t0 = time.perf_counter()
         fits = fit_sais(specimens, dataclasses.replace(base, **change))
         seconds = time.perf_counter() - t0
-        for a, b in zip(fits[::2], fits[1::2]):
+        for a, b, gap in zip(fits[::2], fits[1::2], node_rms(fits)):
             dphi = np.abs(a.phi - b.phi)
-            gap = to_frame(a.positions, a.frame) - to_frame(b.positions, b.frame)
             rows.append({"setting": label, "skull": a.name,
                          "mean_dphi_rad": f"{dphi.mean():.3g}",
                          "max_dphi_rad": f"{dphi.max():.3g}",
-                         "node_rms_of_diagonal": f"{np.sqrt((gap ** 2).sum(1).mean()):.3g}",
+                         "node_rms_of_diagonal": f"{gap:.3g}",
                          "batch_seconds": f"{seconds:.0f}"})
     args.out.mkdir(parents=True, exist_ok=True)
     write_csv(args.out / "fit_sensitivity.csv", rows, list(rows[0]))
@@ -82,6 +105,12 @@ def main() -> None:
     for r in rows:
         print(f"| {r['setting']} | {r['skull']} | {r['mean_dphi_rad']} | {r['max_dphi_rad']} | "
               f"{r['node_rms_of_diagonal']} |")
+    steps = divergence(specimens, base)
+    write_csv(args.out / "fit_divergence.csv", steps, list(steps[0]))
+    print("\n| phase | steps | " + " | ".join(SKULLS) + " |")
+    print("| --- | --- |" + " --- |" * len(SKULLS))
+    for r in steps:
+        print(f"| {r['phase']} | {r['steps']} | " + " | ".join(r[s] for s in SKULLS) + " |")
 
 
 if __name__ == "__main__":
