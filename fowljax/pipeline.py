@@ -413,7 +413,7 @@ def _stage_merge(ctx: _Context) -> None:
     columns = {"scan": ("views", "retries"),
                "align": ("iterations", "residual_rms_mm", "nominal_error_max_deg",
                          "pose_error_median_deg", "pose_error_max_deg"),
-               "merge": ("vertices", "triangles", "fragments_dropped")}
+               "merge": ("voxel_mm", "vertices", "triangles", "fragments_dropped")}
     rows = [{"name": s.name, **{f"{stage}_{k}": ctx.diagnostics.get(s.name, {}).get(
         stage, {}).get(k) for stage, keys in columns.items() for k in keys}}
             for s in ctx.cohort]

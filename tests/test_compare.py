@@ -175,7 +175,7 @@ def test_trees_and_agreement_match_scipy_and_direct_formulas(compared):
     assert sorted(t.name for t in tree.get_terminals()) == NAMES
 
 
-def test_node_distances_and_their_ward_tree(sais, compared):
+def test_node_distances_and_their_upgma_tree(sais, compared):
     from fowljax.compare import node_distances
     from fowljax.reconstruct import match_all, read_sai
 
@@ -189,9 +189,9 @@ def test_node_distances_and_their_ward_tree(sais, compared):
     groups = [_group(n) for n in NAMES]
     same = np.equal.outer(groups, groups) & ~np.eye(6, dtype=bool)
     assert d[same].max() < d[~np.equal.outer(groups, groups)].min()
-    z = hierarchy.linkage(squareform(d), "ward")
+    z = hierarchy.linkage(squareform(d), "average")  # UPGMA
     got = _agreement(out / "nodes" / "agreement.csv")
-    assert got["linkage"] == "ward" and got["k"] == "2"
+    assert got["linkage"] == "upgma" and got["k"] == "2"
     np.testing.assert_allclose(float(got["adjusted_rand_index"]), adjusted_rand_index(
         groups, hierarchy.cut_tree(z, n_clusters=2).ravel()), atol=1e-12)
     np.testing.assert_allclose(float(got["loo_nearest_neighbour_accuracy"]), _loo(groups, d))

@@ -207,6 +207,7 @@ def test_main_job_end_to_end_writes_every_stage_and_a_report_that_loads(tmp_path
         assert float(row["align_nominal_error_max_deg"]) > 1.0, row  # the turntable error
         assert float(row["align_pose_error_max_deg"]) < 0.5, row
         assert int(row["merge_triangles"]) > 1000 and row["scan_views"] == "11", row
+        assert 0 < float(row["merge_voxel_mm"]) <= 1.0, row  # the config's 0.5 mm
     assert (out / "sai" / "convergence.png").is_file()
     for feature in ("heights", "curvatures"):
         for name in ("pca.csv", "variance.csv", "tree.nwk", "dendrogram.png"):
