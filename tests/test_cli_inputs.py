@@ -217,13 +217,12 @@ def _interrupted_while_writing(args, cwd, target, first_file):
 
 
 @pytest.mark.slow
-def test_ctrl_c_while_the_outputs_are_written_leaves_none_of_them(tmp_path):
-    from fowljax.cohort import write_cohort
+def test_ctrl_c_while_the_outputs_are_written_leaves_none_of_them(skull, tmp_path):
     from fowljax.io.files import staging_folders
-    from fowljax.phantom import builtin_cohort
 
-    write_cohort(builtin_cohort(), tmp_path / "cohort")
-    meshes = sorted((tmp_path / "cohort").glob("*.ply"))[:8]
+    meshes = [tmp_path / f"skull{k}.stl" for k in range(8)]
+    for path in meshes:
+        path.write_bytes((skull / "skull.stl").read_bytes())
     code, err = _interrupted_while_writing(["sai", *meshes, "-o", "out", "--level", "2"],
                                            tmp_path, "out", "*.sai.png")
     lines = [line for line in err.splitlines() if line.strip()]
