@@ -151,7 +151,9 @@ def smooth_sai(phi: Float[Array, " n"], neighbours: Int[Array, "n 3"], rounds: i
     radius about sqrt(rounds) node spacings)."""
     def one(_, x):
         return (x + jnp.sum(x[neighbours], axis=1)) / 4.0
-    return jax.lax.fori_loop(0, rounds, one, phi) if rounds else phi
+    if isinstance(rounds, int) and rounds == 0:
+        return phi
+    return jax.lax.fori_loop(0, rounds, one, phi)  # a traced count: a while loop
 
 
 @functools.lru_cache(maxsize=8)
@@ -268,14 +270,14 @@ def _refine(phi_a, phi_b, t0, level, neighbours, smoothing, max_steps, nodes):
     loc = dome_locator(level)
     faces, cells = jnp.asarray(loc.faces), jnp.asarray(loc.cells)
     solver = optx.LevenbergMarquardt(rtol=1e-6, atol=1e-8, linear_solver=lx.QR())
-    t, result = t0, jnp.asarray(int(RESULTS.successful))
-    for rounds in smoothing:
+
+    def stage(carry, rounds):  # one solve per smoothing, scanned: traced once
+        t, result = carry
         a = smooth_sai(phi_a, neighbours, rounds)[nodes]
         b = smooth_sai(phi_b, neighbours, rounds)
         b_v = vertex_values(b, cells)
 
-        def residuals(w, args):
-            t_base = args
+        def residuals(w, t_base):
             q = _rotate(sphere, rotation_from_vector(w) @ t_base)
             face, lam = _locate_many(jax.lax.stop_gradient(q), level)
             lam = _bary_diff(q, face, level)
@@ -283,9 +285,14 @@ def _refine(phi_a, phi_b, t0, level, neighbours, smoothing, max_steps, nodes):
 
         sol = optx.least_squares(residuals, solver, jnp.zeros(3), t, max_steps=max_steps,
                                  throw=False)
-        t = rotation_from_vector(sol.value) @ t
         result = jnp.where(sol.result == optx.RESULTS.successful, result,
                            int(RESULTS.max_steps_reached))
+        return (rotation_from_vector(sol.value) @ t, result), None
+
+    start = (t0, jnp.asarray(int(RESULTS.successful)))
+    if not smoothing:
+        return start
+    (t, result), _ = jax.lax.scan(stage, start, jnp.asarray(smoothing, jnp.int32))
     return t, result
 
 
