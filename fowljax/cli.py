@@ -213,7 +213,8 @@ def _cmd_sai(args) -> int:
 
 def _cmd_profile(args) -> int:
     from .config import load_settings
-    from .section import profile_specimens, profile_units, write_profile_outputs
+    from .section import profile_specimens, write_profile_outputs
+    from .units import extent_of, median_units
 
     _enable_x64()
     settings = load_settings(args.config).section
@@ -223,8 +224,8 @@ def _cmd_profile(args) -> int:
     with _progress(args, "profile", len(specimens)) as bar:
         results = profile_specimens(specimens, settings)
         bar.update(n=len(results))
-    units = profile_units(results)
-    print(units.describe("the profiles' median", option=None))
+    units = median_units([extent_of(m.vertices) for _, m in specimens])
+    print(units.describe("the meshes' median", option=None))
     with _outputs(args, folder=True) as out, _progress(args, "write", 1) as bar:
         write_profile_outputs(results, out, degree=settings.nurbs_degree, units=units)
         bar.update()
@@ -377,7 +378,6 @@ def _cmd_interpolate(args) -> int:
 def _cmd_compare(args) -> int:
     from .compare import compare_folder
     from .config import load_settings
-    from .progress import Progress
 
     _enable_x64()
     settings = load_settings(args.config)
@@ -385,8 +385,7 @@ def _cmd_compare(args) -> int:
         result = compare_folder(args.directory, args.groups, out, section=settings.section,
                                 inverse=settings.inverse, compare=settings.compare,
                                 mirror=args.mirror, typical=not args.no_typical,
-                                progress=lambda total: Progress("compare", total,
-                                                                mode=args.progress))
+                                progress=lambda total: _progress(args, "compare", total))
     print(f"{len(result.names)} specimens in {len(set(result.groups))} groups, "
           f"{result.n_pairs} pairs matched (dome level {result.level}, mirror "
           f"{'on' if result.mirror else 'off'}); medoid {result.names[result.medoid]}")
@@ -425,6 +424,12 @@ def _add_progress(p: argparse.ArgumentParser) -> None:
     p.add_argument("--progress", default="auto", choices=("auto", "bar", "lines", "quiet"),
                    help="a progress bar on a terminal, one line per step when it ends "
                         "otherwise (auto)")
+
+
+def _add_units(p: argparse.ArgumentParser, whose: str) -> None:
+    p.add_argument("--units-per-mm", type=float, default=None, metavar="F",
+                   help=f"{whose} units per mm (metres: 0.001); default: read off their size "
+                        f"(under 5 across: metres, else millimetres)")
 
 
 def _progress(args, stage: str, total: int):
@@ -550,9 +555,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--conf", required=True, type=Path, metavar="IN.conf")
     p.add_argument("-o", "--output", required=True, type=Path, metavar="OUT.conf")
     p.add_argument("--fixed", type=int, default=0, help="the view that keeps its pose")
-    p.add_argument("--units-per-mm", type=float, default=None, metavar="F",
-                   help="data units per mm (metres: 0.001); default: read off the scans' "
-                        "extent (under 5: metres, else millimetres)")
+    _add_units(p, "the scans'")
     _add_config(p)
     p.set_defaults(func=_cmd_align)
 
@@ -567,9 +570,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--voxel", type=float, default=None, metavar="SIZE",
                    help="voxel size in the data's units (default: the config's voxel_size_mm "
                         "in the data's units)")
-    p.add_argument("--units-per-mm", type=float, default=None, metavar="F",
-                   help="data units per mm (metres: 0.001); default: read off the scans' "
-                        "extent (under 5: metres, else millimetres)")
+    _add_units(p, "the scans'")
     _add_config(p)
     p.set_defaults(func=_cmd_merge)
 
@@ -626,8 +627,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also try the mirror image in every match (default: no)")
     p.add_argument("--no-typical", action="store_true",
                    help="skip the typical shapes (inverse mapping of each group's mean SAI)")
-    p.add_argument("--progress", default="auto", choices=("auto", "bar", "lines", "quiet"),
-                   help="a progress bar on a terminal, one line at the end otherwise (auto)")
+    _add_progress(p)
     _add_config(p)
     p.set_defaults(func=_cmd_compare)
 
@@ -657,19 +657,16 @@ def build_parser() -> argparse.ArgumentParser:
                         "must have finished in an earlier run into the same folder")
     p.add_argument("--redo", default=None, metavar="LIST",
                    help="comma-separated stages whose finished work is recomputed anyway")
-    p.add_argument("--progress", default="auto", choices=("auto", "bar", "lines", "quiet"),
-                   help="progress bars on a terminal, one line per stage otherwise (auto)")
-    p.add_argument("--units-per-mm", type=float, default=None, metavar="F",
-                   help="the meshes' (and scans') units per mm (metres: 0.001); default: read "
-                        "off their size (under 5 across: metres, else millimetres)")
+    _add_progress(p)
+    _add_units(p, "the meshes' (and scans')")
     p.set_defaults(func=_cmd_run)
-    for p in sub.choices.values():
+    for name, p in sub.choices.items():
         # --debug after the command too (the top level's value stands when it is not given)
         p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                        help="show the full traceback of an error")
         for action in p._actions:
             if "--output" in action.option_strings and action.help is None:
-                action.help = ("the output folder" if action.metavar in ("DIR", "OUT")
+                action.help = ("the output folder" if name in _FOLDER_OUTPUTS
                                else "the output file")
     return parser
 

@@ -40,7 +40,7 @@ from .mesh import mesh_info
 from .phantom import builtin_cohort, load_cohort_spec
 from .progress import Progress
 from .store import Store, content_key
-from .units import Units, detect_units
+from .units import Units, median_units
 
 __all__ = ["STAGES", "RunSummary", "StageError", "run", "cohort_table"]
 
@@ -70,9 +70,9 @@ def cohort_table(cohort: Cohort, units_per_mm: float | None = None
     millimetres, with a pose-free ``size_mm``: the cube root of the volume (closed meshes)
     or the square root of the area (open ones); and the meshes' :class:`~fowljax.units.
     Units`, read off their median bounding-box diagonal (:func:`~fowljax.units.
-    detect_units`) unless ``units_per_mm`` is given."""
+    median_units`) unless ``units_per_mm`` is given."""
     infos = [mesh_info(s.mesh) for s in cohort]
-    units = detect_units(float(np.median([i.diagonal for i in infos])), units_per_mm)
+    units = median_units([i.diagonal for i in infos], units_per_mm)
     mm = units.units_per_mm
     rows = []
     for s, info in zip(cohort, infos):

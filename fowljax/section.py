@@ -45,7 +45,7 @@ from .core.frame import canonical_frame, canonical_order, proper_frame, to_frame
 from .errors import FowljaxError
 from .io.files import write_bytes_atomic, write_csv
 from .mesh import Mesh, face_areas, surface_samples
-from .units import Units, detect_units, extent_of
+from .units import Units, extent_of, median_units
 
 __all__ = ["SectionError", "CharacteristicPlane", "Profile", "ProfileResult",
            "characteristic_plane", "mirror_asymmetry", "plane_section", "extract_profile",
@@ -607,12 +607,10 @@ def _plane_fields(u: str) -> list[str]:
 
 def profile_units(results: list[ProfileResult]) -> Units:
     """The data's :class:`~fowljax.units.Units`, read off the median extent of the
-    profiles (:func:`~fowljax.units.detect_units`; a skull's profile is about as long as
+    profiles (:func:`~fowljax.units.median_units`; a skull's profile is about as long as
     the skull); millimetres when no profile was found."""
-    extents = [extent_of(r.profile.to_mesh_frame(r.profile.points)) for r in results
-               if r.profile is not None]
-    extent = float(np.median(extents)) if extents else 0.0
-    return detect_units(extent) if extent > 0 else detect_units(0.0, 1.0)
+    return median_units([extent_of(r.profile.to_mesh_frame(r.profile.points))
+                         for r in results if r.profile is not None])
 
 
 def write_profile_outputs(results: list[ProfileResult], out_dir: str | Path, *,

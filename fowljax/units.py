@@ -16,7 +16,7 @@ import numpy as np
 
 from .errors import UnitsError
 
-__all__ = ["METRES_BELOW", "Units", "detect_units", "extent_of"]
+__all__ = ["METRES_BELOW", "Units", "detect_units", "extent_of", "median_units"]
 
 METRES_BELOW = 5.0  # data units: 5 m is no specimen, 5 mm is smaller than any skull here
 
@@ -75,3 +75,13 @@ def detect_units(extent: float, units_per_mm: float | None = None) -> Units:
     if extent < METRES_BELOW:
         return Units(1e-3, "metres", extent, True)
     return Units(1.0, "millimetres", extent, True)
+
+
+def median_units(extents, units_per_mm: float | None = None) -> Units:
+    """The :class:`Units` of several objects (meshes, profiles) from the median of their
+    bounding-box diagonals ``extents``, or the given ``units_per_mm``; millimetres when
+    there is nothing to read (no extents, or all zero)."""
+    extent = float(np.median(extents)) if len(extents) else 0.0
+    if units_per_mm is None and not extent > 0:
+        units_per_mm = 1.0
+    return detect_units(extent, units_per_mm)

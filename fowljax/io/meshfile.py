@@ -5,8 +5,8 @@ file. PLY and STL are parsed by trimesh with ``process=False`` (so nothing is re
 silently), after a structural check of the raw data trimesh lacks (a truncated PLY or STL
 reads as fewer elements). Parsed here: a binary PLY with lists of several lengths
 (polygons of mixed sizes), which trimesh cannot read, and OBJ and OFF, whose variants
-trimesh reads loosely or not at all. Polygon faces are triangulated (:mod:`fowljax.polygons`) with a warning that
-counts them, PLY triangle strips decoded; the arrays then go through
+trimesh reads loosely or not at all. Polygon faces are triangulated (:mod:`fowljax.polygons`)
+with a warning that counts them, PLY triangle strips decoded; the arrays then go through
 :func:`fowljax.mesh.mesh_from_arrays`, which checks coordinates, index range, and degenerate
 and duplicate faces.
 """
@@ -18,7 +18,6 @@ import os
 import pathlib
 import re
 import stat
-import struct
 import warnings
 
 import numpy as np
@@ -227,8 +226,8 @@ def _read_binary_ply(data: bytes, path) -> tuple[np.ndarray, list, list]:
     end = data.find(b"end_header")
     head = data[:end].decode("ascii", errors="replace").splitlines()
     body = end + len(b"end_header") + (2 if data[end + 10:end + 12] == b"\r\n" else 1)
-    order = ">" if any(x.startswith("format binary_big_endian") for x in head) else "<"
-    counts = {"i1": "b", "u1": "B", "i2": "h", "u2": "H", "i4": "i", "u4": "I"}
+    big = any(x.startswith("format binary_big_endian") for x in head)
+    order = ">" if big else "<"
     elements = []  # (name, count, [(property, count type or None, item type)])
     try:
         for line in head[2:]:
@@ -236,7 +235,10 @@ def _read_binary_ply(data: bytes, path) -> tuple[np.ndarray, list, list]:
             if words[:1] == ["element"]:
                 elements.append((words[1], int(words[2]), []))
             elif words[:2] == ["property", "list"]:
-                elements[-1][2].append((words[4], _PLY_TYPES[words[2]], _PLY_TYPES[words[3]]))
+                kind = _PLY_TYPES[words[2]]
+                if kind[0] == "f":  # a list's length is an integer
+                    raise ValueError(kind)
+                elements[-1][2].append((words[4], kind, _PLY_TYPES[words[3]]))
             elif words[:1] == ["property"]:
                 elements[-1][2].append((words[2], None, _PLY_TYPES[words[1]]))
     except (IndexError, KeyError, ValueError) as e:
@@ -254,18 +256,21 @@ def _read_binary_ply(data: bytes, path) -> tuple[np.ndarray, list, list]:
             continue
         starts = {p: [] for p, kind, _ in props if kind is not None}
         lengths = {p: [] for p in starts}
-        try:
-            for _ in range(count):
-                for prop, kind, item in props:
-                    if kind is None:
-                        offset += int(item[1])
-                        continue
-                    n = struct.unpack_from(order + counts[kind], data, offset)[0]
-                    starts[prop].append(offset + int(kind[1]))
-                    lengths[prop].append(n)
-                    offset += int(kind[1]) + n * int(item[1])
-        except (struct.error, KeyError):  # past the end, or a count that is not an integer
-            offset = len(data) + 1
+        for _ in range(count):
+            for prop, kind, item in props:
+                if kind is None:
+                    offset += int(item[1])
+                    continue
+                width = int(kind[1])
+                n = int.from_bytes(data[offset:offset + width], "big" if big else "little",
+                                   signed=kind[0] == "i")
+                if n < 0:
+                    raise MeshParseError(path, f"PLY '{name}' list of length {n}")
+                starts[prop].append(offset + width)
+                lengths[prop].append(n)
+                offset += width + n * int(item[1])
+            if offset > len(data):  # the rows run past the end of the data
+                break
         if offset > len(data):
             raise MeshParseError(path, f"PLY header promises {count} '{name}' elements but "
                                        f"the data ends before them (truncated?)")
