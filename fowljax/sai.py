@@ -120,7 +120,9 @@ def _specimen_map(fn, chunk: int, n_devices: int = 1):
     def mapped(first, second, nb):
         if chunk <= 0:
             return lifted(first, second, nb)
-        return jax.lax.map(lambda xy: fn(xy[0], xy[1], nb), (first, second), batch_size=chunk)
+        # One at a time unbatched: a batched cond inside ``fn`` would become a select.
+        return jax.lax.map(lambda xy: fn(xy[0], xy[1], nb), (first, second),
+                           batch_size=None if chunk == 1 else chunk)
 
     if n_devices > 1:
         spec = jax.sharding.PartitionSpec("specimens")

@@ -40,7 +40,8 @@ from .closest import (BOUNDED_CHUNK, VertexFaces, _check_triangles, closest_poin
 from ._safe import safe_div
 from ._vec import Vec3, dot3, norm3
 from .frame import Frame, canonical_frame, canonical_order, to_frame
-from .forces import external_force, internal_force, reverse_pull, shape_force, spring_force
+from .forces import (external_magnitude, internal_force, reverse_pull, shape_magnitude,
+                     spring_force)
 from .simplex import simplex_node_vec
 
 __all__ = ["DeformParams", "SurfaceModel", "DeformSolution", "surface_model", "stack_models",
@@ -276,6 +277,17 @@ def reverse_force(p: Float[Array, "3 n"], normal: Float[Array, "3 n"],
     return total[:3] / jnp.maximum(total[3], 1.0)
 
 
+def _where_active(active, fn, *args):
+    """``fn(*args)`` if ``active``, else zeros of its shapes (``lax.cond``): a finished
+    specimen's steps cost nothing, and on XLA's CPU backend a cond's result is stored before
+    it is read, so what the update reads once per coordinate row, or gathers once per
+    neighbour, is computed once per node, not once per reader (docs/BENCHMARKS.md)."""
+    def zeros(*_):
+        shapes = jax.eval_shape(fn, *args)
+        return jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+    return jax.lax.cond(active, fn, zeros, *args)
+
+
 def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Array, "n 3"],
            params: DeformParams, *, max_steps: int = 1000, search: str = "fast",
            full_search_every: int = 100, closest_point: str = "vertex",
@@ -330,33 +342,50 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
                   zeros, zeros, zeros, zeros)
     a, b, c, k = params.alpha, params.beta, params.gamma, params.damping
 
+    def neighbours_of(pos: Vec3) -> list[Vec3]:
+        return [Vec3(*(jnp.take(x, j, mode="clip") for x in pos)) for j in nb]
+
+    def node_angles(p):
+        pos = Vec3.of(p)
+        return simplex_node_vec(pos, *neighbours_of(pos)).phi
+
+    def node_terms(p, m, owner, phi):
+        """Each node's force as seven rows (its part along the normal N, N, and the rest of
+        it) and its three edge lengths: (7, n), (3, n)."""
+        pos = Vec3.of(p)
+        q = neighbours_of(pos)
+        lengths = jnp.stack([norm3(x - pos) for x in q])
+        node = simplex_node_vec(pos, *q)
+        along = a * external_magnitude(pos, Vec3.of(m), node.normal, params.distance_threshold)
+        across = b * internal_force(node.foot, node.barycentre)
+        if reverse_samples:
+            across = across + Vec3.of(a * params.reverse_weight * reverse_force(
+                p, node.normal.stack(), samples, owner, params.reverse_threshold,
+                params.reverse_outward))
+        f_spring = spring_force(pos, *q, jnp.mean(lengths), params.spring_constant)
+        # Beyond the thesis: keep only the tangential part (spring_normal = 0), so the spring
+        # force evens the edges out along the surface without pulling against F_ext.
+        if not (isinstance(params.spring_normal, (int, float)) and params.spring_normal == 1):
+            normal_part = dot3(f_spring, node.normal)
+            along = along + c * params.spring_normal * normal_part
+            f_spring = f_spring - node.normal * normal_part
+        across = across + f_spring * c
+        if shape_weight:
+            mean_phi = sum(jnp.take(phi, j, mode="clip") for j in nb) / 3.0
+            along = along + shape_weight * shape_magnitude(node, mean_phi)
+        return jnp.stack([along, *node.normal, *across]), lengths
+
     def step(s: _State, nearest, owner) -> _State:
+        active = ~s.done & (s.step < max_steps)
         m = _closest_points(model, s.p, nearest, closest_point)
         d = s.p - m
         dist = jnp.sqrt(jnp.sum(d * d, axis=0))  # NaN stays NaN (norm3 would hide it)
         err_sum, err_mean = jnp.sum(dist), jnp.mean(dist)
-        pos = Vec3.of(s.p)
-        q = [Vec3(*(jnp.take(c, j, mode="clip") for c in pos)) for j in nb]
-        lengths = jnp.stack([norm3(x - pos) for x in q])
+        phi = (_where_active(active, node_angles, s.p) if shape_weight
+               else jnp.zeros(n_nodes, s.p.dtype))
+        rows, lengths = _where_active(active, node_terms, s.p, m, owner, phi)
         rest = jnp.mean(lengths)
-        node = simplex_node_vec(pos, *q)
-        f_ext = external_force(pos, Vec3.of(m), node.normal, params.distance_threshold)
-        if reverse_samples:
-            f_ext = f_ext + Vec3.of(params.reverse_weight * reverse_force(
-                s.p, node.normal.stack(), samples, owner, params.reverse_threshold,
-                params.reverse_outward))
-        f_int = internal_force(node.foot, node.barycentre)
-        f_spring = spring_force(pos, *q, rest, params.spring_constant)
-        # Beyond the thesis: keep only the tangential part (spring_normal = 0), so the spring
-        # force evens the edges out along the surface without pulling against F_ext.
-        if not (isinstance(params.spring_normal, (int, float)) and params.spring_normal == 1):
-            normal_part = (1.0 - params.spring_normal) * dot3(f_spring, node.normal)
-            f_spring = f_spring - node.normal * normal_part
-        force = f_ext * a + f_int * b + f_spring * c
-        if shape_weight:
-            mean_phi = sum(jnp.take(node.phi, j, mode="clip") for j in nb) / 3.0
-            force = force + shape_force(node, mean_phi) * shape_weight
-        force = force.stack()
+        force = rows[1:4] * rows[0] + rows[4:]
         p_new = s.p + (1.0 - k) * (s.p - s.p_prev) + force
         finite = jnp.all(jnp.isfinite(p_new)) & jnp.isfinite(err_mean)
         converged = finite & (err_mean < params.stop_error)
@@ -372,7 +401,6 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
             error_mean=s.error_mean.at[i].set(err_mean), error_sum=s.error_sum.at[i].set(err_sum),
             edge_variance=s.edge_variance.at[i].set(jnp.var(lengths)),
             edge_cv=s.edge_cv.at[i].set(safe_div(jnp.std(lengths), rest)))
-        active = ~s.done & (s.step < max_steps)
         return jax.tree.map(lambda x, y: jnp.where(active, x, y), new, s)
 
     def full_reverse_search(p):

@@ -12,8 +12,8 @@ from ._safe import safe_div
 from ._vec import Vec3, dot3, norm3
 from .simplex import SimplexNode, height_from_angle
 
-__all__ = ["g_weight", "external_force", "internal_force", "shape_force", "spring_force",
-           "reverse_pull"]
+__all__ = ["g_weight", "external_force", "external_magnitude", "internal_force",
+           "shape_force", "shape_magnitude", "spring_force", "reverse_pull"]
 
 
 def g_weight(x: Array) -> Array:
@@ -24,8 +24,13 @@ def g_weight(x: Array) -> Array:
 def external_force(p: Vec3, closest: Vec3, normal: Vec3, threshold) -> Vec3:
     """Eq. 4.3: F_ext = G(|M - P| / D) ((M - P) . N) N, with M the closest model point and D
     the distance threshold."""
+    return normal * external_magnitude(p, closest, normal, threshold)
+
+
+def external_magnitude(p: Vec3, closest: Vec3, normal: Vec3, threshold) -> Array:
+    """F_ext . N of eq. 4.3: G(|M - P| / D) ((M - P) . N)."""
     d = closest - p
-    return normal * (g_weight(norm3(d) / threshold) * dot3(d, normal))
+    return g_weight(norm3(d) / threshold) * dot3(d, normal)
 
 
 def internal_force(foot: Vec3, barycentre: Vec3) -> Vec3:
@@ -42,9 +47,14 @@ def shape_force(node: SimplexNode, phi_target) -> Vec3:
     the neighbours' angles it evens the angles out (curvature continuity), so no node is
     left standing far off its neighbours' plane, a "needle" that the inverse mapping cannot
     rebuild (experiments/README.md)."""
+    return node.normal * shape_magnitude(node, phi_target)
+
+
+def shape_magnitude(node: SimplexNode, phi_target) -> Array:
+    """F_shape . N of :func:`shape_force`: t* - t."""
     l_bar = norm3(node.barycentre - node.circumcentre)
     t_target = jnp.clip(height_from_angle(phi_target, node.r, l_bar), -node.r, node.r)
-    return node.normal * (t_target - node.t)
+    return t_target - node.t
 
 
 def spring_force(p: Vec3, p1: Vec3, p2: Vec3, p3: Vec3, rest_length, stiffness) -> Vec3:
