@@ -66,7 +66,7 @@ def face_areas(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     slices of (n, 3) ones are strided, and np.cross costs 3x as much); Fortran-ordered
     inputs (their transposes are C-ordered) are not copied. ``np.take`` along the rows, not
     ``vt[:, idx]`` (numpy's mixed slice-and-array indexing: 3-4x slower), in chunks of
-    ``_AREA_CHUNK`` faces, so the temporaries stay in cache (700k faces: 45 -> 20 ms)."""
+    ``_AREA_CHUNK`` faces, so the temporaries stay in cache."""
     vt, tt = np.ascontiguousarray(np.asarray(vertices).T), np.asarray(triangles).T
     out = np.empty(tt.shape[1])
     for i in range(0, tt.shape[1], _AREA_CHUNK):

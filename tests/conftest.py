@@ -1,10 +1,13 @@
-"""Test setup: JAX on the CPU in float64, the real data folder, and no compilation cache
-for the ``fowljax`` processes the tests start (unless a test names one)."""
+"""Test setup: JAX on the CPU in float64, the real data folder, and one compilation cache
+for the whole test run, in a fresh folder: the pytest-xdist workers and the ``fowljax``
+processes the tests start share it (unless a test names its own), so a computation one
+test compiled loads in the others; the user's own cache is never read."""
 
 import os
+import shutil
+import tempfile
 
 os.environ["JAX_PLATFORMS"] = "cpu"
-os.environ["FOWLJAX_CACHE_DIR"] = ""
 
 import jax  # noqa: E402
 import pytest  # noqa: E402
@@ -12,6 +15,25 @@ import pytest  # noqa: E402
 from fowljax.config import data_dir as _data_dir  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+
+
+def pytest_configure(config):
+    if hasattr(config, "workerinput"):  # an xdist worker: the controller's folder
+        folder = config.workerinput["fowljax_compilation_cache"]
+    else:
+        folder = config.fowljax_compilation_cache = tempfile.mkdtemp(
+            prefix="fowljax-test-cache-")
+    os.environ["FOWLJAX_CACHE_DIR"] = folder
+    jax.config.update("jax_compilation_cache_dir", folder)
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_configure_node(node):  # pytest-xdist, in the controller, for each worker
+    node.workerinput["fowljax_compilation_cache"] = node.config.fowljax_compilation_cache
+
+
+def pytest_unconfigure(config):
+    shutil.rmtree(getattr(config, "fowljax_compilation_cache", ""), ignore_errors=True)
 
 
 @pytest.fixture(scope="session")

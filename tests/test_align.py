@@ -156,29 +156,31 @@ def test_align_started_at_bun_conf_ends_where_the_perturbed_start_does(data_dir,
 
 
 @pytest.mark.slow
-def test_the_bunny_in_millimetres_gives_the_same_poses_scaled(data_dir, bunny, tmp_path):
-    # Three overlapping views from a start 3 degrees and 3 mm off, as the scans are (metres)
-    # and rescaled to millimetres: the units read off each, the same poses (scaled).
+def test_the_bunny_in_millimetres_gives_the_same_poses_scaled(bunny, tmp_path):
+    # Three overlapping views (every fourth point) from a start 3 degrees and 3 mm off, as the
+    # scans are (metres) and rescaled to millimetres: the units read off each, the same poses
+    # (scaled).
     views, conf = bunny
     pick = [0, 1, 7]  # bun000, bun045, bun315
     start = perturb_poses(conf.poses[pick], 3.0, 3 * MM, seed=5, fixed=0)
-    write_conf(tmp_path / "m.conf", [conf.names[i] for i in pick], start, camera=conf.camera)
-    poses, out = _align_cli(data_dir / "stanford-bunny", tmp_path / "m.conf",
-                            tmp_path / "m_out.conf")
-    assert "units: metres" in out
-    folder = tmp_path / "mm"
-    folder.mkdir()
-    names = []
-    for i in pick:
-        names.append(views[i].name.replace(".ply", ".npz"))
-        write_range_npz(folder / names[-1],
-                        dataclasses.replace(views[i], points=views[i].points * 1e3))
-    start_mm = start.copy()
-    start_mm[:, :3, 3] *= 1e3
-    write_conf(tmp_path / "mm.conf", names, start_mm, camera=conf.camera)
-    poses_mm, out = _align_cli(folder, tmp_path / "mm.conf", tmp_path / "mm_out.conf")
-    assert "units: millimetres, from the scans' extent" in out
-    scaled = poses.copy()
+    poses = {}
+    for unit, factor in (("metres", 1.0), ("millimetres", 1e3)):
+        folder = tmp_path / unit
+        folder.mkdir()
+        names = []
+        for i in pick:
+            names.append(views[i].name.replace(".ply", ".npz"))
+            view = views[i].subsampled(4)
+            write_range_npz(folder / names[-1],
+                            dataclasses.replace(view, points=view.points * factor))
+        scaled = start.copy()
+        scaled[:, :3, 3] *= factor
+        write_conf(folder / "start.conf", names, scaled, camera=conf.camera)
+        poses[unit], out = _align_cli(folder, folder / "start.conf", folder / "out.conf")
+        assert f"units: {unit}, from the scans' extent" in out
+    scaled = poses["metres"].copy()
     scaled[:, :3, 3] *= 1e3
-    ang, tr = pose_differences(poses_mm, scaled)
+    ang, tr = pose_differences(poses["millimetres"], scaled)
     assert ang.max() <= 1e-4 and tr.max() <= 1e-4, (ang.max(), tr.max())
+    ang, tr = pose_differences(poses["metres"], conf.poses[pick])
+    assert ang.max() <= 0.5 and tr.max() <= 0.5 * MM, (ang.max(), tr.max() / MM)

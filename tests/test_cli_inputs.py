@@ -14,7 +14,7 @@ from fowljax.io.saifile import SAI_ARRAYS, load_sai, save_sai
 
 
 def _fowljax(*args, cwd):
-    env = {**os.environ, "JAX_PLATFORMS": "cpu", "FOWLJAX_CACHE_DIR": ""}
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     return subprocess.run([sys.executable, "-m", "fowljax", *map(os.fsdecode, args)],
                           capture_output=True, text=True, errors="backslashreplace",
                           timeout=300, cwd=cwd, env=env)
@@ -105,19 +105,25 @@ def _bad_sai_files(folder, good):
 
 
 @pytest.mark.slow
-def test_broken_sai_files_in_match_reconstruct_and_interpolate(skull, tmp_path):
-    # every case through match (the reading is shared), two through the other commands
+def test_broken_sai_files_in_match_reconstruct_and_interpolate(skull, tmp_path, monkeypatch,
+                                                              capsys):
+    # The first and the last case through the console entry, in all three commands; the
+    # others through the same ``main`` in this process (the reading is shared).
+    from fowljax.cli import main
+
     good = skull / "sai" / "skull.sai.npz"
     cases = _bad_sai_files(tmp_path, good)
+    monkeypatch.chdir(tmp_path)
     for k, (name, fragment) in enumerate(cases):
-        commands = [["match", name, good]]
         if k in (0, len(cases) - 1):
-            commands += [["reconstruct", name, "-o", "r.ply"],
-                         ["interpolate", good, name, "-o", "i.ply"]]
-        for args in commands:
-            result = _fowljax(*args, cwd=tmp_path)
-            _one_line_error(result, 1, name, fragment)
-            assert not (tmp_path / "r.ply").exists() and not (tmp_path / "i.ply").exists()
+            for args in (["match", name, good], ["reconstruct", name, "-o", "r.ply"],
+                         ["interpolate", good, name, "-o", "i.ply"]):
+                _one_line_error(_fowljax(*args, cwd=tmp_path), 1, name, fragment)
+        else:
+            code = main(["match", name, str(good)])
+            _one_line_error(subprocess.CompletedProcess([], code, "", capsys.readouterr().err),
+                            1, name, fragment)
+        assert not (tmp_path / "r.ply").exists() and not (tmp_path / "i.ply").exists()
 
 
 def test_an_extra_array_in_an_sai_file_is_not_read(skull, tmp_path):
@@ -180,16 +186,18 @@ def test_a_folder_output_that_is_a_file_and_a_file_output_that_is_a_folder(skull
     _one_line_error(result, 1, "r.ply", "the output is a file", "is a folder")
 
 
-def test_outputs_written_again_say_what_they_replaced(skull, tmp_path):
+def test_outputs_written_again_say_what_they_replaced(skull, tmp_path, monkeypatch, capsys):
+    from fowljax.cli import main
+
     (tmp_path / "out").mkdir()
     (tmp_path / "out" / "mine.txt").write_text("the user's own file")
-    args = ("profile", skull / "skull.stl", "-o", "out")
-    first = _fowljax(*args, cwd=tmp_path)
-    assert first.returncode == 0 and "replaced" not in first.stderr, first.stderr
+    monkeypatch.chdir(tmp_path)
+    args = ["profile", str(skull / "skull.stl"), "-o", "out"]
+    assert main(args) == 0
+    assert "replaced" not in capsys.readouterr().err
     written = sorted(p.name for p in (tmp_path / "out").rglob("*") if p.is_file())
-    second = _fowljax(*args, cwd=tmp_path)
-    assert second.returncode == 0, second.stderr
-    assert f"replaced {len(written) - 1} existing file(s) in out" in second.stderr
+    assert main(args) == 0
+    assert f"replaced {len(written) - 1} existing file(s) in out" in capsys.readouterr().err
     assert (tmp_path / "out" / "mine.txt").read_text() == "the user's own file"
     assert not list(tmp_path.glob(".fowljax-staging-*"))
 
@@ -202,7 +210,7 @@ def _interrupted_while_writing(args, cwd, target, first_file):
 
     from fowljax.io.files import staging_folders
 
-    env = {**os.environ, "JAX_PLATFORMS": "cpu", "FOWLJAX_CACHE_DIR": ""}
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     proc = subprocess.Popen([sys.executable, "-m", "fowljax", *map(os.fsdecode, args)],
                             cwd=cwd, env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)

@@ -22,7 +22,9 @@ from fowljax.io.saifile import SaiFileError, load_sai
 from fowljax.mesh import Mesh
 from fowljax.sai import angle_colors, fit_sais, write_sai_outputs
 
-FAST = dataclasses.replace(load_settings().sai, dome_level=3, max_steps=300, precision="float64")
+# Short settings: a level-3 dome, a short regularisation phase, float64.
+FAST = dataclasses.replace(load_settings().sai, dome_level=3, max_steps=300, regularise_steps=300,
+                          precision="float64")
 
 
 @pytest.fixture(scope="module")

@@ -10,6 +10,7 @@ import trimesh
 from helpers import adjusted_rand_index, random_rotation
 
 
+from fowljax.cluster import cluster_features, cluster_options
 from fowljax.config import load_settings
 from fowljax.io import load_mesh
 from fowljax.mesh import Mesh
@@ -277,23 +278,53 @@ def test_outputs(batch, tmp_path):
     assert (tmp_path / "syamo01.profile.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-@pytest.fixture(scope="module")
-def cohort_results(builtin, builtin_profiles):
-    return builtin, builtin_profiles
-
+# --- The targets on the built-in cohort (thesis 3.2), each skull in its random pose. The
+# reference is independent of the code: each phantom's known breed, pose and size factor
+# (from the sampling), and the thesis's PCA and centroid clustering redone with numpy/scipy.
 
 @pytest.mark.slow
-def test_cohort_planes_orientation_and_size_free_clusters(cohort_results):
-    cohort, results = cohort_results
-    for s, r in zip(cohort, results):
+def test_cohort_planes_orientation_and_size_free_clusters(builtin, builtin_profiles):
+    for s, r in zip(builtin, builtin_profiles):
         rot = s.metadata["rotation"]
         assert r.ok, r.reason
         assert abs(r.plane.normal @ rot @ [0, 1, 0]) > 0.999, s.name
         assert r.profile.t_axis @ rot @ [1, 0, 0] < -0.85, s.name
         assert r.profile.h_axis @ rot @ [0, 0, 1] > 0.85, s.name
-    groups = [s.group for s in cohort]
-    labels, _ = weighted_score_clusters(np.stack([r.size_free_heights for r in results]), 5)
+    groups = [s.group for s in builtin]
+    heights = np.stack([r.size_free_heights for r in builtin_profiles])
+    labels, _ = weighted_score_clusters(heights, 5)
     assert adjusted_rand_index(labels, groups) == pytest.approx(1.0)
+
+
+@pytest.mark.slow
+def test_curvatures_put_every_breed_in_its_own_cluster(builtin, builtin_profiles):
+    groups = [s.group for s in builtin]
+    names = [s.name for s in builtin]
+    curvatures = np.stack([r.curvatures for r in builtin_profiles])
+    # The thesis's settings (5 PCs, weighted scores, centroid linkage), numpy + scipy.
+    labels, _ = weighted_score_clusters(curvatures, 5, SETTINGS.n_components)
+    assert adjusted_rand_index(labels, groups) == pytest.approx(1.0)
+    # ... and the pipeline's own clustering (fowljax.cluster, as `fowljax run` calls it).
+    options = {**cluster_options(SETTINGS), "bootstrap_replicates": 0}
+    result = cluster_features(names, curvatures, groups=groups, **options)
+    assert result.linkage == "centroid" and result.n_components == 5
+    assert adjusted_rand_index(result.cut_labels, groups) == pytest.approx(1.0)
+    assert result.ari == pytest.approx(1.0)
+    assert result.loo_accuracy == pytest.approx(1.0)
+
+
+@pytest.mark.slow
+def test_pc1_of_the_heights_measures_specimen_size(builtin, builtin_profiles):
+    heights = np.stack([r.heights for r in builtin_profiles])
+    labels, pc1 = weighted_score_clusters(heights, 5)
+    r_size = np.corrcoef(pc1, [s.metadata["size"] for s in builtin])[0, 1]
+    r_line = np.corrcoef(pc1, [r.profile.line_length for r in builtin_profiles])[0, 1]
+    assert abs(r_size) > 0.9, r_size
+    # The same holds for a size read off the profile itself (the horizontal line's length).
+    assert abs(r_line) > 0.9, r_line
+    # The heights are not size-free: the breeds' size differences are what PC1 sees, so
+    # the heights do not separate the breeds as the curvatures do (thesis 3.2).
+    assert adjusted_rand_index(labels, [s.group for s in builtin]) < 0.9
 
 
 @pytest.mark.slow
