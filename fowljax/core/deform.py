@@ -362,14 +362,16 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
             across = across + Vec3.of(a * params.reverse_weight * reverse_force(
                 p, node.normal.stack(), samples, owner, params.reverse_threshold,
                 params.reverse_outward))
-        f_spring = spring_force(pos, *q, jnp.mean(lengths), params.spring_constant)
-        # Beyond the thesis: keep only the tangential part (spring_normal = 0), so the spring
-        # force evens the edges out along the surface without pulling against F_ext.
-        if not (isinstance(params.spring_normal, (int, float)) and params.spring_normal == 1):
-            normal_part = dot3(f_spring, node.normal)
-            along = along + c * params.spring_normal * normal_part
-            f_spring = f_spring - node.normal * normal_part
-        across = across + f_spring * c
+        if not (isinstance(c, (int, float)) and c == 0):  # the regularisation phase: 0
+            f_spring = spring_force(pos, *q, jnp.mean(lengths), params.spring_constant)
+            # Beyond the thesis: keep only the tangential part (spring_normal = 0), so the
+            # spring force evens the edges out along the surface without pulling against F_ext.
+            if not (isinstance(params.spring_normal, (int, float))
+                    and params.spring_normal == 1):
+                normal_part = dot3(f_spring, node.normal)
+                along = along + c * params.spring_normal * normal_part
+                f_spring = f_spring - node.normal * normal_part
+            across = across + f_spring * c
         if shape_weight:
             mean_phi = sum(jnp.take(phi, j, mode="clip") for j in nb) / 3.0
             along = along + shape_weight * shape_magnitude(node, mean_phi)
