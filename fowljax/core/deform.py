@@ -277,6 +277,11 @@ def reverse_force(p: Float[Array, "3 n"], normal: Float[Array, "3 n"],
     return total[:3] / jnp.maximum(total[3], 1.0)
 
 
+def _is_constant(x, value) -> bool:
+    """Whether the coefficient ``x`` is the compile-time constant ``value`` (not traced)."""
+    return isinstance(x, (int, float)) and x == value
+
+
 def _where_active(active, fn, *args):
     """``fn(*args)`` if ``active``, else zeros of its shapes (``lax.cond``): a finished
     specimen's steps cost nothing, and on XLA's CPU backend a cond's result is stored before
@@ -362,12 +367,11 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
             across = across + Vec3.of(a * params.reverse_weight * reverse_force(
                 p, node.normal.stack(), samples, owner, params.reverse_threshold,
                 params.reverse_outward))
-        if not (isinstance(c, (int, float)) and c == 0):  # the regularisation phase: 0
+        if not _is_constant(c, 0):  # the regularisation phase
             f_spring = spring_force(pos, *q, jnp.mean(lengths), params.spring_constant)
             # Beyond the thesis: keep only the tangential part (spring_normal = 0), so the
             # spring force evens the edges out along the surface without pulling against F_ext.
-            if not (isinstance(params.spring_normal, (int, float))
-                    and params.spring_normal == 1):
+            if not _is_constant(params.spring_normal, 1):
                 normal_part = dot3(f_spring, node.normal)
                 along = along + c * params.spring_normal * normal_part
                 f_spring = f_spring - node.normal * normal_part

@@ -12,8 +12,8 @@ from ._safe import safe_div
 from ._vec import Vec3, dot3, norm3
 from .simplex import SimplexNode, height_from_angle
 
-__all__ = ["g_weight", "external_force", "external_magnitude", "internal_force",
-           "shape_force", "shape_magnitude", "spring_force", "reverse_pull"]
+__all__ = ["g_weight", "external_magnitude", "internal_force", "shape_force",
+           "shape_magnitude", "spring_force", "reverse_pull"]
 
 
 def g_weight(x: Array) -> Array:
@@ -21,14 +21,10 @@ def g_weight(x: Array) -> Array:
     return jnp.where(x <= 1.0, 1.0, 1.0 / jnp.maximum(x, 1.0) ** 2)
 
 
-def external_force(p: Vec3, closest: Vec3, normal: Vec3, threshold) -> Vec3:
-    """Eq. 4.3: F_ext = G(|M - P| / D) ((M - P) . N) N, with M the closest model point and D
-    the distance threshold."""
-    return normal * external_magnitude(p, closest, normal, threshold)
-
-
 def external_magnitude(p: Vec3, closest: Vec3, normal: Vec3, threshold) -> Array:
-    """F_ext . N of eq. 4.3: G(|M - P| / D) ((M - P) . N)."""
+    """Eq. 4.3's force along the normal: F_ext = G(|M - P| / D) ((M - P) . N) N, with M the
+    closest model point and D the distance threshold; returns F_ext . N (the caller
+    multiplies by N, :func:`fowljax.core.deform.deform`)."""
     d = closest - p
     return g_weight(norm3(d) / threshold) * dot3(d, normal)
 
