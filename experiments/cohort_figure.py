@@ -34,8 +34,7 @@ def main():
         mesh = phantom_skull(params, spec.voxel_size_mm)
         info = mesh_info(mesh)
         for col, view in enumerate(views):
-            ax = fig.add_subplot(len(firsts), len(views), row * len(views) + col + 1,
-                                 projection="3d")
+            ax = fig.add_subplot(len(firsts), len(views), row * len(views) + col + 1)
             title = (f"{labels[breed]} ({name}): {info.n_triangles} triangles, "
                      f"length {info.bounds[1][0] - info.bounds[0][0]:.0f} mm, "
                      f"genus {info.genus}" if col == 1 else None)

@@ -149,10 +149,10 @@ def _figure(path, cloud, fitted, results, faces):
     ax = fig.add_subplot(1, n + 1, 1, projection="3d")
     ax.scatter(*cloud.T, s=1, c="k")
     ax.set_title("target point cloud")
-    ax = fig.add_subplot(1, n + 1, 2, projection="3d")
+    ax = fig.add_subplot(1, n + 1, 2)
     draw_mesh(ax, Mesh(fitted, faces), "oblique", title="forward fit")
     for k, (label, (_, p, _)) in enumerate(results.items()):
-        ax = fig.add_subplot(1, n + 1, 3 + k, projection="3d")
+        ax = fig.add_subplot(1, n + 1, 3 + k)
         draw_mesh(ax, Mesh(p, faces), "oblique", title=f"gradient descent from {label}")
     ax = fig.add_subplot(1, n + 1, n + 1)
     for label, (hist, _, _) in results.items():

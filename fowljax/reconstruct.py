@@ -151,23 +151,18 @@ def save_reconstruction(positions: np.ndarray, level: int, path: str | os.PathLi
 
 
 def _picture(mesh: Mesh, path, title: str, colors) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     from .io.files import write_bytes_atomic
     from .plot import draw_mesh
 
     face_colors = None if colors is None else colors[mesh.triangles].mean(axis=1) / 255.0
-    fig = plt.figure(figsize=(8, 4))
-    for k, view in enumerate(("lateral", "oblique")):
-        ax = fig.add_subplot(1, 2, k + 1, projection="3d")
+    fig = Figure(figsize=(8, 4))
+    for k, (ax, view) in enumerate(zip(fig.subplots(1, 2), ("lateral", "oblique"))):
         draw_mesh(ax, mesh, view, face_colors=face_colors, title=title if k == 0 else None)
     fig.subplots_adjust(left=0, right=1, bottom=0, top=0.92, wspace=0)
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=80)
-    plt.close(fig)
     write_bytes_atomic(path, buffer.getvalue())
 
 

@@ -387,22 +387,17 @@ def write_sai_outputs(fit: SaiFit, out_dir: str | Path, *, picture: bool = True)
 
 
 def _picture(fit: SaiFit, dome, faces, colors, path: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     from .plot import draw_mesh
 
     face_colors = colors[faces].mean(axis=1) / 255.0
-    fig = plt.figure(figsize=(8, 4))
-    for k, (mesh, title) in enumerate(((Mesh(fit.positions, faces), "fitted mesh"),
-                                       (Mesh(dome.sphere, faces), "SAI"))):
-        ax = fig.add_subplot(1, 2, k + 1, projection="3d")
+    fig = Figure(figsize=(8, 4))
+    for ax, (mesh, title) in zip(fig.subplots(1, 2), ((Mesh(fit.positions, faces), "fitted mesh"),
+                                                      (Mesh(dome.sphere, faces), "SAI"))):
         draw_mesh(ax, mesh, "oblique", face_colors=face_colors, title=f"{fit.name}: {title}")
     fig.subplots_adjust(left=0, right=1, bottom=0, top=0.92, wspace=0)
     fig.savefig(path, dpi=80)
-    plt.close(fig)
     return path
 
 
