@@ -26,7 +26,7 @@ percentile, % of the diagonal; :func:`~fowljax.sai.fit_coverage`) is recorded to
 ``--no-real`` leaves out the bunny and Max Planck head.
 
 Writes ``OUT/reconstruction.csv``; prints the table. Run:
-``JAX_PLATFORMS=cpu python experiments/reconstruction.py [--reg 0 2000] [--shape 0 0.3]
+``JAX_PLATFORMS=cpu python experiments/reconstruction.py [--reg 0 1000] [--shape 0 0.3]
 [--skulls 1] [--no-ls] [--reverse 0 8192] [--no-real]`` (a few minutes on 2 cores: each
 least-squares solve from the dome takes ~35 s).
 """
@@ -109,7 +109,7 @@ def models(n_skulls: int, real: bool = True):
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--reg", type=int, nargs="+", default=[0, 2000])
+    ap.add_argument("--reg", type=int, nargs="+", default=[0, 1000])
     ap.add_argument("--shape", type=float, nargs="+",
                     default=[load_settings().sai.regularise_shape])
     ap.add_argument("--skulls", type=int, default=1)

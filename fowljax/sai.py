@@ -21,7 +21,9 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import jax
@@ -223,11 +225,12 @@ def _reverse_samples(settings: SaiSettings, params: DeformParams) -> int:
 def _fit_batch(specimens, settings: SaiSettings, dome, search: str, spring: bool,
                record: dict, reg: tuple[int, float]) -> list[SaiFit]:
     params = DeformParams.from_settings(settings, spring=spring)
-    frames = [canonical_frame(m.vertices, m.triangles) for _, m in specimens]
-    batch, overflow = stack_models([(m.vertices, m.triangles) for _, m in specimens],
-                                   rings=settings.near_rings,
-                                   with_faces=settings.closest_point == "triangle",
-                                   frames=frames)
+    meshes = [(m.vertices, m.triangles) for _, m in specimens]
+    with ThreadPoolExecutor(os.cpu_count() or 1) as pool:  # NumPy releases the GIL
+        frames = list(pool.map(canonical_frame, *zip(*meshes)))
+        batch, overflow = stack_models(meshes, rings=settings.near_rings,
+                                       with_faces=settings.closest_point == "triangle",
+                                       frames=frames, map=pool.map)
     assert not overflow.any(), "capacities are taken from the models themselves"
     n = len(specimens)
     n_devices = len(jax.devices())

@@ -208,8 +208,8 @@ def test_least_squares_from_the_dome_reconstructs_real_fits(real_fits):
 @pytest.mark.parametrize("way", ["thesis", "least_squares"])
 def test_reconstruction_of_real_fits_meets_one_percent(real_fits, way):
     # The target: <= 1 % of the diagonal at level 4 (node to its own fitted node, after the
-    # similarity). The regularisation phase with the shape constraint (2000 steps) leaves
-    # no needle node; measured 0.15-0.46 % on the bunny, Max Planck and cohort skulls.
+    # similarity). The regularisation phase with the shape constraint leaves no needle
+    # node; measured 0.13-0.48 % on the bunny, Max Planck and cohort skulls.
     errors = _real_errors(real_fits, way)
     assert max(errors.values()) <= 1.0, errors
 

@@ -26,6 +26,7 @@ is ``vmap``-able over a padded batch (:func:`stack_models`).
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -197,14 +198,16 @@ def _padded(model: SurfaceModel, n_points: int | None, n_triangles: int | None,
 
 
 def stack_models(meshes: list[tuple[np.ndarray, np.ndarray]], *, rings: int = 2,
-                 with_faces: bool = True, frames: list[Frame] | None = None
-                 ) -> tuple[SurfaceModel, np.ndarray]:
+                 with_faces: bool = True, frames: list[Frame] | None = None,
+                 map=map) -> tuple[SurfaceModel, np.ndarray]:
     """A batch of models (vertices, triangles) padded to common sizes and capacities, stacked
     along a leading axis (``rings``, ``with_faces``, ``frame`` of each: see
-    :func:`surface_model`). Returns the batch and the per-model overflow flags."""
+    :func:`surface_model`). Returns the batch and the per-model overflow flags. ``map``
+    builds the models (a thread pool's ``map`` runs them in parallel: NumPy's sorts and
+    array arithmetic release the GIL)."""
     frames = [None] * len(meshes) if frames is None else frames
-    built = [surface_model(v, f, rings=rings, with_faces=with_faces, frame=frame)
-             for (v, f), frame in zip(meshes, frames)]
+    build = functools.partial(surface_model, rings=rings, with_faces=with_faces)
+    built = list(map(lambda mesh, frame: build(*mesh, frame=frame), meshes, frames))
     n_points = max(len(m.points) for m, _ in built)
     n_triangles = max(len(m.triangles) for m, _ in built)
     near_cap = max(m.near.shape[1] for m, _ in built)
@@ -474,8 +477,8 @@ def regularise(model: SurfaceModel, positions: Float[Array, "n 3"],
     Delingette's shape constraint (:func:`~fowljax.core.forces.shape_force` toward the mean
     of the neighbours' simplex angles) at that weight: without it a few nodes stay as
     needles far off their neighbours' plane (|t| / r up to 2.8 on the cohort skulls), which
-    no inverse mapping rebuilds; with 0.3 over 2000 steps, none above 0.8 and level-4
-    reconstructions within 0.5 % of the diagonal (experiments/README.md)."""
+    no inverse mapping rebuilds; with 0.3 over 1000 steps at beta 1.0 (or 2000 at 0.5),
+    level-4 reconstructions within 0.5 % of the diagonal (experiments/README.md)."""
     reg = params._replace(beta=beta, gamma=0.0, stop_error=0.0, stall_tolerance=0.0)
     return deform(model, jnp.zeros_like(positions), neighbours, reg, max_steps=steps,
                   search=search, full_search_every=full_search_every,
