@@ -1,7 +1,8 @@
-"""Test setup: JAX on the CPU in float64, the real data folder, and one compilation cache
-for the whole test run, in a fresh folder: the pytest-xdist workers and the ``fowljax``
-processes the tests start share it (unless a test names its own), so a computation one
-test compiled loads in the others; the user's own cache is never read."""
+"""Test setup: JAX on the CPU in float64, the real data folder (its tests skip where it is
+missing, and fail instead with ``FOWLJAX_REQUIRE_DATA=1``, as ``.ci/run`` sets), and one
+compilation cache for the whole test run, in a fresh folder: the pytest-xdist workers and
+the ``fowljax`` processes the tests start share it (unless a test names its own), so a
+computation one test compiled loads in the others; the user's own cache is never read."""
 
 import os
 import shutil
@@ -41,7 +42,10 @@ def data_dir():
     """The real data (``$FOWLJAX_DATA``, default ``../shared/data`` beside the checkout)."""
     path = _data_dir()
     if not (path / "finch-skulls").is_dir():
-        pytest.skip(f"real data not found at {path}; set FOWLJAX_DATA to the shared data folder")
+        message = f"real data not found at {path}; set FOWLJAX_DATA to the shared data folder"
+        if os.environ.get("FOWLJAX_REQUIRE_DATA") == "1":  # CI: a missing folder fails
+            pytest.fail(message + " (FOWLJAX_REQUIRE_DATA=1)", pytrace=False)
+        pytest.skip(message)
     return path
 
 
