@@ -24,7 +24,7 @@ import numpy as np
 from .config import InverseSettings, load_settings
 from .core._results import RESULTS
 from .core.dome import cell_triangles, simplex_mesh
-from .core.interpolate import interpolate_sais, mean_sai
+from .core.interpolate import interpolate_sais
 from .core.inverse import inverse_map
 from .core.match import MIRROR, match_sais
 from .io import save_mesh
@@ -34,7 +34,7 @@ from .mesh import Mesh
 
 __all__ = ["Reconstruction", "read_sai", "reconstruct", "reconstruct_file", "match_files",
            "match_result", "match_fits", "match_all", "interpolate", "interpolate_files",
-           "typical_sai", "FRAMES", "save_reconstruction"]
+           "FRAMES", "save_reconstruction"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -316,23 +316,3 @@ def interpolate_files(a: str | os.PathLike, b: str | os.PathLike, s: float,
     save_reconstruction(rec.positions, level, out, phi=phi_c, picture=png,
                         title=f"s = {s:g}")
     return rec, match
-
-
-def typical_sai(phis, level: int, *, reference: int | None = None, mirror: bool = False,
-                **kwargs) -> tuple[np.ndarray, int]:
-    """A group's typical SAI: every member matched to the ``reference`` member (default the
-    medoid: least summed distance to the others, from :func:`match_all`), resampled into
-    its node order and averaged. Returns the mean SAI and the reference's index."""
-    phis = np.asarray(phis, dtype=np.float64)
-    if reference is None:
-        dist, trans = match_all(phis, level, mirror=mirror, **kwargs)
-        reference = int(np.argmin(dist.sum(axis=1)))
-        transforms = trans[reference]
-    else:
-        transforms = np.broadcast_to(np.eye(3), (len(phis), 3, 3)).copy()
-        others = [i for i in range(len(phis)) if i != reference]
-        if others:
-            sol = match_sais(np.repeat(phis[reference][None], len(others), axis=0),
-                             phis[others], level, mirror=mirror, **kwargs)
-            transforms[others] = np.asarray(sol.transform)
-    return np.asarray(mean_sai(jnp.asarray(phis), jnp.asarray(transforms), level)), reference

@@ -11,8 +11,8 @@ from scipy.spatial.transform import Rotation
 from fowljax.io import load_mesh
 from fowljax.io.rangefile import (RangeFileError, RangeFileNotFoundError, bmesh_from_pose,
                                   pose_from_bmesh, read_conf, read_conf_views, read_range_image,
-                                  read_range_npz, read_range_ply, write_conf, write_range_npz,
-                                  write_range_ply)
+                                  read_range_npz, read_range_ply, write_conf,
+                                  write_range_image, write_range_ply)
 from fowljax.rangeimage import (RangeImage, RangeImageError, grid_normals, range_triangles,
                                 sight_directions)
 
@@ -122,18 +122,21 @@ def test_range_ply_round_trip(bunny, tmp_path, fmt):
 
 
 def test_npz_round_trip_with_intensity(bunny, tmp_path):
+    """``write_range_image`` picks the format by suffix; both keep every field."""
     base = read_range_ply(bunny / "top2.ply")
     rng = np.random.default_rng(1)
     image = RangeImage(base.points, base.mask, base.pose, rng.random(base.shape), "top2",
                        viewpoint=[0.0, 0.1, 1.1], info=base.info)
-    write_range_npz(tmp_path / "t.npz", image)
+    write_range_image(tmp_path / "t.npz", image)
     again = read_range_image(tmp_path / "t.npz")
     for field in ("points", "mask", "pose", "intensity", "viewpoint"):
         np.testing.assert_array_equal(getattr(again, field), getattr(image, field))
     assert (again.name, again.info) == (image.name, image.info)
-    write_range_ply(tmp_path / "t.ply", image, fmt="binary_little_endian", precision="double")
+    write_range_image(tmp_path / "t.ply", image, fmt="binary_little_endian", precision="double")
     np.testing.assert_array_equal(read_range_ply(tmp_path / "t.ply").intensity,
                                   image.intensity)
+    with pytest.raises(ValueError, match=r"t\.xyz: range images are written as \.ply"):
+        write_range_image(tmp_path / "t.xyz", image)
 
 
 def _broken_files(bunny, tmp_path):

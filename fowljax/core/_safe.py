@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-__all__ = ["safe_norm", "safe_normalize", "safe_div", "safe_sqrt"]
+__all__ = ["safe_norm", "safe_div", "safe_sqrt"]
 
 
 def safe_norm(x, axis=-1, keepdims=False, eps=1e-30):
@@ -12,12 +12,6 @@ def safe_norm(x, axis=-1, keepdims=False, eps=1e-30):
     sq = jnp.sum(x * x, axis=axis, keepdims=keepdims)
     ok = sq > eps
     return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
-
-
-def safe_normalize(x, axis=-1, eps=1e-30):
-    """``x / |x|``, and 0 where ``|x|`` is (numerically) zero."""
-    n = safe_norm(x, axis=axis, keepdims=True, eps=eps)
-    return x / jnp.where(n > 0.0, n, 1.0)
 
 
 def safe_div(a, b, eps=1e-30):

@@ -15,7 +15,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 from jaxtyping import Array
 
-__all__ = ["Vec3", "dot3", "cross3", "norm3", "where3"]
+__all__ = ["Vec3", "dot3", "cross3", "norm3"]
 
 
 class Vec3(NamedTuple):
@@ -65,7 +65,3 @@ def norm3(a: Vec3, eps=1e-30) -> Array:
     ok = sq > eps
     return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1.0)), 0.0)
 
-
-def where3(c, a: Vec3, b: Vec3) -> Vec3:
-    """``jnp.where`` per component."""
-    return Vec3(jnp.where(c, a.x, b.x), jnp.where(c, a.y, b.y), jnp.where(c, a.z, b.z))
