@@ -12,7 +12,7 @@ from fowljax.config import load_settings
 from fowljax.core._results import RESULTS
 from fowljax.core.dome import simplex_mesh
 from fowljax.core.inverse import (dome_edge_length, inverse_least_squares, inverse_map,
-                                  inverse_thesis, multilevel_basis)
+                                  inverse_thesis, multilevel_basis, result_of_optimistix)
 from fowljax.core.simplex import height_from_angle, simplex_angles
 
 
@@ -145,6 +145,18 @@ def test_bad_input_and_nonfinite_angles():
         sol = inverse_map(phi, 2, jnp.full((320, 3), 1 / 3), **opts)
         assert int(sol.result) == RESULTS.degenerate_input, opts
         np.testing.assert_array_equal(np.asarray(sol.positions), simplex_mesh(2).sphere)
+
+
+def test_every_optimistix_failure_keeps_a_failure_code():
+    import optimistix as optx
+
+    expected = {"successful": RESULTS.successful,
+                "max_steps_reached": RESULTS.max_steps_reached,
+                "nonfinite": RESULTS.nonfinite, "nonlinear_divergence": RESULTS.solver_failed,
+                "singular": RESULTS.solver_failed, "breakdown": RESULTS.solver_failed}
+    for name, code in expected.items():
+        assert int(result_of_optimistix(getattr(optx.RESULTS, name))) == code, name
+    assert "solver failed" in RESULTS.solver_failed.message
 
 
 def test_thesis_iteration_vmaps_over_specimens():

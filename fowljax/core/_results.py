@@ -15,6 +15,7 @@ class RESULTS(enum.IntEnum):
     max_steps_reached = 1
     nonfinite = 2
     degenerate_input = 3
+    solver_failed = 4
 
     @property
     def message(self) -> str:
@@ -23,4 +24,6 @@ class RESULTS(enum.IntEnum):
             RESULTS.max_steps_reached: "did not converge within the step limit",
             RESULTS.nonfinite: "stopped: a NaN or infinite value appeared",
             RESULTS.degenerate_input: "not run: the model has no extent or non-finite points",
+            RESULTS.solver_failed: "stopped: the solver failed (it diverged, or a linear "
+                                   "solve was singular)",
         }[self]

@@ -2,9 +2,11 @@
 
 Given the simplex angle phi_i of every node of a 2-simplex mesh (and the metric parameters
 it should have, 1/3 each for a locally regular mesh), find node positions with those angles.
-The shape is determined up to a similarity (rotation, translation, scale); we fix that gauge
-with the centroid at 0, the mean edge length equal to the unit dome's, and (least squares)
-no rotation relative to the dome.
+The shape is determined up to a similarity (rotation, translation, scale); we fix the
+translation and scale with the centroid at 0 and the mean edge length equal to the unit
+dome's. The rotation is left free: both ways move the nodes from the dome by small steps, so
+the result stays near the dome's orientation; a comparison with a reference shape aligns
+it by a similarity first.
 
 Two ways, both jitted, both starting from the dome (the unit sphere):
 
@@ -307,6 +309,18 @@ class _InexactCG(lx.AbstractLinearSolver):
         return self.inner.assume_full_rank()
 
 
+def result_of_optimistix(result) -> Array:
+    """Our :class:`RESULTS` code of an ``optimistix.RESULTS``: success, the step limit and a
+    non-finite value keep their meaning; any other failure (divergence, a singular or
+    broken-down linear solve) is ``solver_failed``."""
+    ours = jnp.asarray(int(RESULTS.solver_failed))
+    for theirs, code in ((optx.RESULTS.successful, RESULTS.successful),
+                         (optx.RESULTS.max_steps_reached, RESULTS.max_steps_reached),
+                         (optx.RESULTS.nonfinite, RESULTS.nonfinite)):
+        ours = jnp.where(result == theirs, int(code), ours)
+    return ours
+
+
 def _residuals(z, args):
     (phi, metric, neighbours, base, sphere, edge, index, weight, scales, w_metric) = args
     p = base + _expand(z, index, weight, scales)
@@ -330,8 +344,8 @@ def inverse_least_squares(phi: Float[Array, " n"], neighbours: Int[Array, "n 3"]
     """The least-squares inverse mapping (module docstring), from the dome ``sphere``.
 
     Residuals: phi_i(P) - phi_i (n), ``metric_weight`` (e_i - e_i*) for e1, e2 (2n), and
-    sqrt(n) times the gauge (centroid / edge, mean edge / edge - 1, mean(s_i x P_i) /
-    edge: 7). Unknowns: the displacements of ``basis`` (:func:`multilevel_basis` of the
+    sqrt(n) times the gauge (centroid / edge, mean edge / edge - 1: 4; no rotation term).
+    Unknowns: the displacements of ``basis`` (:func:`multilevel_basis` of the
     dome's level) from ``initial`` (default the dome). Solver: ``optimistix.LevenbergMarquardt``
     with rtol = atol = ``tolerance`` and ``lineax.Normal`` conjugate gradients truncated at
     ``cg_steps``. With ``continuation`` = K > 1 the targets move from the dome's own angles
@@ -378,9 +392,7 @@ def inverse_least_squares(phi: Float[Array, " n"], neighbours: Int[Array, "n 3"]
         base = jax.lax.stop_gradient(base)
     p, sol = solve(base, phi, metric)
     steps = steps + sol.stats["num_steps"]
-    result = jnp.where(sol.result == optx.RESULTS.successful, int(RESULTS.successful),
-                       jnp.where(sol.result == optx.RESULTS.nonfinite, int(RESULTS.nonfinite),
-                                 int(RESULTS.max_steps_reached)))
+    result = result_of_optimistix(sol.result)
     result = jnp.where(jnp.all(jnp.isfinite(p)), result, int(RESULTS.nonfinite))
     p = jnp.where(bad, sphere, p)
     result = jnp.where(bad, int(RESULTS.degenerate_input), result)
