@@ -39,7 +39,7 @@ from .io.files import write_bytes_atomic
 from .mesh import mesh_info
 from .phantom import builtin_cohort, load_cohort_spec
 from .progress import Progress
-from .store import Store, content_key
+from .store import Store, code_fingerprint, content_key, package_versions
 from .units import Units, median_units
 
 __all__ = ["STAGES", "RunSummary", "StageError", "run", "cohort_table"]
@@ -162,7 +162,8 @@ def run(settings: Settings, out_dir: str | os.PathLike = "results", *,
     ctx = _Context(settings, out, log, progress, frozenset(redo), scan, units_per_mm)
     ctx.record = {"fowljax": __version__, "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                   "command": sys.argv, "settings": dataclasses.asdict(settings),
-                  "versions": _versions(), "platform": platform.platform()}
+                  "versions": package_versions(), "code": code_fingerprint(),
+                  "platform": platform.platform()}
     _keep_earlier_record(ctx, stages)
     t0 = time.perf_counter()
     _stage_cohort(ctx, specimens, groups_csv, group_by, seed, cohort_spec)
@@ -184,20 +185,6 @@ def run(settings: Settings, out_dir: str | os.PathLike = "results", *,
             log(f"  {f.path}: {f.reason}")
     return RunSummary(ctx.cohort, out, dict(ctx.timings), tuple(ctx.failures),
                       tuple(ctx.flagged))
-
-
-def _versions() -> dict:
-    from importlib.metadata import PackageNotFoundError, version
-
-    names = ("jax", "jaxlib", "equinox", "optimistix", "lineax", "numpy", "scipy", "trimesh",
-             "scikit-image", "pyserial", "matplotlib")
-    out = {"python": platform.python_version()}
-    for name in names:
-        try:
-            out[name] = version(name)
-        except PackageNotFoundError:
-            out[name] = None
-    return out
 
 
 def _keep_earlier_record(ctx: _Context, stages: tuple[str, ...]) -> None:

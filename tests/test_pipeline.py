@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import matplotlib
 
@@ -39,6 +40,30 @@ def test_content_key_follows_every_input():
               content_key("sai", a, dataclasses.replace(settings, alpha=0.31)),
               content_key("fit", a, settings)}
     assert key not in others and len(others) == 4
+
+
+def test_keys_change_with_the_code_not_with_where_it_is_installed(tmp_path):
+    """A copy of the package elsewhere has the same fingerprint; one changed line of its
+    source gives another, so a run after an upgrade redoes what the old code made."""
+    import shutil
+
+    import fowljax
+    from fowljax.store import code_fingerprint
+
+    def fingerprint(root):
+        out = subprocess.run([sys.executable, "-c", "from fowljax.store import "
+                              "code_fingerprint; print(code_fingerprint())"],
+                             env={**os.environ, "PYTHONPATH": str(root)}, cwd=root,
+                             capture_output=True, text=True, check=True)
+        return out.stdout.strip()
+
+    package = Path(fowljax.__file__).parent
+    shutil.copytree(package, tmp_path / "fowljax",
+                    ignore=shutil.ignore_patterns("__pycache__"))
+    assert fingerprint(tmp_path) == code_fingerprint()
+    with open(tmp_path / "fowljax" / "core" / "deform.py", "a") as f:
+        f.write("\n# a changed line\n")
+    assert fingerprint(tmp_path) != code_fingerprint()
 
 
 def test_store_commits_only_finished_units(tmp_path):
