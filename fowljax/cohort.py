@@ -116,10 +116,11 @@ def group_from_name(name: str, pattern: str) -> str:
 
 
 def read_groups_csv(path: str | os.PathLike) -> dict[str, str]:
-    """``{name: group}`` from a CSV with a header holding ``name`` and ``group`` columns."""
+    """``{name: group}`` from a CSV with a header holding ``name`` and ``group`` columns
+    (UTF-8, with or without the byte-order mark spreadsheet programs write)."""
     p = Path(path)
     try:
-        with p.open(newline="") as fh:
+        with p.open(newline="", encoding="utf-8-sig") as fh:
             rows = list(csv.DictReader(fh))
     except FileNotFoundError:
         raise CohortError(f"{p}: group table not found") from None

@@ -100,6 +100,14 @@ def test_bad_group_tables(tmp_path, text, words):
     assert str(path) in str(info.value)
 
 
+def test_a_group_table_saved_by_a_spreadsheet_reads_like_any_other(tmp_path):
+    """Excel's "CSV UTF-8": a byte-order mark, CRLF lines, a quoted non-ASCII group."""
+    path = tmp_path / "g.csv"
+    path.write_bytes('name,group\r\ngifu01,"Gifu, Jid\u014dri"\r\nwl1,WL\r\n'
+                     .encode("utf-8-sig"))
+    assert read_groups_csv(path) == {"gifu01": "Gifu, Jid\u014dri", "wl1": "WL"}
+
+
 def test_folder_errors(tmp_path):
     with pytest.raises(CohortError, match="not found"):
         load_cohort(tmp_path / "nope", group_by="species")
