@@ -374,10 +374,7 @@ def write_cluster_outputs(result: ClusterResult, out_dir: str | os.PathLike, *,
 
 
 def _figures(r: ClusterResult, out: Path, title: str | None) -> list[Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     paths = []
     label = {"centroid": "centroid linkage", "upgma": "UPGMA", "ward": "Ward",
@@ -390,7 +387,8 @@ def _figures(r: ClusterResult, out: Path, title: str | None) -> list[Path]:
     write_bytes_atomic(paths[-1], figure_png(fig))
     if r.components is not None:
         shown = min(3, r.components.shape[1])
-        fig, axes = plt.subplots(shown, 1, figsize=(7, 2.2 * shown + 0.5), squeeze=False)
+        fig = Figure(figsize=(7, 2.2 * shown + 0.5))
+        axes = fig.subplots(shown, 1, squeeze=False)
         index = np.arange(1, r.components.shape[0] + 1)
         for j in range(shown):
             ax = axes[j, 0]
@@ -403,7 +401,8 @@ def _figures(r: ClusterResult, out: Path, title: str | None) -> list[Path]:
         paths.append(out / "eigenvectors.png")
         write_bytes_atomic(paths[-1], figure_png(fig))
     if r.scores is not None and r.scores.shape[1] >= 2:
-        fig, ax = plt.subplots(figsize=(6, 5))
+        fig = Figure(figsize=(6, 5))
+        ax = fig.subplots()
         groups = r.groups if r.groups is not None else ("",) * len(r.names)
         for g in dict.fromkeys(groups):
             sel = np.array([x == g for x in groups])

@@ -410,13 +410,12 @@ def convergence_picture(sai_dir: str | Path, names: list[str], groups: list[str]
     mean node-to-model distance and the coefficient of variation of the edge lengths against
     the step, one line per specimen (``NAME.sai.npz`` in ``sai_dir``), coloured by group."""
     import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     order = sorted(set(groups))
-    colours = {g: plt.get_cmap("tab10")(i % 10) for i, g in enumerate(order)}
-    fig, (ax_e, ax_v) = plt.subplots(1, 2, figsize=(11, 4))
+    colours = {g: matplotlib.colormaps["tab10"](i % 10) for i, g in enumerate(order)}
+    fig = Figure(figsize=(11, 4))
+    ax_e, ax_v = fig.subplots(1, 2)
     for name, group in zip(names, groups):
         sai = load_sai(Path(sai_dir) / f"{name}.sai.npz")
         steps = np.arange(1, len(sai["error_mean"]) + 1)
@@ -430,5 +429,4 @@ def convergence_picture(sai_dir: str | Path, names: list[str], groups: list[str]
     ax_v.legend(fontsize=8, frameon=False)
     fig.tight_layout()
     fig.savefig(path, dpi=90)
-    plt.close(fig)
     return Path(path)

@@ -666,14 +666,12 @@ def profile_picture(r: ProfileResult, path: str | Path, *, degree: int | None = 
     control polygon (faint), with the plane rule and scores in the title."""
     import io
 
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from matplotlib.collections import LineCollection
+    from matplotlib.figure import Figure
 
     q = r.profile
-    fig, ax = plt.subplots(figsize=(9, 4.2))
+    fig = Figure(figsize=(9, 4.2))
+    ax = fig.subplots()
     ax.add_collection(LineCollection(q.section, colors="0.6", linewidths=0.8,
                                      label="section"))
     ax.plot(q.points[:, 0], q.points[:, 1], ".", ms=1.5, color="tab:blue",
@@ -701,6 +699,5 @@ def profile_picture(r: ProfileResult, path: str | Path, *, degree: int | None = 
                 color="tab:red")
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
-    plt.close(fig)
     write_bytes_atomic(path, buf.getvalue())
     return Path(path)

@@ -343,12 +343,11 @@ def plot_dendrogram(tree: Tree, *, groups=None, title: str | None = None, ax=Non
                     xlabel: str = "distance"):
     """Draw ``tree`` left to right (leaves on the right, labelled and coloured by
     ``groups``), supports in percent at internal nodes, inversions marked in red.
-    Returns the matplotlib figure."""
+    Returns the matplotlib figure (without ``ax``, a new :class:`matplotlib.figure.Figure`,
+    not registered with pyplot, so the caller's backend and figures are left alone)."""
     import matplotlib
-
-    if ax is None:
-        matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
 
     order = tree.leaf_order()
     n = tree.n_leaves
@@ -359,13 +358,14 @@ def plot_dendrogram(tree: Tree, *, groups=None, title: str | None = None, ax=Non
             y[v] = np.mean(y[list(tree.children[v])])
     h = tree.heights
     if ax is None:
-        fig, ax = plt.subplots(figsize=(8, max(3.0, 0.28 * n + 1.2)))
+        fig = Figure(figsize=(8, max(3.0, 0.28 * n + 1.2)))
+        ax = fig.subplots()
     else:
         fig = ax.figure
     colors = {}
     if groups is not None:
         groups = [str(g) for g in groups]
-        cmap = plt.get_cmap("tab10" if len(set(groups)) <= 10 else "tab20")
+        cmap = matplotlib.colormaps["tab10" if len(set(groups)) <= 10 else "tab20"]
         for i, g in enumerate(dict.fromkeys(groups)):
             colors[g] = cmap(i % cmap.N)
     inverted = set(tree.inversions)
@@ -389,7 +389,7 @@ def plot_dendrogram(tree: Tree, *, groups=None, title: str | None = None, ax=Non
     if groups is not None:
         for label, v in zip(ax.get_yticklabels(), order[::-1]):
             label.set_color(colors[groups[v]])
-        handles = [matplotlib.lines.Line2D([], [], color=c, lw=4, label=g)
+        handles = [Line2D([], [], color=c, lw=4, label=g)
                    for g, c in colors.items()]
         ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.12),
                   ncol=min(len(handles), 5), fontsize=8, frameon=False)
@@ -408,10 +408,7 @@ def plot_dendrogram(tree: Tree, *, groups=None, title: str | None = None, ax=Non
 
 
 def figure_png(fig, dpi: int = 100) -> bytes:
-    """The figure as PNG bytes (for an atomic write), and close it."""
-    import matplotlib.pyplot as plt
-
+    """The figure as PNG bytes (for an atomic write)."""
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=dpi)
-    plt.close(fig)
     return buffer.getvalue()

@@ -70,3 +70,35 @@ def test_the_nearer_face_wins_whatever_the_order():
         assert top.sum() / 150**2 == pytest.approx(4 / 9, abs=0.02)
         assert (img[..., 0] > 0).sum() / 150**2 == pytest.approx(4 / 9 - 1 / 9, abs=0.02)
     np.testing.assert_array_equal(*pictures)
+
+
+def test_pictures_leave_the_callers_matplotlib_alone(tmp_path):
+    """Under a caller's backend (here pdf), the cluster stage's figures, a dendrogram and a
+    mesh picture are drawn without switching it and without importing pyplot."""
+    import subprocess
+    import sys
+
+    script = f"""
+import sys
+import numpy as np
+import matplotlib
+from fowljax.cluster import cluster_features, write_cluster_outputs
+from fowljax.core.dome import simplex_mesh
+from fowljax.reconstruct import save_reconstruction
+from fowljax.tree import plot_dendrogram
+x = np.random.default_rng(0).normal(size=(8, 5))
+r = cluster_features([f"s{{i}}" for i in range(8)], x, groups=list("aabbccdd"),
+                     n_components=3, linkage="centroid", bootstrap_replicates=0,
+                     jacobi_tolerance=1e-12, jacobi_max_sweeps=50)
+write_cluster_outputs(r, r"{tmp_path}", figures=True)
+plot_dendrogram(r.tree, groups=r.groups)
+save_reconstruction(simplex_mesh(2).sphere, 2, r"{tmp_path / 'rec.ply'}",
+                    picture=r"{tmp_path / 'rec.png'}", title="dome")
+print(matplotlib.get_backend(), "matplotlib.pyplot" in sys.modules)
+"""
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         env={**__import__("os").environ, "MPLBACKEND": "pdf"})
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["pdf", "False"]
+    for name in ("dendrogram.png", "eigenvectors.png", "scatter.png", "rec.png"):
+        assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
