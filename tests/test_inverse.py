@@ -151,6 +151,7 @@ def test_every_optimistix_failure_keeps_a_failure_code():
     import optimistix as optx
 
     expected = {"successful": RESULTS.successful,
+                "nonlinear_max_steps_reached": RESULTS.max_steps_reached,
                 "max_steps_reached": RESULTS.max_steps_reached,
                 "nonfinite": RESULTS.nonfinite, "nonlinear_divergence": RESULTS.solver_failed,
                 "singular": RESULTS.solver_failed, "breakdown": RESULTS.solver_failed}

@@ -310,11 +310,13 @@ class _InexactCG(lx.AbstractLinearSolver):
 
 
 def result_of_optimistix(result) -> Array:
-    """Our :class:`RESULTS` code of an ``optimistix.RESULTS``: success, the step limit and a
-    non-finite value keep their meaning; any other failure (divergence, a singular or
-    broken-down linear solve) is ``solver_failed``."""
+    """Our :class:`RESULTS` code of an ``optimistix.RESULTS``: success, a step limit (the
+    nonlinear solver's or a linear solve's) and a non-finite value keep their meaning; any
+    other failure (divergence, a singular or broken-down linear solve) is
+    ``solver_failed``."""
     ours = jnp.asarray(int(RESULTS.solver_failed))
     for theirs, code in ((optx.RESULTS.successful, RESULTS.successful),
+                         (optx.RESULTS.nonlinear_max_steps_reached, RESULTS.max_steps_reached),
                          (optx.RESULTS.max_steps_reached, RESULTS.max_steps_reached),
                          (optx.RESULTS.nonfinite, RESULTS.nonfinite)):
         ours = jnp.where(result == theirs, int(code), ours)
