@@ -85,7 +85,7 @@ def bench_match(n_sais: int, n_check: int):
     shapes = random_shapes(n_sais, LEVEL, seed=1)
     nb = jnp.asarray(simplex_mesh(LEVEL).neighbours)
     phis = np.stack([np.asarray(simplex_angles(jnp.asarray(x), nb).phi) for x in shapes])
-    from fowljax.reconstruct import match_all
+    from fowljax.sai.reconstruct import match_all
 
     t0 = time.perf_counter()
     match_sais(phis[:24 if n_sais >= 24 else n_sais], phis[:24 if n_sais >= 24 else n_sais],

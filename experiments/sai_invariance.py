@@ -27,7 +27,7 @@ from scipy.spatial.transform import Rotation
 from fowljax.config import data_dir, load_settings
 from fowljax.io import load_mesh, write_csv
 from fowljax.mesh import Mesh
-from fowljax.reconstruct import match_fits
+from fowljax.sai.reconstruct import match_fits
 from fowljax.sai import fit_sais
 
 SETS = {"meshes": ["meshes/libigl_bunny.off", "meshes/libigl_decimated-max.obj",

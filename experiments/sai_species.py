@@ -54,7 +54,7 @@ from fowljax.core.frame import to_frame
 from fowljax.core.match import smooth_sai
 from fowljax.io import load_mesh, write_csv
 from fowljax.mesh import Mesh, surface_samples
-from fowljax.reconstruct import match_all
+from fowljax.sai.reconstruct import match_all
 from fowljax.sai import fit_sais
 from fowljax.tree import adjusted_rand_index, cut_tree, nearest_neighbour_accuracy
 from fowljax.tree import tree_from_linkage

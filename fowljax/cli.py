@@ -324,7 +324,7 @@ def _cmd_merge(args) -> int:
 
 def _cmd_reconstruct(args) -> int:
     from .config import load_settings
-    from .reconstruct import reconstruct_file
+    from .sai.reconstruct import reconstruct_file
 
     _enable_x64()
     with _outputs(args, folder=False) as out, _progress(args, "rebuild", 1) as bar:
@@ -341,7 +341,7 @@ def _cmd_reconstruct(args) -> int:
 def _cmd_match(args) -> int:
     import json
 
-    from .reconstruct import match_files
+    from .sai.reconstruct import match_files
 
     _enable_x64()
     with _progress(args, "match", 1) as bar:
@@ -360,7 +360,7 @@ def _cmd_match(args) -> int:
 
 def _cmd_interpolate(args) -> int:
     from .config import load_settings
-    from .reconstruct import interpolate_files
+    from .sai.reconstruct import interpolate_files
 
     _enable_x64()
     with _outputs(args, folder=False) as out, _progress(args, "interpolate", 1) as bar:

@@ -5,7 +5,7 @@ From the SAIs of n specimens on one dome (:func:`compare_sais`):
 
 - the all-pairs matching distance d_ij = min over the 3n candidate rotations (6n with the
   mirror image) of mean_m |phi_i(s_m) - phi_j(T s_m)|, refined continuously
-  (:func:`~fowljax.reconstruct.match_all`), written as ``distances.csv`` and clustered by
+  (:func:`~fowljax.sai.reconstruct.match_all`), written as ``distances.csv`` and clustered by
   UPGMA into ``distances/`` (tree, dendrogram, agreement);
 - every SAI matched to the medoid (least summed distance) and resampled in its node order,
   the vectors through PCA and the thesis's centroid clustering into ``vectors/``
@@ -121,7 +121,7 @@ def compare_sais(sais: Sequence[tuple[str, Mapping]], groups: Sequence[str],
                  compare: CompareSettings | None = None, mirror: bool = False,
                  typical: bool = True, progress: Callable | None = None) -> CompareResult:
     """Compare the SAIs ``sais`` (``(name, sai)``, ``sai`` as from
-    :func:`~fowljax.reconstruct.read_sai`: ``phi``, ``level``, ``scale``, ``positions``
+    :func:`~fowljax.sai.reconstruct.read_sai`: ``phi``, ``level``, ``scale``, ``positions``
     and the frame) of specimens in ``groups`` (one per SAI) and write the outputs (module
     docstring) under ``out_dir``.
 
@@ -131,7 +131,7 @@ def compare_sais(sais: Sequence[tuple[str, Mapping]], groups: Sequence[str],
     the mirror image. ``typical``: rebuild each group's typical shape (the slow part).
     ``progress(label, n=1)`` (e.g. :meth:`fowljax.progress.Progress.update`) is called after
     the all-pairs matching (``n`` = number of SAIs) and after each typical shape."""
-    from .reconstruct import match_all, reconstruct, save_reconstruction
+    from .sai.reconstruct import match_all, reconstruct, save_reconstruction
 
     names = [str(n) for n, _ in sais]
     groups = [str(g) for g in groups]
@@ -214,7 +214,7 @@ def node_distances(nodes, transforms, level: int, *, size: bool = True,
                    batch: int = 64) -> np.ndarray:
     """The (n, n) symmetric :func:`~fowljax.core.correspond.node_distance` of every pair
     of fitted ``nodes`` (n, nodes, 3; each in its SAI's frame) under the all-pairs
-    ``transforms`` (n, n, 3, 3) of :func:`~fowljax.reconstruct.match_all`; ``size``: the
+    ``transforms`` (n, n, 3, 3) of :func:`~fowljax.sai.reconstruct.match_all`; ``size``: the
     form distance (else the shape distance). ``batch`` pairs per jitted call."""
     nodes = np.asarray(nodes, np.float64)
     n = len(nodes)
@@ -247,11 +247,11 @@ def resampled_sais(phis, transforms, level: int) -> jax.Array:
 def read_sai_folder(folder: str | os.PathLike) -> tuple[list[tuple[str, dict]],
                                                         list[LoadFailure]]:
     """Every ``NAME.sai.npz`` in ``folder`` (sorted by name) read and checked by
-    :func:`~fowljax.reconstruct.read_sai`: ``(name, sai)`` of the good ones and a
+    :func:`~fowljax.sai.reconstruct.read_sai`: ``(name, sai)`` of the good ones and a
     :class:`LoadFailure` for each unreadable one (skipped with a
     :class:`SkippedSpecimenWarning`). A missing folder, a folder without SAI files, one where
     no file is readable, or SAIs on different domes is a :class:`CohortError`."""
-    from .reconstruct import read_sai
+    from .sai.reconstruct import read_sai
 
     root = Path(folder)
     if not root.is_dir():

@@ -54,6 +54,12 @@ class Mesh:
     def n_triangles(self) -> int:
         return int(self.triangles.shape[0])
 
+    def to_trimesh(self):
+        """The mesh as a ``trimesh.Trimesh`` (no processing: the same vertices and faces)."""
+        import trimesh
+
+        return trimesh.Trimesh(self.vertices, self.triangles, process=False)
+
     def transformed(self, rotation: np.ndarray, translation: np.ndarray) -> "Mesh":
         """The mesh with every vertex x mapped to ``rotation @ x + translation``."""
         r = np.asarray(rotation, dtype=np.float64)

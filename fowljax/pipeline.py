@@ -538,7 +538,7 @@ def _stage_compare(ctx: _Context) -> None:
     and its UPGMA tree, the SAIs matched to the medoid as vectors through PCA and the
     thesis's centroid clustering, and every group's typical SAI reconstructed as a mesh."""
     from .compare import compare_sais
-    from .reconstruct import read_sai
+    from .sai.reconstruct import read_sai
 
     sai_store, store = ctx.store("sai"), ctx.store("compare")
     specimens = _analysis_meshes(ctx)

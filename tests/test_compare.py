@@ -123,7 +123,7 @@ def compared(sais, config, tmp_path_factory):
 
 
 def test_distances_are_the_pairwise_matches(sais, compared):
-    from fowljax.reconstruct import match_files
+    from fowljax.sai.reconstruct import match_files
 
     out, stdout = compared
     d = _read_distances(out / "distances.csv")
@@ -177,7 +177,7 @@ def test_trees_and_agreement_match_scipy_and_direct_formulas(compared):
 
 def test_node_distances_and_their_upgma_tree(sais, compared):
     from fowljax.compare import node_distances
-    from fowljax.reconstruct import match_all, read_sai
+    from fowljax.sai.reconstruct import match_all, read_sai
 
     out, stdout = compared
     d = _read_distances(out / "node_distances.csv")
@@ -205,7 +205,7 @@ def test_pca_of_the_sais_matched_to_the_medoid_matches_numpy(sais, compared):
     import jax
 
     from fowljax.core.match import resample_sai
-    from fowljax.reconstruct import match_files, read_sai
+    from fowljax.sai.reconstruct import match_files, read_sai
 
     resample = jax.jit(resample_sai, static_argnums=2)
     out, _ = compared
@@ -235,7 +235,7 @@ def test_pca_of_the_sais_matched_to_the_medoid_matches_numpy(sais, compared):
 def test_typical_shapes_are_meshes_at_the_members_mean_scale(sais, compared):
     from fowljax.core.dome import simplex_mesh
     from fowljax.io import load_mesh
-    from fowljax.reconstruct import read_sai
+    from fowljax.sai.reconstruct import read_sai
 
     out, stdout = compared
     summary = json.loads((out / "compare.json").read_text())
@@ -253,7 +253,7 @@ def test_typical_shapes_are_meshes_at_the_members_mean_scale(sais, compared):
 
 
 def test_a_corrupt_sai_is_skipped_and_reported(sais, config, tmp_path):
-    from fowljax.reconstruct import match_files
+    from fowljax.sai.reconstruct import match_files
 
     folder = tmp_path / "sais"
     folder.mkdir()

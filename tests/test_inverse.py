@@ -309,7 +309,7 @@ def test_sai_then_reconstruct_of_real_meshes_exits_0_within_one_percent(data_dir
     within 1 % RMS of the fit (after the similarity the angles leave free; measured 0.5 %)."""
     from fowljax.cli import main
     from fowljax.io import load_mesh
-    from fowljax.reconstruct import read_sai
+    from fowljax.sai.reconstruct import read_sai
 
     meshes = {"libigl_bunny": data_dir / "meshes" / "libigl_bunny.off",
               "G.FortisA": data_dir / "finch-skulls" / "G.FortisA.stl"}

@@ -175,7 +175,7 @@ def test_interpolation_ends_are_the_inputs_and_the_middle_their_mean(synthetic):
 def test_interpolation_in_the_nearer_end_s_frame_ends_at_both_inputs(synthetic):
     # Beyond eq. 4.11 (which blends in A's node order, so its s = 1 end is B resampled):
     # s <= 1/2 in A's node order, beyond it in B's, so both ends are the inputs exactly.
-    from fowljax.reconstruct import interpolate
+    from fowljax.sai.reconstruct import interpolate
 
     fits, _ = synthetic
     a, b = fits["bunny"].phi, fits["max"].phi
@@ -191,7 +191,7 @@ def test_interpolation_in_the_nearer_end_s_frame_ends_at_both_inputs(synthetic):
 
 
 def test_match_all_is_symmetric_and_equals_pairwise_matches(synthetic):
-    from fowljax.reconstruct import match_all
+    from fowljax.sai.reconstruct import match_all
 
     fits, _ = synthetic
     phis = np.stack([fits[k].phi for k in ("bunny", "rotated", "max")])
@@ -205,7 +205,7 @@ def test_match_all_is_symmetric_and_equals_pairwise_matches(synthetic):
 
 def test_host_stages_on_sai_files(synthetic, tmp_path):
     from fowljax.io import load_mesh
-    from fowljax.reconstruct import interpolate_files, match_files, reconstruct_file
+    from fowljax.sai.reconstruct import interpolate_files, match_files, reconstruct_file
     from fowljax.sai import write_sai_outputs
 
     fits, r = synthetic

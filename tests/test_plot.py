@@ -84,7 +84,7 @@ import numpy as np
 import matplotlib
 from fowljax.cluster import cluster_features, write_cluster_outputs
 from fowljax.core.dome import simplex_mesh
-from fowljax.reconstruct import save_reconstruction
+from fowljax.sai.reconstruct import save_reconstruction
 from fowljax.tree import plot_dendrogram
 x = np.random.default_rng(0).normal(size=(8, 5))
 r = cluster_features([f"s{{i}}" for i in range(8)], x, groups=list("aabbccdd"),

@@ -180,7 +180,7 @@ def test_sai_exit_codes_say_whether_the_fits_converged(data_dir, tmp_path, capsy
 
 def test_sai_files_with_a_bad_scale_or_frame_are_refused(finches, tmp_path, capsys):
     from fowljax.io.saifile import save_sai
-    from fowljax.reconstruct import read_sai
+    from fowljax.sai.reconstruct import read_sai
 
     fit = fit_sais(finches[:1], dataclasses.replace(FAST, dome_level=2, max_steps=50,
                                                     regularise_steps=0))[0]

@@ -14,7 +14,7 @@ from fowljax.config import load_settings
 from fowljax.core.correspond import node_distance
 from fowljax.io import load_mesh
 from fowljax.mesh import Mesh
-from fowljax.reconstruct import match_fits
+from fowljax.sai.reconstruct import match_fits
 from fowljax.sai import fit_sais
 
 SETS = {"meshes": ["meshes/libigl_bunny.off", "meshes/libigl_decimated-max.obj",

@@ -21,16 +21,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .config import InverseSettings, load_settings
-from .core._results import RESULTS
-from .core.dome import cell_triangles, simplex_mesh
-from .core.interpolate import interpolate_sais
-from .core.inverse import inverse_map
-from .core.match import MIRROR, match_sais
-from .io import save_mesh
-from .errors import NonFiniteResultError
-from .io.saifile import SaiFileError, load_sai
-from .mesh import Mesh
+from ..config import InverseSettings, load_settings
+from ..core._results import RESULTS
+from ..core.dome import cell_triangles, simplex_mesh
+from ..core.interpolate import interpolate_sais
+from ..core.inverse import inverse_map
+from ..core.match import MIRROR, match_sais
+from ..io import save_mesh
+from ..errors import NonFiniteResultError
+from ..io.saifile import SaiFileError, load_sai
+from ..mesh import Mesh
 
 __all__ = ["Reconstruction", "read_sai", "reconstruct", "reconstruct_file", "match_files",
            "match_result", "match_fits", "match_all", "interpolate", "interpolate_files",
@@ -55,6 +55,10 @@ class Reconstruction:
     @property
     def converged(self) -> bool:
         return self.result == RESULTS.successful
+
+    def mesh(self) -> Mesh:
+        """The rebuilt surface: the nodes, each dome cell fanned into triangles."""
+        return Mesh(self.positions, cell_triangles(simplex_mesh(self.level).cells))
 
 
 def read_sai(path: str | os.PathLike) -> dict:
@@ -135,7 +139,7 @@ def save_reconstruction(positions: np.ndarray, level: int, path: str | os.PathLi
     """Write the nodes as a triangle mesh (the dome's cells fanned into triangles) to
     ``path`` (PLY or STL; PLY coloured by ``phi`` if given) and, with ``picture``, a PNG.
     Non-finite positions are never written (:class:`~fowljax.errors.NonFiniteResultError`)."""
-    from .sai import angle_colors
+    from .fit import angle_colors
 
     bad = int((~np.isfinite(np.asarray(positions, dtype=np.float64))).any(axis=-1).sum())
     if bad:
@@ -153,8 +157,8 @@ def save_reconstruction(positions: np.ndarray, level: int, path: str | os.PathLi
 def _picture(mesh: Mesh, path, title: str, colors) -> None:
     from matplotlib.figure import Figure
 
-    from .io.files import write_bytes_atomic
-    from .plot import draw_mesh
+    from ..io.files import write_bytes_atomic
+    from ..plot import draw_mesh
 
     face_colors = None if colors is None else colors[mesh.triangles].mean(axis=1) / 255.0
     fig = Figure(figsize=(8, 4))

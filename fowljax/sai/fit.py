@@ -30,15 +30,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .config import SaiSettings
-from .core._results import RESULTS
-from .core.deform import DeformParams, deform, regularise, stack_models
-from .core.dome import cell_triangles, simplex_mesh
-from .core.frame import Frame, canonical_frame, from_frame, mirror_nodes, proper_frame
-from .core.simplex import simplex_angles
-from .io import save_mesh
-from .io.saifile import load_sai, save_sai
-from .mesh import Mesh, face_areas, surface_samples
+from ..config import SaiSettings
+from ..core._results import RESULTS
+from ..core.deform import DeformParams, deform, regularise, stack_models
+from ..core.dome import cell_triangles, simplex_mesh
+from ..core.frame import Frame, canonical_frame, from_frame, mirror_nodes, proper_frame
+from ..core.simplex import simplex_angles
+from ..io import save_mesh
+from ..io.saifile import load_sai, save_sai
+from ..mesh import Mesh, face_areas, surface_samples
 
 __all__ = ["METHODS", "SUMMARY_COLUMNS", "SaiFit", "FitCoverage", "settings_method",
            "fit_sais", "fit_coverage", "write_sai_outputs", "angle_colors",
@@ -76,6 +76,10 @@ class SaiFit:
     seconds: float
     params: dict
     frame: Frame | None = None
+
+    def mesh(self) -> Mesh:
+        """The fitted surface: the nodes, each dome cell fanned into triangles."""
+        return Mesh(self.positions, cell_triangles(simplex_mesh(self.level).cells))
 
     @property
     def ok(self) -> bool:
@@ -392,7 +396,7 @@ def write_sai_outputs(fit: SaiFit, out_dir: str | Path, *, picture: bool = True)
 def _picture(fit: SaiFit, dome, faces, colors, path: Path) -> Path:
     from matplotlib.figure import Figure
 
-    from .plot import draw_mesh
+    from ..plot import draw_mesh
 
     face_colors = colors[faces].mean(axis=1) / 255.0
     fig = Figure(figsize=(8, 4))

@@ -1,0 +1,63 @@
+"""The Python API: mesh conversions, and docs/API.md run as written."""
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+import fowljax
+from fowljax.mesh import Mesh
+
+API_DOC = Path(__file__).resolve().parents[1] / "docs" / "API.md"
+
+
+def test_as_mesh_takes_trimesh_arrays_and_meshes():
+    box = trimesh.creation.box(extents=(2.0, 1.0, 0.5))
+    for given in (box, (box.vertices, box.faces), [box.vertices.tolist(), box.faces.tolist()]):
+        mesh = fowljax.as_mesh(given)
+        np.testing.assert_array_equal(mesh.vertices, box.vertices)
+        np.testing.assert_array_equal(mesh.triangles, box.faces)
+    assert fowljax.as_mesh(mesh) is mesh
+    back = mesh.to_trimesh()
+    assert back.is_watertight and back.volume == pytest.approx(1.0)
+    with pytest.raises(TypeError, match="not a mesh: str"):
+        fowljax.as_mesh("skull.ply")
+    with pytest.raises(ValueError, match="NaN|finite"):
+        fowljax.as_mesh((np.full((3, 3), np.nan), [[0, 1, 2]]))
+
+
+def test_the_api_is_exported_and_import_is_light():
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", "import sys, fowljax; "
+                          "print('jax' in sys.modules, sorted(fowljax.__all__))"],
+                         capture_output=True, text=True, check=True).stdout
+    assert out.startswith("False")
+    for name in ("fit_sai", "fit_sais", "match", "reconstruct", "profile", "as_mesh"):
+        assert name in out and callable(getattr(fowljax, name))
+    with pytest.raises(AttributeError, match="no attribute 'fit'"):
+        fowljax.fit  # noqa: B018
+
+
+def test_fit_sais_checks_its_names():
+    box = trimesh.creation.box()
+    with pytest.raises(ValueError, match="2 names for 1 meshes"):
+        fowljax.fit_sais([box], names=["a", "b"])
+
+
+@pytest.mark.slow
+def test_the_api_document_runs_as_written(data_dir, capsys, tmp_path, monkeypatch):
+    """Every ``python`` block of docs/API.md, in order, in one namespace (the blocks assert
+    what they print: a moved copy's match, the reconstruction, the profile)."""
+    monkeypatch.chdir(tmp_path)
+    blocks = re.findall(r"```python\n(.*?)```", API_DOC.read_text(), flags=re.S)
+    assert len(blocks) >= 3
+    namespace = {}
+    for block in blocks:
+        exec(compile(block, str(API_DOC), "exec"), namespace)
+    assert isinstance(namespace["skull"], Mesh)
+    assert fowljax.load_mesh(tmp_path / "G.FortisA.rec.ply").n_vertices == 1280
+    assert "converged (1280,)" in capsys.readouterr().out
