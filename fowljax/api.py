@@ -4,7 +4,9 @@ A mesh argument is anything :func:`as_mesh` takes: a :class:`~fowljax.mesh.Mesh`
 ``trimesh.Trimesh`` or a ``(vertices, faces)`` pair. Settings default to the shipped
 ``configs/thesis.toml`` (:func:`load_settings`). Results are the stages' own objects:
 :class:`~fowljax.sai.SaiFit`, :class:`Match`, :class:`~fowljax.sai.reconstruct.Reconstruction`,
-:class:`~fowljax.section.ProfileResult`.
+:class:`~fowljax.section.ProfileResult`. ``match``, ``reconstruct`` and ``profile`` work in
+float64 for the call alone (:func:`~fowljax.precision.in_float64`); the fits in float32
+unless the caller has JAX's 64-bit mode on (``[sai] precision``).
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from .config import Settings, load_settings
 from .io import load_mesh
 from .io import save_mesh as _save_mesh
 from .mesh import Mesh, mesh_from_arrays
+from .precision import in_float64
 
 __all__ = ["Match", "as_mesh", "load_mesh", "save_mesh", "load_settings", "fit_sai",
            "fit_sais", "match", "reconstruct", "profile"]
@@ -85,6 +88,7 @@ class Match:
     sphere_transform: np.ndarray
 
 
+@in_float64
 def match(a, b, *, mirror: bool = False) -> Match:
     """Match the SAIs of fits ``a`` and ``b`` (:func:`fit_sai`); ``mirror`` also tries B's
     mirror image."""
@@ -97,6 +101,7 @@ def match(a, b, *, mirror: bool = False) -> Match:
                  np.asarray(m["sphere_transform"]))
 
 
+@in_float64
 def reconstruct(fit, *, settings: Settings | None = None, method: str | None = None):
     """The shape rebuilt from the fit's simplex angles alone (inverse mapping, thesis
     4.3.5; the settings' ``[inverse]``), at the fit's size and in the mesh's pose: a
@@ -113,6 +118,7 @@ def reconstruct(fit, *, settings: Settings | None = None, method: str | None = N
     return rec
 
 
+@in_float64
 def profile(mesh, *, settings: Settings | None = None, name: str = "mesh"):
     """Cross-section analysis of one skull (thesis ch. 3; the settings' ``[section]``):
     the characteristic plane, the outer profile, the least-squares NURBS and the features

@@ -722,8 +722,13 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--groups and --group-by apply only with --specimens")
     if args.command == "scan" and (args.mesh is None) == (args.port is None):
         parser.error("scan needs MESH (virtual scanner) or --port URL (a real one)")
-    if not args.debug:
-        warnings.showwarning = _show_warning
+    with warnings.catch_warnings():  # the caller's warning display is restored afterwards
+        if not args.debug:
+            warnings.showwarning = _show_warning
+        return _run_command(args)
+
+
+def _run_command(args) -> int:
     try:
         if getattr(args, "output", None) is not None:
             _check_writable(args.output, folder=args.command in _FOLDER_OUTPUTS)

@@ -38,6 +38,7 @@ from .io import write_csv
 from .io.files import write_bytes_atomic
 from .mesh import mesh_info
 from .phantom import builtin_cohort, load_cohort_spec
+from .precision import in_float64
 from .progress import Progress
 from .store import Store, code_fingerprint, content_key, package_versions
 from .units import Units, median_units
@@ -128,6 +129,7 @@ class _Context:
         return Progress(stage, total, mode=self.progress)
 
 
+@in_float64  # Jacobi, NURBS, ICP in float64; the SAI fits keep float32
 def run(settings: Settings, out_dir: str | os.PathLike = "results", *,
         specimens: str | os.PathLike | None = None, groups_csv: str | os.PathLike | None = None,
         group_by: str | None = None, seed: int | None = None,
@@ -150,9 +152,6 @@ def run(settings: Settings, out_dir: str | os.PathLike = "results", *,
     unknown = sorted(set(stages) - set(STAGES)) + sorted(set(redo) - set(STAGES))
     if unknown:
         raise StageError(f"unknown stage {unknown[0]!r}; stages: {', '.join(STAGES)}")
-    import jax
-
-    jax.config.update("jax_enable_x64", True)  # Jacobi, NURBS, ICP; SAI fits keep float32
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if scan is None:

@@ -42,6 +42,22 @@ def test_the_api_is_exported_and_import_is_light():
         fowljax.fit  # noqa: B018
 
 
+def test_calls_work_in_float64_and_leave_the_process_in_float32(data_dir):
+    """In a process in JAX's default 32-bit mode, ``profile`` computes in float64 and the
+    mode is 32-bit again afterwards."""
+    import subprocess
+    import sys
+
+    script = f"""
+import jax, fowljax
+prof = fowljax.profile(fowljax.load_mesh(r"{data_dir / 'finch-skulls' / 'G.FortisA.stl'}"))
+print(prof.ok, prof.curvatures.dtype, prof.fit_rms < 0.05, jax.config.jax_enable_x64)
+"""
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["True", "float64", "True", "False"]
+
+
 def test_fit_sais_checks_its_names():
     box = trimesh.creation.box()
     with pytest.raises(ValueError, match="2 names for 1 meshes"):

@@ -36,6 +36,22 @@ def test_info_reports_real_mesh_facts(data_dir, capsys):
     assert "genus                2" in out and "watertight           yes" in out
 
 
+def test_main_shows_warnings_its_way_and_restores_the_callers(tmp_path, capsys):
+    """A repaired mesh's warning is one ``fowljax: warning:`` line during the command; the
+    caller's ``warnings.showwarning`` is back afterwards."""
+    import warnings
+
+    box = trimesh.creation.box()
+    faces = np.vstack([box.faces, box.faces[:1]])          # a duplicate face: repaired
+    path = tmp_path / "dup.ply"
+    trimesh.Trimesh(box.vertices, faces, process=False).export(path)
+    before = warnings.showwarning
+    assert main(["info", str(path)]) == 0
+    assert warnings.showwarning is before
+    err = capsys.readouterr().err
+    assert err.startswith("fowljax: warning:") and "duplicate" in err
+
+
 def test_bad_file_is_one_line_exit_1_and_the_good_ones_still_print(data_dir, tmp_path):
     good = data_dir / "finch-skulls" / "G.FortisA.stl"
     bad = tmp_path / "cut.stl"
