@@ -301,7 +301,9 @@ def _fmt(x) -> str:
 
 def write_cluster_outputs(result: ClusterResult, out_dir: str | os.PathLike, *,
                           title: str | None = None, figures: bool = True) -> list[Path]:
-    """Write ``pca.csv`` (component, eigenvalue, proportion, cumulative), ``scores.csv``,
+    """Write ``pca.csv`` (component, eigenvalue, proportion, cumulative), ``loadings.csv``
+    (each feature's weight in each component: the eigenvectors, one row per feature),
+    ``scores.csv``,
     ``weighted_scores.csv``, ``variance.csv``, ``distances.csv``, ``agreement.csv``,
     ``tree.nwk`` and, with ``figures``, ``dendrogram.png``, ``eigenvectors.png`` (PC1-PC3
     loadings against feature index, Fig. 3.8/3.9/3.12/3.13) and ``scatter.png`` (PC1-PC2 by
@@ -320,6 +322,13 @@ def write_cluster_outputs(result: ClusterResult, out_dir: str | os.PathLike, *,
                 for j in range(q)]
         paths.append(out / "pca.csv")
         write_csv(paths[-1], rows, ["component", "eigenvalue", "proportion", "cumulative"])
+
+    if r.components is not None:
+        features = r.feature_names or tuple(str(i + 1) for i in range(len(r.components)))
+        rows = [{"feature": f, **{c: repr(float(x)) for c, x in zip(pcs, row)}}
+                for f, row in zip(features, r.components)]
+        paths.append(out / "loadings.csv")
+        write_csv(paths[-1], rows, ["feature"] + pcs)
 
     def per_specimen(path, matrix):
         cols = ["name"] + (["group"] if r.groups is not None else []) + pcs

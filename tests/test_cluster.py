@@ -222,8 +222,8 @@ def test_outputs_and_files_end_to_end(tmp_path):
     result, paths = cluster_files(out, features_csv=tmp_path / "features.csv",
                                   groups_csv=tmp_path / "groups.csv", title="test",
                                   **{**OPTIONS, "n_components": 3, "bootstrap_replicates": 100})
-    expected = {"pca.csv", "scores.csv", "weighted_scores.csv", "variance.csv", "distances.csv",
-                "agreement.csv", "clusters.csv", "tree.nwk", "dendrogram.png",
+    expected = {"pca.csv", "loadings.csv", "scores.csv", "weighted_scores.csv", "variance.csv",
+                "distances.csv", "agreement.csv", "clusters.csv", "tree.nwk", "dendrogram.png",
                 "eigenvectors.png", "scatter.png"}
     assert {p.name for p in paths} == expected
     assert all((out / f).stat().st_size > 0 for f in expected)
@@ -304,3 +304,21 @@ def test_option_errors_are_fowljax_errors():
     with pytest.raises(TableError, match="symmetric"):
         cluster_features(names, distances=np.triu(np.ones((12, 12)), 1), **OPTIONS)
     assert issubclass(TableError, FowljaxError)
+
+
+def test_loadings_are_the_principal_axes_of_the_centred_features(tmp_path):
+    """``loadings.csv``: one row per feature, the components' unit eigenvectors, equal (up
+    to sign) to numpy's right singular vectors of the centred table."""
+    rng = np.random.default_rng(4)
+    x = rng.normal(size=(12, 6)) * np.array([5.0, 3.0, 2.0, 1.0, 0.5, 0.2])
+    names = [f"s{i}" for i in range(12)]
+    r = cluster_features(names, x, n_components=3, linkage="centroid",
+                         bootstrap_replicates=0, jacobi_tolerance=1e-14, jacobi_max_sweeps=60,
+                         feature_names=[f"h{j}" for j in range(6)])
+    write_cluster_outputs(r, tmp_path, figures=False)
+    with open(tmp_path / "loadings.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [row["feature"] for row in rows] == [f"h{j}" for j in range(6)]
+    loadings = np.array([[float(row[f"PC{k + 1}"]) for k in range(3)] for row in rows])
+    vt = np.linalg.svd(x - x.mean(axis=0), full_matrices=False)[2][:3].T
+    np.testing.assert_allclose(np.abs(loadings.T @ vt), np.eye(3), atol=1e-9)
