@@ -43,6 +43,7 @@ from .core.linkage import linkage as agglomerate
 from .core.pca import pca, variance_decomposition
 from .errors import FowljaxError, FowljaxWarning
 from .io import write_bytes_atomic, write_csv
+from .io.landmarks import read_tps
 from .tree import (Tree, adjusted_rand_index, cut_tree, figure_png, nearest_neighbour_accuracy,
                    newick, plot_dendrogram, tree_from_linkage, tree_from_nj, with_support)
 
@@ -512,7 +513,12 @@ def cluster_files(out_dir: str | os.PathLike, *, features_csv=None, scores_csv=N
     if (scores_csv is None) != (proportions is None):
         raise TableError("--scores needs --proportions (and --proportions needs --scores)")
     inputs = {}
-    if features_csv is not None:
+    if features_csv is not None and Path(features_csv).suffix.lower() == ".tps":
+        names, landmarks = read_tps(features_csv)  # each specimen's coordinates, flattened
+        axes = "xyz"[:landmarks.shape[2]]
+        columns = [f"{c}{j + 1}" for j in range(landmarks.shape[1]) for c in axes]
+        inputs = dict(features=landmarks.reshape(len(names), -1), feature_names=columns)
+    elif features_csv is not None:
         names, columns, x = read_table_csv(features_csv, what="features")
         inputs = dict(features=x, feature_names=columns)
     elif scores_csv is not None:

@@ -44,6 +44,7 @@ from .core._results import RESULTS
 from .core.frame import canonical_frame, canonical_order, proper_frame, to_frame
 from .errors import FowljaxError
 from .io.files import write_bytes_atomic, write_csv
+from .io.landmarks import write_tps
 from .mesh import Mesh, face_areas, surface_samples
 from .units import Units, extent_of, median_units
 
@@ -392,8 +393,10 @@ class ProfileResult:
     that step failed); the fitted NURBS (``control`` (n+1, 2) in the line frame,
     ``weights``, ``knots``, ``fit_rms`` in mesh units, ``fit_result``); the features
     (``heights``, ``size_free_heights``, ``curvatures`` in radians, ``semilandmarks``
-    (K, 2) after generalized Procrustes superimposition across the batch, ``centroid_size``
-    of the raw semilandmarks). ``reason`` says why a failed specimen has no features."""
+    (K, 2) after generalized Procrustes superimposition across the batch,
+    ``raw_semilandmarks`` (K, 2) before it, in the line frame and the mesh's units,
+    ``centroid_size`` of the raw ones). ``reason`` says why a failed specimen has no
+    features."""
 
     name: str
     plane: CharacteristicPlane | None = None
@@ -407,6 +410,7 @@ class ProfileResult:
     size_free_heights: np.ndarray | None = None
     curvatures: np.ndarray | None = None
     semilandmarks: np.ndarray | None = None
+    raw_semilandmarks: np.ndarray | None = None
     centroid_size: float = float("nan")
     reason: str = ""
     seconds: float = 0.0
@@ -552,6 +556,7 @@ def profile_specimens(specimens: list[tuple[str, Mesh]], settings: SectionSettin
             size_free_heights=np.asarray(feats.size_free_heights[row]),
             curvatures=np.asarray(feats.curvatures[row]),
             semilandmarks=np.asarray(gpa.aligned[row]),
+            raw_semilandmarks=np.asarray(feats.semilandmarks[row]),
             centroid_size=float(gpa.centroid_size[row]))
     return results
 
@@ -618,7 +623,9 @@ def write_profile_outputs(results: list[ProfileResult], out_dir: str | Path, *,
                           units: Units | None = None) -> list[Path]:
     """Write the stage's tables into ``out_dir``: ``heights.csv``, ``curvatures.csv``,
     ``size_free_heights.csv``, ``semilandmarks.csv`` (rows = specimens with features, first
-    column ``name``), ``planes.csv`` (every specimen: plane rule, scores, orientation, fit,
+    column ``name``), the semilandmarks as TPS files (``semilandmarks_mm.tps`` raw, in the
+    data's units, and ``semilandmarks_aligned.tps``) with ``centroid_sizes.csv``,
+    ``planes.csv`` (every specimen: plane rule, scores, orientation, fit,
     failure reason), and per specimen ``NAME.profile.csv`` (profile points ``t, h`` and
     ``x, y, z`` in the mesh frame), ``NAME.control.csv`` (NURBS control points and weights),
     ``NAME.knots.csv`` and, with ``pictures``, ``NAME.profile.png``. Lengths are in the
@@ -637,6 +644,17 @@ def write_profile_outputs(results: list[ProfileResult], out_dir: str | Path, *,
         rows, cols = _feature_rows(results, attr, prefix, suffix)
         write_csv(out / fname, rows, cols)
         paths.append(out / fname)
+    ok = [r for r in results if r.ok]
+    if ok:  # landmarks for geomorph / MorphoJ: raw (in the data's units) and superimposed
+        names = [r.name for r in ok]
+        paths.append(write_tps(out / f"semilandmarks_{u}.tps", names,
+                               [r.raw_semilandmarks for r in ok]))
+        paths.append(write_tps(out / "semilandmarks_aligned.tps", names,
+                               [r.semilandmarks for r in ok]))
+        write_csv(out / "centroid_sizes.csv",
+                  [{"name": r.name, f"centroid_size_{u}": f"{r.centroid_size:.10g}"} for r in ok],
+                  ["name", f"centroid_size_{u}"])
+        paths.append(out / "centroid_sizes.csv")
     write_csv(out / "planes.csv", [_plane_row(r, u) for r in results], _plane_fields(u))
     paths.append(out / "planes.csv")
     for r in results:

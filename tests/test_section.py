@@ -10,9 +10,10 @@ import trimesh
 from helpers import adjusted_rand_index, random_rotation
 
 
-from fowljax.cluster import cluster_features, cluster_options
+from fowljax.cluster import cluster_features, cluster_files, cluster_options
 from fowljax.config import load_settings
 from fowljax.io import load_mesh
+from fowljax.io.landmarks import read_tps
 from fowljax.mesh import Mesh
 from fowljax.phantom import load_cohort_spec, phantom_skull, sample_skulls
 from fowljax.section import (
@@ -256,6 +257,22 @@ def test_outputs(batch, tmp_path):
         row = next(csv.DictReader(f))
     np.testing.assert_allclose([float(row[f"h{j + 1}_mm"]) for j in range(100)], ok[0].heights,
                                rtol=1e-9)
+    # The semilandmarks as TPS (raw in mm, and superimposed), read back; centroid sizes of
+    # the raw ones recomputed here; the TPS file clusters as the CSV table does.
+    names, aligned = read_tps(tmp_path / "semilandmarks_aligned.tps")
+    assert names == [r.name for r in ok]
+    np.testing.assert_allclose(aligned, [r.semilandmarks for r in ok], rtol=1e-8, atol=1e-12)
+    _, raw = read_tps(tmp_path / "semilandmarks_mm.tps")
+    sizes = np.sqrt(((raw - raw.mean(axis=1, keepdims=True)) ** 2).sum(axis=(1, 2)))
+    with open(tmp_path / "centroid_sizes.csv") as f:
+        table = [float(row["centroid_size_mm"]) for row in csv.DictReader(f)]
+    np.testing.assert_allclose(table, sizes, rtol=1e-8)
+    options = {**cluster_options(SETTINGS), "n_components": 2, "bootstrap_replicates": 0}
+    tps = tmp_path / "semilandmarks_aligned.tps"
+    by_tps, _ = cluster_files(tmp_path / "c1", features_csv=tps, **options)
+    by_csv, _ = cluster_files(tmp_path / "c2", features_csv=tmp_path / "semilandmarks.csv",
+                              **options)
+    np.testing.assert_allclose(by_tps.proportions, by_csv.proportions, rtol=1e-6)
     with open(tmp_path / "planes.csv") as f:
         planes = {row["name"]: row for row in csv.DictReader(f)}
     assert planes["two_spheres"]["ok"] == "0"
