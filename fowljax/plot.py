@@ -19,8 +19,8 @@ __all__ = ["VIEWS", "draw_mesh", "render_mesh", "view_axes"]
 VIEWS = {"lateral": (0.0, -90.0), "dorsal": (90.0, -90.0), "frontal": (0.0, 0.0),
          "oblique": (25.0, -60.0)}
 
-# Candidate pixels tested at once (bounds the memory of the rasteriser).
-_CHUNK = 1 << 22
+# Face rows rasterised at once (bounds the memory of the rasteriser).
+_CHUNK_ROWS = 1 << 18
 
 
 def view_axes(view: str | tuple[float, float]) -> np.ndarray:
@@ -90,7 +90,7 @@ def _visible_faces(x: np.ndarray, y: np.ndarray, depth: np.ndarray, n: int) -> n
     start = 0
     while start < len(rows):
         done = int(ends[start - 1]) if start else 0
-        stop = max(int(np.searchsorted(ends, done + _CHUNK // 16, side="right")), start + 1)
+        stop = max(int(np.searchsorted(ends, done + _CHUNK_ROWS, side="right")), start + 1)
         k = rows[start:stop]
         face = np.repeat(np.arange(start, stop), k)
         row = top[face] + np.arange(int(k.sum())) - np.repeat(ends[start:stop] - k - done, k)

@@ -75,6 +75,7 @@ def test_the_nearer_face_wins_whatever_the_order():
 def test_pictures_leave_the_callers_matplotlib_alone(tmp_path):
     """Under a caller's backend (here pdf), the cluster stage's figures, a dendrogram and a
     mesh picture are drawn without switching it and without importing pyplot."""
+    import os
     import subprocess
     import sys
 
@@ -97,7 +98,7 @@ save_reconstruction(simplex_mesh(2).sphere, 2, r"{tmp_path / 'rec.ply'}",
 print(matplotlib.get_backend(), "matplotlib.pyplot" in sys.modules)
 """
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                         env={**__import__("os").environ, "MPLBACKEND": "pdf"})
+                         env={**os.environ, "MPLBACKEND": "pdf"})
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.split() == ["pdf", "False"]
     for name in ("dendrogram.png", "eigenvectors.png", "scatter.png", "rec.png"):

@@ -1,8 +1,8 @@
 """Landmark files in the TPS layout of tpsDig, MorphoJ and geomorph's ``readland.tps``.
 
 One block per specimen: ``LM=K``, then K lines of coordinates (2 or 3 numbers each), then
-``ID=name``; lines with other ``KEY=value`` tags (``IMAGE=``, ``SCALE=``, ``COMMENT=``) are
-kept apart and ignored on reading. Coordinates are written with 10 significant digits.
+``ID=name``; other ``KEY=value`` lines (``IMAGE=``, ``SCALE=``, ``COMMENT=``) are ignored
+on reading. Coordinates are written with 10 significant digits.
 """
 
 from __future__ import annotations

@@ -5,7 +5,8 @@ inverse mapping, matching, interpolation)."""
 from .fit import (METHODS as METHODS, SUMMARY_COLUMNS as SUMMARY_COLUMNS,
                   FitCoverage as FitCoverage, SaiFit as SaiFit, angle_colors as angle_colors,
                   convergence_picture as convergence_picture, fit_coverage as fit_coverage,
-                  fit_sais as fit_sais, settings_method as settings_method,
+                  fit_sais as fit_sais, node_mesh as node_mesh,
+                  settings_method as settings_method,
                   write_sai_outputs as write_sai_outputs)
 from .reconstruct import (FRAMES as FRAMES, Reconstruction as Reconstruction,
                           interpolate as interpolate, interpolate_files as interpolate_files,

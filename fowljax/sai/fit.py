@@ -41,7 +41,7 @@ from ..io.saifile import load_sai, save_sai
 from ..mesh import Mesh, face_areas, surface_samples
 
 __all__ = ["METHODS", "SUMMARY_COLUMNS", "SaiFit", "FitCoverage", "settings_method",
-           "fit_sais", "fit_coverage", "write_sai_outputs", "angle_colors",
+           "fit_sais", "fit_coverage", "node_mesh", "write_sai_outputs", "angle_colors",
            "convergence_picture"]
 
 # The columns of sai.csv (SaiFit.summary).
@@ -78,8 +78,8 @@ class SaiFit:
     frame: Frame | None = None
 
     def mesh(self) -> Mesh:
-        """The fitted surface: the nodes, each dome cell fanned into triangles."""
-        return Mesh(self.positions, cell_triangles(simplex_mesh(self.level).cells))
+        """The fitted surface (:func:`node_mesh`)."""
+        return node_mesh(self.positions, self.level)
 
     @property
     def ok(self) -> bool:
@@ -324,6 +324,13 @@ class FitCoverage:
     fit_extent: np.ndarray
     model_extent: np.ndarray
     scale: float
+
+
+def node_mesh(positions: np.ndarray, level: int) -> Mesh:
+    """Nodes of the level-``level`` simplex mesh as a triangle mesh: each dome cell fanned
+    into triangles (:func:`~fowljax.core.dome.cell_triangles`)."""
+    return Mesh(np.asarray(positions, dtype=np.float64),
+                cell_triangles(simplex_mesh(level).cells))
 
 
 def fit_coverage(fit_positions: np.ndarray, fit_triangles: np.ndarray,

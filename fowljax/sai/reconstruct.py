@@ -23,7 +23,7 @@ import numpy as np
 
 from ..config import InverseSettings, load_settings
 from ..core._results import RESULTS
-from ..core.dome import cell_triangles, simplex_mesh
+from ..core.dome import simplex_mesh
 from ..core.interpolate import interpolate_sais
 from ..core.inverse import inverse_map
 from ..core.match import MIRROR, match_sais
@@ -31,6 +31,7 @@ from ..io import save_mesh
 from ..errors import NonFiniteResultError
 from ..io.saifile import SaiFileError, load_sai
 from ..mesh import Mesh
+from .fit import angle_colors, node_mesh
 
 __all__ = ["Reconstruction", "read_sai", "reconstruct", "reconstruct_file", "match_files",
            "match_result", "match_fits", "match_all", "interpolate", "interpolate_files",
@@ -57,8 +58,8 @@ class Reconstruction:
         return self.result == RESULTS.successful
 
     def mesh(self) -> Mesh:
-        """The rebuilt surface: the nodes, each dome cell fanned into triangles."""
-        return Mesh(self.positions, cell_triangles(simplex_mesh(self.level).cells))
+        """The rebuilt surface (:func:`~fowljax.sai.fit.node_mesh`)."""
+        return node_mesh(self.positions, self.level)
 
 
 def read_sai(path: str | os.PathLike) -> dict:
@@ -139,14 +140,11 @@ def save_reconstruction(positions: np.ndarray, level: int, path: str | os.PathLi
     """Write the nodes as a triangle mesh (the dome's cells fanned into triangles) to
     ``path`` (PLY or STL; PLY coloured by ``phi`` if given) and, with ``picture``, a PNG.
     Non-finite positions are never written (:class:`~fowljax.errors.NonFiniteResultError`)."""
-    from .fit import angle_colors
-
     bad = int((~np.isfinite(np.asarray(positions, dtype=np.float64))).any(axis=-1).sum())
     if bad:
         raise NonFiniteResultError(f"{path}: not written: {bad} reconstructed nodes are not "
                                    "finite")
-    faces = cell_triangles(simplex_mesh(level).cells)
-    mesh = Mesh(np.asarray(positions, dtype=np.float64), faces)
+    mesh = node_mesh(positions, level)
     colors = None if phi is None or Path(path).suffix.lower() != ".ply" else angle_colors(phi)
     save_mesh(mesh, path, vertex_colors=colors)
     if picture is not None:
