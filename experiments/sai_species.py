@@ -10,7 +10,9 @@ its UPGMA and Ward trees cut at k = 5 against the species):
 - ``sai_smoothed``: the same at the matched rotation, averaged over the SAI smoothed by
   0, 4, 16 and 64 rounds (multi-scale SAIs);
 - ``sai_pca``: every SAI resampled in the medoid's node order, PCA (90 % of the variance),
-  Euclidean distance between the scores (the main job's ``vectors``);
+  Euclidean distance between the scores (the thesis's vectors);
+- ``sai_pca_mean``: the same with the SAIs smoothed and their rotations refined to their
+  own mean (the main job's ``vectors``, :func:`fowljax.compare.matched_vectors`);
 - ``nodes_form`` / ``nodes_shape``: the dense correspondence the match gives (node m of A
   with B's fitted surface at T s_m, and back), Procrustes distance of the fitted node
   positions (:func:`fowljax.core.correspond.node_distance`: ``form`` the RMS after the best
@@ -45,7 +47,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from fowljax.compare import node_distances, resampled_sais
+from fowljax.compare import matched_vectors, node_distances, resampled_sais
 from fowljax.config import data_dir, load_settings
 from fowljax.core.correspond import matched_nodes
 from fowljax.core.dome import simplex_mesh
@@ -133,9 +135,10 @@ def smoothed_distances(phis, trans, level: int, rounds=(0, 4, 16, 64)):
     return d + d.T
 
 
-def pca_distances(phis, trans, medoid: int, level: int, variance: float = 0.9):
-    """Euclidean distances of the PCA scores (``variance`` kept) of the matched SAIs."""
-    x = np.asarray(resampled_sais(jnp.asarray(phis), jnp.asarray(trans[medoid]), level))
+def pca_distances(phis, trans, medoid: int, level: int, variance: float = 0.9, **vectors):
+    """Euclidean distances of the PCA scores (``variance`` kept) of the matched SAIs
+    (:func:`fowljax.compare.matched_vectors` with ``vectors``)."""
+    x = matched_vectors(phis, trans[medoid], level, **vectors)[1]
     x = x - x.mean(0)
     u, s, _ = np.linalg.svd(x, full_matrices=False)
     k = int(np.searchsorted(np.cumsum(s ** 2) / (s ** 2).sum(), variance)) + 1
@@ -213,7 +216,9 @@ def main() -> None:
     methods = {
         "sai": dist,
         "sai_smoothed": smoothed_distances(phis, trans, args.level),
-        "sai_pca": pca_distances(phis, trans, medoid, args.level),
+        "sai_pca": pca_distances(phis, trans, medoid, args.level, reference="medoid",
+                                 smoothing=0),
+        "sai_pca_mean": pca_distances(phis, trans, medoid, args.level),
         "nodes_shape": node_distances(nodes, trans, args.level, size=False),
         "nodes_form": node_distances(nodes * scale[:, None, None], trans, args.level),
         "nodes_gpa": gpa_distances(nodes, trans, medoid, args.level),

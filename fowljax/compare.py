@@ -10,6 +10,8 @@ From the SAIs of n specimens on one dome (:func:`compare_sais`):
 - every SAI matched to the medoid (least summed distance) and resampled in its node order,
   the vectors through PCA and the thesis's centroid clustering into ``vectors/``
   (:func:`~fowljax.cluster.cluster_features`, the cross-section work's code and tables);
+  beyond the thesis, by default the SAIs are smoothed and their rotations refined to their
+  own mean first (:func:`matched_vectors`);
 - beyond the thesis, the fitted nodes each match pairs up compared by their Procrustes
   distance (:func:`~fowljax.core.correspond.node_distance`: the form distance, relative
   size kept, or with ``node_size = false`` the shape distance), written as
@@ -36,6 +38,7 @@ from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from .cluster import ClusterResult, cluster_features, cluster_options, groups_for
@@ -44,12 +47,14 @@ from .cohort import LoadFailure, read_groups_csv
 from .config import CompareSettings, InverseSettings, SectionSettings, load_settings
 from .core._results import RESULTS
 from .core.correspond import node_distance
-from .core.match import resample_sai
+from .core.dome import simplex_mesh
+from .core.match import align_to_mean, resample_sai, smooth_sai
 from .errors import CohortError, SkippedSpecimenWarning
 from .io import write_bytes_atomic, write_csv
 from .io.saifile import SaiFileError
 
-__all__ = ["SAI_SUFFIX", "CompareResult", "compare_sais", "node_distances", "resampled_sais",
+__all__ = ["SAI_SUFFIX", "CompareResult", "compare_sais", "matched_vectors", "node_distances",
+           "resampled_sais",
            "read_sai_folder",
            "groups_of_sais", "compare_folder"]
 
@@ -60,13 +65,15 @@ SAI_SUFFIX = ".sai.npz"
 class CompareResult:
     """What :func:`compare_sais` found: ``names``, ``groups``, the dome ``level``,
     ``distances`` (n, n) and ``transforms`` (n, n, 3, 3; T[i, j] maps i's sphere to j's),
-    the ``medoid`` index, ``matched`` (n, nodes) SAIs in the medoid's node order,
-    ``node_distances`` (n, n), the three clusterings ``by_distance`` (UPGMA of the
-    distances), ``by_vector`` (PCA and the settings' linkage of ``matched``) and
-    ``by_nodes`` (the node distances' tree), ``tree`` the name of the one the settings
+    the ``medoid`` index, ``matched`` (n, nodes) SAIs in the medoid's node order (at the
+    rotations of :func:`matched_vectors`), ``node_distances`` (n, n), the three clusterings
+    ``by_distance`` (UPGMA of the distances), ``by_vector`` (PCA and the settings' linkage
+    of the vectors of :func:`matched_vectors`) and ``by_nodes`` (the node distances' tree),
+    ``tree`` the name of the one the settings
     lead with (``"distances"``, ``"vectors"`` or ``"nodes"``), ``typical`` (group ->
     members, result, steps, phi_rms;
-    empty when skipped), ``mirror``, the ``files`` written and the input files ``skipped``."""
+    empty when skipped), ``mirror``, the ``files`` written, ``vectors`` (how the vectors
+    were aligned) and the input files ``skipped``."""
 
     names: tuple[str, ...]
     groups: tuple[str, ...]
@@ -83,6 +90,7 @@ class CompareResult:
     typical: dict
     mirror: bool
     files: list[Path]
+    vectors: dict = dataclasses.field(default_factory=dict)
     skipped: tuple[LoadFailure, ...] = ()
     unconverged: tuple[str, ...] = ()
 
@@ -111,7 +119,8 @@ class CompareResult:
                 "trees": {name: {"linkage": r.linkage, "ari": r.ari,
                                  "loo_accuracy": r.loo_accuracy}
                           for name, r in self.trees.items()},
-                "medoid": self.names[self.medoid], "typical": self.typical,
+                "medoid": self.names[self.medoid], "vectors": self.vectors,
+                "typical": self.typical,
                 "flagged": list(self.flagged)}
 
 
@@ -163,8 +172,11 @@ def compare_sais(sais: Sequence[tuple[str, Mapping]], groups: Sequence[str],
     files += write_cluster_outputs(by_distance, out / "distances",
                                    title="SAI distances (UPGMA)")
     medoid = int(np.argmin(dist.sum(axis=1)))
-    matched = np.asarray(resampled_sais(phis, trans[medoid], level))
-    by_vector = cluster_features(names, matched, groups=groups, **options)
+    to_vectors, vectors, vector_info = matched_vectors(
+        phis, trans[medoid], level, reference=compare.vector_reference,
+        smoothing=compare.vector_smoothing)
+    matched = np.asarray(resampled_sais(phis, to_vectors, level))
+    by_vector = cluster_features(names, vectors, groups=groups, **options)
     files += write_cluster_outputs(by_vector, out / "vectors",
                                    title=f"matched SAIs ({by_vector.linkage})")
     nodes = np.stack([(np.asarray(s["positions"], np.float64) - s["frame_centre"])
@@ -200,7 +212,37 @@ def compare_sais(sais: Sequence[tuple[str, Mapping]], groups: Sequence[str],
                         if int(sai["result"]) != int(RESULTS.successful))
     return CompareResult(tuple(names), tuple(groups), level, dist, trans, medoid, matched,
                          node_dist, by_distance, by_vector, by_nodes, compare.tree, shapes,
-                         bool(mirror), files, unconverged=unconverged)
+                         bool(mirror), files, vector_info, unconverged=unconverged)
+
+
+def matched_vectors(phis, to_medoid, level: int, *, reference: str = "mean",
+                    smoothing: int = 4) -> tuple[np.ndarray, np.ndarray, dict]:
+    """The SAI vectors of the ``vectors`` tree (thesis 4.5): every SAI ``phis[i]`` read in
+    one node order. ``to_medoid`` (n, 3, 3): each SAI's matched transform from the medoid's
+    sphere. ``reference``: ``"medoid"`` (the thesis's: resampled at ``to_medoid``) or
+    ``"mean"`` (beyond the thesis: the rotations refined to the SAIs' own mean,
+    :func:`~fowljax.core.match.align_to_mean`); each SAI smoothed by ``smoothing`` rounds of
+    :func:`~fowljax.core.match.smooth_sai` first. Returns the transforms (n, 3, 3), the
+    vectors (n, nodes) and a summary (``reference``, ``smoothing``, ``steps``,
+    ``result``)."""
+    phis = np.asarray(phis, np.float64)
+    info = {"reference": reference, "smoothing": int(smoothing)}
+    if reference == "mean":
+        sol = align_to_mean(phis, to_medoid, level, smoothing=int(smoothing))
+        transforms = np.asarray(sol.transforms)
+        info.update(steps=int(sol.steps), result=RESULTS(int(sol.result)).name)
+    elif reference == "medoid":
+        transforms = np.asarray(to_medoid, np.float64)
+    else:
+        raise ValueError(f"reference must be 'medoid' or 'mean', got {reference!r}")
+    smoothed = _smoothed_sais(phis, level, int(smoothing))
+    return transforms, np.asarray(resampled_sais(smoothed, transforms, level)), info
+
+
+@functools.partial(jax.jit, static_argnums=(1, 2))
+def _smoothed_sais(phis, level: int, rounds: int) -> jax.Array:
+    neighbours = jnp.asarray(simplex_mesh(level).neighbours)
+    return jax.vmap(smooth_sai, (0, None, None))(phis, neighbours, rounds)
 
 
 def _write_matrix(path: Path, names, matrix) -> Path:

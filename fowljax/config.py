@@ -171,6 +171,8 @@ class CompareSettings:
     tree: str = setting(choices=("distances", "vectors", "nodes"))
     node_linkage: str = setting(choices=("upgma", "ward", "centroid"))
     node_size: bool = setting()
+    vector_reference: str = setting(choices=("medoid", "mean"))
+    vector_smoothing: int = setting(lo=0, hi=256)
 
 
 @dataclasses.dataclass(frozen=True)

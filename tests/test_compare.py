@@ -100,10 +100,12 @@ def sais(tmp_path_factory):
 @pytest.fixture(scope="module")
 def config(tmp_path_factory):
     """Few bootstrap replicates and inverse-mapping steps, with only the step-size rule to
-    stop them (the shipped settings cost seconds and are not what is checked here)."""
+    stop them (the shipped settings cost seconds and are not what is checked here); the
+    thesis's vectors (raw SAIs at their match to the medoid)."""
     path = tmp_path_factory.mktemp("config") / "quick.toml"
     path.write_text("[section]\nbootstrap_replicates = 20\n[inverse]\nmax_steps = 300\n"
-                    "stall_tolerance = 0.0\nresidual_tolerance = 0.0\n")
+                    "stall_tolerance = 0.0\nresidual_tolerance = 0.0\n"
+                    "[compare]\nvector_reference = \"medoid\"\nvector_smoothing = 0\n")
     return path
 
 
@@ -175,7 +177,7 @@ def test_trees_and_agreement_match_scipy_and_direct_formulas(compared):
     assert sorted(t.name for t in tree.get_terminals()) == NAMES
 
 
-def test_node_distances_and_their_upgma_tree(sais, compared):
+def test_node_distances_and_their_ward_tree(sais, compared):
     from fowljax.compare import node_distances
     from fowljax.sai.reconstruct import match_all, read_sai
 
@@ -189,9 +191,9 @@ def test_node_distances_and_their_upgma_tree(sais, compared):
     groups = [_group(n) for n in NAMES]
     same = np.equal.outer(groups, groups) & ~np.eye(6, dtype=bool)
     assert d[same].max() < d[~np.equal.outer(groups, groups)].min()
-    z = hierarchy.linkage(squareform(d), "average")  # UPGMA
+    z = hierarchy.linkage(squareform(d), "ward")  # Lance-Williams on the distances
     got = _agreement(out / "nodes" / "agreement.csv")
-    assert got["linkage"] == "upgma" and got["k"] == "2"
+    assert got["linkage"] == "ward" and got["k"] == "2"
     np.testing.assert_allclose(float(got["adjusted_rand_index"]), adjusted_rand_index(
         groups, hierarchy.cut_tree(z, n_clusters=2).ravel()), atol=1e-12)
     np.testing.assert_allclose(float(got["loo_nearest_neighbour_accuracy"]), _loo(groups, d))
@@ -213,6 +215,7 @@ def test_pca_of_the_sais_matched_to_the_medoid_matches_numpy(sais, compared):
     m = int(np.argmin(d.sum(1)))
     summary = json.loads((out / "compare.json").read_text())
     assert summary["medoid"] == NAMES[m] and summary["pairs"] == 15
+    assert summary["vectors"] == {"reference": "medoid", "smoothing": 0}
     rows = []
     for i, name in enumerate(NAMES):
         phi = read_sai(sais / f"{name}.sai.npz")["phi"]

@@ -157,6 +157,42 @@ def test_batched_matching_equals_one_pair_at_a_time(synthetic):
         M.match_sais(a[0, :100], b[0, :100], LEVEL)
 
 
+def test_rotated_copies_aligned_to_their_mean_agree_on_one_frame(plain_bunny_phi):
+    """Copies phi_i(s) = phi(R_i^T s) started from T_i = R_i Q_i (Q_i a few degrees off):
+    aligned to their mean, every R_i^T T_i is one rotation (the mean's frame), much closer
+    together than the starts, and the mean is the SAI read in that frame."""
+    d = simplex_mesh(LEVEL)
+    rng = np.random.default_rng(4)
+    rots = [Rotation.random(random_state=k).as_matrix() for k in range(5)]
+    copies = np.stack([np.asarray(M.sample_sai(jnp.asarray(plain_bunny_phi),
+                                               jnp.asarray(d.sphere @ r), LEVEL))
+                       for r in rots])
+    offs = [Rotation.from_rotvec(np.radians(4) * v / np.linalg.norm(v)).as_matrix()
+            for v in rng.normal(size=(5, 3))]
+    start = np.stack([r @ q for r, q in zip(rots, offs)])
+    sol = M.align_to_mean(copies, start, LEVEL)
+    assert int(sol.result) == int(M.RESULTS.successful) and 1 <= int(sol.steps) <= 10
+    frames = [r.T @ t for r, t in zip(rots, np.asarray(sol.transforms))]
+
+    def spread(fs):
+        return max(angle_deg(a, b) for a in fs for b in fs)
+
+    # the matcher's accuracy at 1280 nodes is about 1.5 degrees
+    assert spread(offs) > 5.0 and spread(frames) < 3.0
+    nb = jnp.asarray(d.neighbours)
+
+    def read(ts):
+        return np.stack([np.asarray(M.resample_sai(M.smooth_sai(jnp.asarray(c), nb, 4),
+                                                   jnp.asarray(t), LEVEL))
+                         for c, t in zip(copies, ts)])
+
+    end, begin = read(np.asarray(sol.transforms)), read(start)
+    np.testing.assert_allclose(np.asarray(sol.mean), end.mean(0), atol=1e-9)
+    np.testing.assert_allclose(float(sol.deviation), np.abs(end - end.mean(0)).mean(),
+                               rtol=1e-9)
+    assert float(sol.deviation) < 0.95 * np.abs(begin - begin.mean(0)).mean()
+
+
 def test_interpolation_ends_are_the_inputs_and_the_middle_their_mean(synthetic):
     fits, _ = synthetic
     a, b = fits["bunny"].phi, fits["max"].phi

@@ -51,7 +51,7 @@ from .dome import geodesic_dome, simplex_mesh
 __all__ = ["DomeLocator", "dome_locator", "locate", "vertex_values", "sample_sai",
            "smooth_sai", "rotation_from_vector", "candidate_transforms", "candidate_table",
            "exhaustive_scores", "transform_scores", "MatchSolution", "match_sais",
-           "resample_sai", "coarse_samples", "MIRROR"]
+           "resample_sai", "coarse_samples", "MeanAlignment", "align_to_mean", "MIRROR"]
 
 MIRROR = np.diag([-1.0, 1.0, 1.0])
 
@@ -423,3 +423,67 @@ def resample_sai(phi_b: Float[Array, " n"], transform: Float[Array, "3 3"],
     """B's SAI in A's node order: phi_B(T s_m) for A's nodes s_m (T from :func:`match_sais`)."""
     sphere = jnp.asarray(simplex_mesh(level).sphere)
     return sample_sai(phi_b, sphere @ transform.T, level)
+
+
+class MeanAlignment(NamedTuple):
+    """Result of :func:`align_to_mean`: ``transforms`` (n, 3, 3), T_i with the mean
+    ~ phi_i(T_i s); ``mean`` (nodes,) the mean of the smoothed SAIs resampled at them;
+    ``deviation`` mean |S(phi_i)(T_i s) - mean(s)| over SAIs and nodes (rad); ``steps`` the
+    rounds run; ``result``: :class:`RESULTS` ``successful`` when a round improved the
+    deviation by less than the relative tolerance, else ``max_steps_reached``."""
+
+    transforms: Float[Array, "n 3 3"]
+    mean: Float[Array, " nodes"]
+    deviation: Float[Array, ""]
+    steps: Int[Array, ""]
+    result: Int[Array, ""]
+
+
+@functools.partial(jax.jit, static_argnames=("level", "smoothing", "refine_smoothing",
+                                             "refine_steps", "refine_level"))
+def align_to_mean(phis: Float[Array, "n nodes"], transforms: Float[Array, "n 3 3"], level: int,
+                  *, smoothing: int = 4, max_steps: int = 10, rtol: float = 1e-3,
+                  refine_smoothing: tuple = (8, 0), refine_steps: int = 10,
+                  refine_level: int = 3) -> MeanAlignment:
+    """Beyond the thesis: n SAIs aligned to their own mean, as generalised Procrustes
+    analysis aligns shapes. From the rotations T_i (e.g. each SAI's match to the medoid,
+    which alone makes every vector depend on one specimen's noise), repeat
+
+        mean(s) = (1/n) sum_i S(phi_i)(T_i s),   T_i <- refine(mean, phi_i, T_i)
+
+    (S: ``smoothing`` rounds of :func:`smooth_sai`; refine: the continuous refinement of
+    :func:`match_sais`, from T_i, so no SAI jumps to another candidate) until a round
+    lowers the deviation D = mean_i,s |S(phi_i)(T_i s) - mean(s)| by less than ``rtol``
+    times D (the better of the last two rounds is kept), at most ``max_steps`` rounds."""
+    neighbours = jnp.asarray(simplex_mesh(level).neighbours)
+    smoothed = jax.vmap(smooth_sai, (0, None, None))(phis, neighbours, smoothing)
+    nodes = jnp.asarray(coarse_samples(level, refine_level))
+
+    def stats(t):
+        read = jax.vmap(resample_sai, (0, 0, None))(smoothed, t, level)
+        mean = jnp.mean(read, axis=0)
+        return mean, jnp.mean(jnp.abs(read - mean))
+
+    def step(carry):
+        _, t, mean, _, deviation, k = carry
+        new = jax.vmap(lambda b, t0: _refine(mean, b, t0, level, neighbours,
+                                             refine_smoothing, refine_steps, nodes)[0])(phis, t)
+        new_mean, new_deviation = stats(new)
+        return t, new, new_mean, deviation, new_deviation, k + 1
+
+    def improving(before, after):
+        return before - after > rtol * before
+
+    def more(carry):
+        *_, before, after, k = carry
+        return ((k == 0) | improving(before, after)) & (k < max_steps)
+
+    t0 = jnp.asarray(transforms, phis.dtype)
+    mean0, d0 = stats(t0)
+    prev, t, mean, before, deviation, k = jax.lax.while_loop(
+        more, step, (t0, t0, mean0, d0, d0, jnp.asarray(0)))
+    better = deviation <= before
+    return MeanAlignment(jnp.where(better, t, prev), jnp.where(better, mean, stats(prev)[0]),
+                         jnp.minimum(deviation, before), k,
+                         jnp.where(improving(before, deviation), int(RESULTS.max_steps_reached),
+                                   int(RESULTS.successful)))
