@@ -15,6 +15,7 @@ import argparse
 import contextlib
 import os
 import sys
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import warnings
@@ -155,7 +156,8 @@ def _use_compilation_cache() -> None:
     """Keep compiled programs on disk, so a command run again skips XLA's compilation of the
     fits and solves (seconds each): in ``$FOWLJAX_CACHE_DIR``, by default
     ``$XDG_CACHE_HOME/fowljax/jax`` (``~/.cache/fowljax/jax``); ``FOWLJAX_CACHE_DIR=`` (empty)
-    turns it off. Programs that compile in under a second are not stored."""
+    turns it off. Programs that compile in under a second are not stored. The SAI fit's
+    executables are kept whole beside them (:mod:`fowljax.executables`: no tracing either)."""
     folder = os.environ.get("FOWLJAX_CACHE_DIR")
     if folder is None:
         base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
@@ -164,8 +166,11 @@ def _use_compilation_cache() -> None:
         return
     import jax
 
+    from . import executables
+
     jax.config.update("jax_compilation_cache_dir", folder)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    executables.use_folder(os.path.join(folder, "executables"))
 
 
 def _enable_x64() -> None:
@@ -192,12 +197,14 @@ def _cmd_sai(args) -> int:
     with _progress(args, "sai", len(specimens)) as bar:
         fits = fit_sais(specimens, settings, method=args.method)
         bar.update(n=len(fits))
-    with _outputs(args, folder=True) as out, _progress(args, "write", len(fits)) as bar:
-        for fit in fits:
+    with (_outputs(args, folder=True) as out, _progress(args, "write", len(fits)) as bar,
+          ThreadPoolExecutor(os.cpu_count() or 1) as pool):  # files and pictures side by side
+        written = pool.map(lambda fit: fit.ok and write_sai_outputs(
+            fit, out, picture=not args.no_pictures), fits)
+        for fit, _ in zip(fits, written):
             bar.update(fit.name)
             rows.append(fit.summary())
             if fit.ok:
-                write_sai_outputs(fit, out, picture=not args.no_pictures)
                 print(f"{fit.name}: {fit.steps} steps, {fit.result.message}; mean distance "
                       f"{100 * fit.error_mean[-1]:.3f} % of the diagonal, edge CV "
                       f"{fit.edge_cv[-1]:.3f}")

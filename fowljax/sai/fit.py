@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import executables
 from ..config import SaiSettings
 from ..core._results import RESULTS
 from ..core.deform import DeformParams, deform, regularise, stack_models
@@ -246,27 +247,29 @@ def _fit_batch(specimens, settings: SaiSettings, dome, search: str, spring: bool
     # Beyond the thesis: the reverse (model -> mesh) external force, off with 0 samples.
     reverse = _reverse_samples(settings, params)
     chunk = settings.batch_chunk
-    run = _batched_deform(params, settings.max_steps, search, settings.full_search_every,
-                          settings.closest_point, reverse, chunk, n_devices)
+    statics = (params, settings.max_steps, search, settings.full_search_every,
+               settings.closest_point, reverse, chunk, n_devices)
+    run = _batched_deform(*statics)
     dtype = jnp.dtype(settings.precision) if jax.config.jax_enable_x64 else jnp.float32
     fit_batch = batch._replace(points=jnp.asarray(batch.points, dtype))
     spheres = jnp.broadcast_to(jnp.asarray(dome.sphere, dtype),
                                (len(batch.points), *dome.sphere.shape))
     args = (fit_batch, spheres, jnp.asarray(dome.neighbours))
     t0 = time.perf_counter()
-    compiled = run.lower(*args).compile()
+    compiled = executables.compiled(run, args, f"sai.deform{statics!r}")
     t1 = time.perf_counter()
     sol = jax.block_until_ready(compiled(*args))
     steps_reg, beta_reg = reg
     reg_compile = 0.0
     if steps_reg > 0:
-        run_reg = _batched_regularise(params, steps_reg, beta_reg, search,
-                                      settings.full_search_every,
-                                      settings.closest_point, reverse, chunk, n_devices,
-                                      settings.regularise_shape)
+        reg_statics = (params, steps_reg, beta_reg, search, settings.full_search_every,
+                       settings.closest_point, reverse, chunk, n_devices,
+                       settings.regularise_shape)
+        run_reg = _batched_regularise(*reg_statics)
         reg_args = (fit_batch, sol.canonical, args[2])
         t2 = time.perf_counter()
-        reg_compiled = run_reg.lower(*reg_args).compile()
+        reg_compiled = executables.compiled(run_reg, reg_args,
+                                            f"sai.regularise{reg_statics!r}")
         reg_compile = time.perf_counter() - t2
         after = jax.block_until_ready(reg_compiled(*reg_args))
         # The fit's result and histories are kept; a phase that fails leaves its NaN code.
