@@ -156,8 +156,9 @@ def _use_compilation_cache() -> None:
     """Keep compiled programs on disk, so a command run again skips XLA's compilation of the
     fits and solves (seconds each): in ``$FOWLJAX_CACHE_DIR``, by default
     ``$XDG_CACHE_HOME/fowljax/jax`` (``~/.cache/fowljax/jax``); ``FOWLJAX_CACHE_DIR=`` (empty)
-    turns it off. Programs that compile in under a second are not stored. The SAI fit's
-    executables are kept whole beside them (:mod:`fowljax.executables`: no tracing either)."""
+    turns it off. Every program is stored (the small ones add up to half a second a
+    command). The SAI fit's executables are kept whole beside them
+    (:mod:`fowljax.executables`: no tracing either)."""
     folder = os.environ.get("FOWLJAX_CACHE_DIR")
     if folder is None:
         base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
@@ -169,7 +170,7 @@ def _use_compilation_cache() -> None:
     from . import executables
 
     jax.config.update("jax_compilation_cache_dir", folder)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     executables.use_folder(os.path.join(folder, "executables"))
 
 

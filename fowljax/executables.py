@@ -5,7 +5,7 @@ tracing and lowering before it (seconds for the batched SAI fit). This store kee
 compiled executable itself (:mod:`jax.experimental.serialize_executable`), found again by a
 key of what the program depends on: the caller's description of its static settings, the
 shapes, dtypes and shardings of its arguments, fowljax's source
-(:func:`~fowljax.store.code_fingerprint`, which includes the library versions), the 64-bit
+(:func:`~fowljax.versions.code_fingerprint`, which includes the library versions), the 64-bit
 mode and the devices. Off until :func:`use_folder` names a folder (the command line does);
 a program that cannot be stored or loaded is compiled as usual.
 """
@@ -21,7 +21,7 @@ import jax
 import numpy as np
 
 from .io.files import write_bytes_atomic
-from .store import code_fingerprint
+from .versions import code_fingerprint
 
 __all__ = ["use_folder", "compiled"]
 
@@ -61,7 +61,14 @@ def compiled(jitted: Callable, args: tuple, key: str) -> Callable:
         return se.deserialize_and_load(payload, in_tree, out_tree)
     except Exception:  # absent, from another build, or unreadable: compile it anew
         pass
-    program = jitted.lower(*args).compile()
+    # Compiled here, not taken from JAX's compilation cache: an executable loaded from there
+    # serialises without parts of its code (it fails when run from this store).
+    cache_on = jax.config.jax_enable_compilation_cache
+    jax.config.update("jax_enable_compilation_cache", False)
+    try:
+        program = jitted.lower(*args).compile()
+    finally:
+        jax.config.update("jax_enable_compilation_cache", cache_on)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         write_bytes_atomic(path, pickle.dumps(se.serialize(program)))

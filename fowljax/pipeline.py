@@ -40,7 +40,8 @@ from .mesh import mesh_info
 from .phantom import builtin_cohort, load_cohort_spec
 from .precision import in_float64
 from .progress import Progress
-from .store import Store, code_fingerprint, content_key, package_versions
+from .store import Store, content_key
+from .versions import code_fingerprint, package_versions
 from .units import Units, median_units
 
 __all__ = ["STAGES", "RunSummary", "StageError", "run", "cohort_table"]

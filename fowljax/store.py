@@ -1,11 +1,11 @@
 """Content-keyed, resumable artefacts of the pipeline stages.
 
 Every unit of work (one specimen in one stage, or one cohort-wide step) has a *key*: a
-SHA-256 of its inputs' keys, its parameters and the code (:func:`code_fingerprint`: the
-package's source files and the versions of the libraries it computes with, so a unit made by
-another build is redone). Its files are written
-atomically (:mod:`fowljax.io.files`) and then a small manifest, ``DIR/.done/NAME.json``, is
-written last, naming the key and the files. A unit is finished when its manifest exists,
+SHA-256 of its inputs' keys, its parameters and the code
+(:func:`~fowljax.versions.code_fingerprint`: the package's source files and the versions of
+the libraries it computes with, so a unit made by another build is redone). Its files are
+written atomically (:mod:`fowljax.io.files`) and then a small manifest,
+``DIR/.done/NAME.json``, is written last, naming the key and the files. A unit is finished when its manifest exists,
 its key matches and its files exist; anything else (a crash halfway, changed parameters,
 a deleted file) is redone. So an interrupted run loses no finished unit and a re-run with
 the same inputs does no work twice.
@@ -14,51 +14,18 @@ the same inputs does no work twice.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import hashlib
 import json
 import os
-import platform
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from .io.files import write_bytes_atomic
+from .versions import code_fingerprint
 
-__all__ = ["content_key", "code_fingerprint", "package_versions", "Store"]
-
-# The libraries whose results the stages depend on (recorded in run.json, part of every key).
-LIBRARIES = ("jax", "jaxlib", "equinox", "optimistix", "lineax", "numpy", "scipy", "trimesh",
-             "scikit-image", "pyserial", "matplotlib")
-_PACKAGE = Path(__file__).resolve().parent
-
-
-def package_versions() -> dict:
-    """Python's version and each of :data:`LIBRARIES`' installed versions (None if absent)."""
-    from importlib.metadata import PackageNotFoundError, version
-
-    out = {"python": platform.python_version()}
-    for name in LIBRARIES:
-        try:
-            out[name] = version(name)
-        except PackageNotFoundError:
-            out[name] = None
-    return out
-
-
-@functools.cache
-def code_fingerprint() -> str:
-    """SHA-256 (hex, 16 characters) of fowljax's source files (every ``.py`` of the package,
-    by path within it and content) and :func:`package_versions`: the same wherever the same
-    code is installed, different after any change to it or to a library it computes with."""
-    digest = hashlib.sha256()
-    for path in sorted(_PACKAGE.rglob("*.py")):
-        digest.update(path.relative_to(_PACKAGE).as_posix().encode() + b"\0")
-        digest.update(path.read_bytes() + b"\0")
-    digest.update(json.dumps(package_versions(), sort_keys=True).encode())
-    return digest.hexdigest()[:16]
-
+__all__ = ["content_key", "Store"]
 
 def _canonical(value: Any) -> Any:
     """A JSON-able, order-independent form of ``value`` (arrays by their bytes' digest)."""

@@ -64,24 +64,39 @@ def test_without_a_folder_nothing_is_written(tmp_path):
 SCRIPT = """
 import sys, jax, jax.numpy as jnp, numpy as np
 from fowljax import executables
-executables.use_folder(sys.argv[1])
-f = jax.jit(lambda x: jnp.cumsum(jnp.cos(x)) * 3.0)
-x = np.linspace(0.0, 2.0, 50)
-print(repr(float(executables.compiled(f, (x,), "test.script")(x)[-1])))
+jax.config.update("jax_compilation_cache_dir", sys.argv[1] + "/jax")
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+executables.use_folder(sys.argv[1] + "/executables")
+
+def f(x, y):
+    z = jnp.broadcast_to(x[:, None], (x.shape[0], 64)) * y
+    return jax.lax.fori_loop(0, 10, lambda i, a: jnp.sin(a) + a @ y[:, None] * y / 64, z).sum()
+
+x, y = np.linspace(0.0, 1.0, 500), np.linspace(1.0, 2.0, 64)
+g = jax.jit(f)
+run = g if sys.argv[2] == "plain" else executables.compiled(g, (x, y), "test.script")
+print(repr(float(run(x, y))))
 """
 
 
 def test_a_new_process_loads_what_another_stored(tmp_path):
-    def run():
-        proc = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp_path)],
-                              capture_output=True, text=True, check=True)
+    """Also when JAX's compilation cache held the program already: what is stored is
+    compiled anew (an executable from that cache serialises without parts of its code)."""
+    def run(mode):
+        proc = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp_path), mode],
+                              capture_output=True, text=True)
+        assert proc.returncode == 0, proc.stderr
         return float(proc.stdout.strip())
 
-    first = run()
-    (path,) = tmp_path.glob("*.xla")
+    plain = run("plain")  # fills JAX's compilation cache
+    stored = run("exe")
+    (path,) = (tmp_path / "executables").glob("*.xla")
     stamp = path.stat().st_mtime_ns
-    second = run()
+    loaded = run("exe")
     assert path.stat().st_mtime_ns == stamp  # loaded, not stored again
-    assert first == second
-    np.testing.assert_allclose(first, 3.0 * np.cos(np.linspace(0.0, 2.0, 50)).sum(),
-                               rtol=1e-6)
+    assert plain == stored == loaded
+    x, y = np.linspace(0.0, 1.0, 500), np.linspace(1.0, 2.0, 64)
+    z = x[:, None] * y
+    for _ in range(10):
+        z = np.sin(z) + z @ y[:, None] * y / 64
+    np.testing.assert_allclose(loaded, z.sum(), rtol=1e-6)

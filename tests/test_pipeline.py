@@ -48,10 +48,10 @@ def test_keys_change_with_the_code_not_with_where_it_is_installed(tmp_path):
     import shutil
 
     import fowljax
-    from fowljax.store import code_fingerprint
+    from fowljax.versions import code_fingerprint
 
     def fingerprint(root):
-        out = subprocess.run([sys.executable, "-c", "from fowljax.store import "
+        out = subprocess.run([sys.executable, "-c", "from fowljax.versions import "
                               "code_fingerprint; print(code_fingerprint())"],
                              env={**os.environ, "PYTHONPATH": str(root)}, cwd=root,
                              capture_output=True, text=True, check=True)

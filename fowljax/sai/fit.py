@@ -404,16 +404,20 @@ def write_sai_outputs(fit: SaiFit, out_dir: str | Path, *, picture: bool = True)
 
 
 def _picture(fit: SaiFit, dome, faces, colors, path: Path) -> Path:
+    """640 x 320 pixels: the fitted mesh and the SAI sphere, 294-pixel renders placed as
+    they are (no axes, no resampling) under their titles."""
     from matplotlib.figure import Figure
 
-    from ..plot import draw_mesh
+    from ..plot import render_mesh
 
     face_colors = colors[faces].mean(axis=1) / 255.0
-    fig = Figure(figsize=(8, 4))
-    for ax, (mesh, title) in zip(fig.subplots(1, 2), ((Mesh(fit.positions, faces), "fitted mesh"),
-                                                      (Mesh(dome.sphere, faces), "SAI"))):
-        draw_mesh(ax, mesh, "oblique", face_colors=face_colors, title=f"{fit.name}: {title}")
-    fig.subplots_adjust(left=0, right=1, bottom=0, top=0.92, wspace=0)
+    fig = Figure(figsize=(8, 4), dpi=80)
+    for k, (mesh, title) in enumerate(((Mesh(fit.positions, faces), "fitted mesh"),
+                                       (Mesh(dome.sphere, faces), "SAI"))):
+        fig.figimage(render_mesh(mesh, "oblique", size=294, face_colors=face_colors),
+                     xo=13 + 320 * k, yo=0)
+        fig.text(0.25 + 0.5 * k, 0.96, f"{fit.name}: {title}", ha="center", va="center",
+                 fontsize=9)
     fig.savefig(path, dpi=80)
     return path
 
