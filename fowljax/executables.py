@@ -50,7 +50,9 @@ def _key(key: str, args: tuple) -> str:
 def compiled(jitted: Callable, args: tuple, key: str) -> Callable:
     """``jitted.lower(*args).compile()``, or the same executable loaded from the folder of
     :func:`use_folder` when it was stored under ``key`` (which must name every static
-    setting ``jitted`` closes over) for arguments like ``args``."""
+    setting ``jitted`` closes over) for arguments like ``args``. A loaded executable that
+    fails to run is removed and compiled anew (the call blocks until its results are
+    ready)."""
     if _folder is None:
         return jitted.lower(*args).compile()
     from jax.experimental import serialize_executable as se
@@ -58,17 +60,34 @@ def compiled(jitted: Callable, args: tuple, key: str) -> Callable:
     path = _folder / f"{_key(key, args)}.xla"
     try:
         payload, in_tree, out_tree = pickle.loads(path.read_bytes())
-        return se.deserialize_and_load(payload, in_tree, out_tree)
+        loaded = se.deserialize_and_load(payload, in_tree, out_tree)
     except Exception:  # absent, from another build, or unreadable: compile it anew
-        pass
-    # Compiled here, not taken from JAX's compilation cache: an executable loaded from there
-    # serialises without parts of its code (it fails when run from this store).
+        return _compile_and_store(jitted, args, path)
+
+    def run(*call_args):
+        try:
+            return jax.block_until_ready(loaded(*call_args))
+        except jax.errors.JaxRuntimeError:
+            path.unlink(missing_ok=True)
+            return _compile_and_store(jitted, args, path)(*call_args)
+
+    return run
+
+
+def _compile_and_store(jitted: Callable, args: tuple, path: Path) -> Callable:
+    """Compiled here, not taken from JAX's compilation cache (off for this compilation): an
+    executable loaded from that cache serialises without parts of its code."""
+    from jax.experimental import serialize_executable as se
+    from jax.experimental.compilation_cache import compilation_cache
+
     cache_on = jax.config.jax_enable_compilation_cache
     jax.config.update("jax_enable_compilation_cache", False)
+    compilation_cache.reset_cache()  # the cache reads the setting once, at its first use
     try:
         program = jitted.lower(*args).compile()
     finally:
         jax.config.update("jax_enable_compilation_cache", cache_on)
+        compilation_cache.reset_cache()
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         write_bytes_atomic(path, pickle.dumps(se.serialize(program)))

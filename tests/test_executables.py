@@ -74,6 +74,13 @@ def f(x, y):
 
 x, y = np.linspace(0.0, 1.0, 500), np.linspace(1.0, 2.0, 64)
 g = jax.jit(f)
+if sys.argv[2] == "broken":  # what the store would hold from a program JAX's cache loaded
+    import pickle
+    from jax.experimental import serialize_executable as se
+    path = executables._folder / (executables._key("test.script", (x, y)) + ".xla")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(pickle.dumps(se.serialize(g.lower(x, y).compile())))
+    sys.exit()
 run = g if sys.argv[2] == "plain" else executables.compiled(g, (x, y), "test.script")
 print(repr(float(run(x, y))))
 """
@@ -81,12 +88,13 @@ print(repr(float(run(x, y))))
 
 def test_a_new_process_loads_what_another_stored(tmp_path):
     """Also when JAX's compilation cache held the program already: what is stored is
-    compiled anew (an executable from that cache serialises without parts of its code)."""
+    compiled anew (an executable from that cache serialises without parts of its code,
+    and fails when run; such a file is replaced)."""
     def run(mode):
         proc = subprocess.run([sys.executable, "-c", SCRIPT, str(tmp_path), mode],
                               capture_output=True, text=True)
         assert proc.returncode == 0, proc.stderr
-        return float(proc.stdout.strip())
+        return float(proc.stdout) if proc.stdout.strip() else None
 
     plain = run("plain")  # fills JAX's compilation cache
     stored = run("exe")
@@ -100,3 +108,8 @@ def test_a_new_process_loads_what_another_stored(tmp_path):
     for _ in range(10):
         z = np.sin(z) + z @ y[:, None] * y / 64
     np.testing.assert_allclose(loaded, z.sum(), rtol=1e-6)
+    # an executable that loads but does not run is replaced
+    run("broken")
+    broken = path.read_bytes()
+    assert run("exe") == plain and path.read_bytes() != broken
+    assert run("exe") == plain
