@@ -49,7 +49,6 @@ def test_perturbation_is_exactly_five_degrees_and_five_mm(bunny):
     np.testing.assert_allclose(ang[1:], 5.0)
 
 
-@pytest.mark.heavy
 def test_bunny_multiview_alignment_from_perturbed_poses(bunny):
     views, conf = bunny
     start = perturb_poses(conf.poses, 5.0, 5 * MM, seed=0, fixed=0,

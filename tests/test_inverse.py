@@ -172,7 +172,7 @@ def test_thesis_iteration_vmaps_over_specimens():
     assert int(both.steps[0]) == int(one.steps)
 
 
-# --- real meshes (slow): SAIs fitted at level 4, reconstructed from simplex angles alone ---
+# --- real meshes: SAIs fitted at level 4, reconstructed from simplex angles alone ---
 
 @pytest.fixture(scope="module")
 def real_fits(data_dir):
@@ -217,7 +217,6 @@ def test_least_squares_from_the_dome_reconstructs_real_fits(real_fits):
     assert max(errors.values()) < 10.0, errors
 
 
-@pytest.mark.heavy
 @pytest.mark.parametrize("way", ["thesis", "least_squares"])
 def test_reconstruction_of_real_fits_meets_one_percent(real_fits, way):
     # The target: <= 1 % of the diagonal at level 4 (node to its own fitted node, after the
