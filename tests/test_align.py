@@ -49,6 +49,7 @@ def test_perturbation_is_exactly_five_degrees_and_five_mm(bunny):
     np.testing.assert_allclose(ang[1:], 5.0)
 
 
+@pytest.mark.heavy  # the same target through `fowljax align`: below, by default
 def test_bunny_multiview_alignment_from_perturbed_poses(bunny):
     views, conf = bunny
     start = perturb_poses(conf.poses, 5.0, 5 * MM, seed=0, fixed=0,

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from fowljax.config import load_settings
-from fowljax.core._results import RESULTS
+from fowljax.core._results import RESULTS, result_of_optimistix
 from fowljax.core.dome import simplex_mesh
 from fowljax.core.inverse import (dome_edge_length, inverse_least_squares, inverse_map,
-                                  inverse_thesis, multilevel_basis, result_of_optimistix)
+                                  inverse_thesis, multilevel_basis)
 from fowljax.core.simplex import height_from_angle, simplex_angles
 
 
@@ -217,7 +217,7 @@ def test_least_squares_from_the_dome_reconstructs_real_fits(real_fits):
     assert max(errors.values()) < 10.0, errors
 
 
-@pytest.mark.parametrize("way", ["thesis", "least_squares"])
+@pytest.mark.parametrize("way", ["thesis", pytest.param("least_squares", marks=pytest.mark.heavy)])
 def test_reconstruction_of_real_fits_meets_one_percent(real_fits, way):
     # The target: <= 1 % of the diagonal at level 4 (node to its own fitted node, after the
     # similarity). The regularisation phase with the shape constraint leaves no needle

@@ -5,7 +5,11 @@ from __future__ import annotations
 
 import enum
 
-__all__ = ["RESULTS"]
+import jax.numpy as jnp
+import optimistix as optx
+from jax import Array
+
+__all__ = ["RESULTS", "result_of_optimistix"]
 
 
 class RESULTS(enum.IntEnum):
@@ -27,3 +31,17 @@ class RESULTS(enum.IntEnum):
             RESULTS.solver_failed: "stopped: the solver failed (it diverged, or a linear "
                                    "solve was singular)",
         }[self]
+
+
+def result_of_optimistix(result) -> Array:
+    """Our :class:`RESULTS` code of an ``optimistix.RESULTS``: success, a step limit (the
+    nonlinear solver's or a linear solve's) and a non-finite value keep their meaning; any
+    other failure (divergence, a singular or broken-down linear solve) is
+    ``solver_failed``."""
+    ours = jnp.asarray(int(RESULTS.solver_failed))
+    for theirs, code in ((optx.RESULTS.successful, RESULTS.successful),
+                         (optx.RESULTS.nonlinear_max_steps_reached, RESULTS.max_steps_reached),
+                         (optx.RESULTS.max_steps_reached, RESULTS.max_steps_reached),
+                         (optx.RESULTS.nonfinite, RESULTS.nonfinite)):
+        ours = jnp.where(result == theirs, int(code), ours)
+    return ours

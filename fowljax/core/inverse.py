@@ -43,7 +43,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float, Int
 
-from ._results import RESULTS
+from ._results import RESULTS, result_of_optimistix
 from .dome import simplex_mesh
 from .simplex import height_from_angle, simplex_angles
 
@@ -307,20 +307,6 @@ class _InexactCG(lx.AbstractLinearSolver):
 
     def assume_full_rank(self):
         return self.inner.assume_full_rank()
-
-
-def result_of_optimistix(result) -> Array:
-    """Our :class:`RESULTS` code of an ``optimistix.RESULTS``: success, a step limit (the
-    nonlinear solver's or a linear solve's) and a non-finite value keep their meaning; any
-    other failure (divergence, a singular or broken-down linear solve) is
-    ``solver_failed``."""
-    ours = jnp.asarray(int(RESULTS.solver_failed))
-    for theirs, code in ((optx.RESULTS.successful, RESULTS.successful),
-                         (optx.RESULTS.nonlinear_max_steps_reached, RESULTS.max_steps_reached),
-                         (optx.RESULTS.max_steps_reached, RESULTS.max_steps_reached),
-                         (optx.RESULTS.nonfinite, RESULTS.nonfinite)):
-        ours = jnp.where(result == theirs, int(code), ours)
-    return ours
 
 
 def _residuals(z, args):

@@ -43,7 +43,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float, Int
 
-from ._results import RESULTS
+from ._results import RESULTS, result_of_optimistix
 from ._rotation import rotation_from_vector
 from ._vec import Vec3, cross3, dot3
 from .dome import geodesic_dome, simplex_mesh
@@ -285,8 +285,8 @@ def _refine(phi_a, phi_b, t0, level, neighbours, smoothing, max_steps, nodes):
 
         sol = optx.least_squares(residuals, solver, jnp.zeros(3), t, max_steps=max_steps,
                                  throw=False)
-        result = jnp.where(sol.result == optx.RESULTS.successful, result,
-                           int(RESULTS.max_steps_reached))
+        result = jnp.where(result == int(RESULTS.successful),
+                           result_of_optimistix(sol.result), result)
         return (rotation_from_vector(sol.value) @ t, result), None
 
     start = (t0, jnp.asarray(int(RESULTS.successful)))
