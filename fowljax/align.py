@@ -45,25 +45,10 @@ from .io.rangefile import read_conf, read_range_image, write_conf
 from .rangeimage import RangeImage, check_pose, fit_pinhole, grid_normals
 
 __all__ = ["AlignResult", "AlignError", "align_views", "align_directory", "pair_residuals",
-           "overlapping_pairs", "perturb_poses", "pose_differences", "DEFAULT_SCHEDULE",
-           "PROJECTIVE_SCHEDULE", "ASSOCIATIONS", "view_intrinsics"]
+           "overlapping_pairs", "perturb_poses", "pose_differences", "ASSOCIATIONS",
+           "view_intrinsics"]
 
 _log = logging.getLogger(__name__)
-
-DEFAULT_SCHEDULE = ((8.0, 4, 4), (3.0, 4, 2), (1.5, 2, 2))
-"""Pairwise ICP stages: (max correspondence distance in mm, source grid step, target grid
-step); each stage starts from the previous one's pose."""
-
-PROJECTIVE_SCHEDULE = ((0.05, 2048), (0.02, 2048))
-"""Pairwise stages of the projective path: (max correspondence distance as a fraction of the
-scan's bounding-box diagonal, source points per view, evenly spaced); the targets are the
-full grids. Relative, because the rig frames every specimen to fill the view, so a turntable
-error moves a 30 mm finch skull's points a third as far as a 90 mm fowl skull's (fixed
-4 / 1.5 mm windows let finch views slide 30-100 degrees off)."""
-
-PROJECTIVE_MULTIVIEW = ((0.013, 4096),)
-"""Multi-view stages of the projective path: (max correspondence distance as a fraction of
-the scan's diagonal, source points per view)."""
 
 ASSOCIATIONS = ("auto", "projective", "closest")
 
@@ -448,44 +433,31 @@ def _align_projective(views, poses, settings, intrinsics, *, fixed, mm, schedule
 
 
 def align_views(views: list[RangeImage], poses, settings, *, fixed: int = 0,
-                units_per_mm: float | None = None, schedule=DEFAULT_SCHEDULE,
-                min_overlap: float = 0.05, multiview_distance_mm: float = 1.5,
-                multiview_source_step: int = 2, multiview_target_step: int = 2,
-                residual_distance_mm: float = 1.0, block: int = 64,
-                association: str | None = None, projective_schedule=PROJECTIVE_SCHEDULE,
-                projective_multiview=PROJECTIVE_MULTIVIEW, normal_cos: float = 0.8,
-                window: int = 0, step_tolerance_mm: float = 1e-3) -> AlignResult:
+                units_per_mm: float | None = None) -> AlignResult:
     """Align range images: pairwise ICP, sequential, then multi-view refinement.
 
     ``views`` k range images (their own poses are ignored); ``poses`` (k, 4, 4) starting
-    sensor-to-world poses; ``settings`` :class:`fowljax.config.AlignSettings` (``icp_method``,
-    ``icp_max_iterations`` and ``icp_tolerance`` per pairwise stage, ``multiview_iterations``,
-    ``icp_tolerance`` also for the multi-view loop, ``robust_loss``, ``robust_scale_mm``);
-    ``fixed`` the view that keeps its pose (the gauge). ``units_per_mm``: one mm in the
-    data's units; None reads it off the scans' extent at the start poses
-    (:func:`~fowljax.units.detect_units`: metres or millimetres). ``schedule``: pairwise
-    stages (mm, source step, target step).
-    ``min_overlap``: pairs overlapping less (fraction of the source's points) are not used.
-    ``multiview_distance_mm``, ``multiview_source_step``, ``multiview_target_step``: the
-    refinement's correspondence distance and grid subsampling. ``residual_distance_mm``:
-    correspondence distance of the reported residuals. Raises :class:`AlignError` when a
-    view overlaps none of the others.
+    sensor-to-world poses; ``settings`` :class:`fowljax.config.AlignSettings` (``[align]``
+    of ``configs/thesis.toml``); ``fixed`` the view that keeps its pose (the gauge).
+    ``units_per_mm``: one mm in the data's units; None reads it off the scans' extent at the
+    start poses (:func:`~fowljax.units.detect_units`: metres or millimetres). Pairs
+    overlapping less than ``min_overlap`` (fraction of the source's points) are not used;
+    the reported residuals pair points within ``residual_distance_mm``. Raises
+    :class:`AlignError` when a view overlaps none of the others.
 
     ``association``: how correspondences are found. ``"projective"``: by projecting into
     the target view's pinhole grid (:mod:`fowljax.core.projective`; intrinsics fitted from
     the grids, :func:`view_intrinsics`; AlignError if a view is not a pinhole grid), always
-    point-to-plane, pairwise stages ``projective_schedule`` (distance as a fraction of the
-    scan's bounding-box diagonal at the start poses, source points; targets the full grids),
-    then the multi-view stages ``projective_multiview`` (the same units, source points),
-    both with the robust loss (``robust_loss``, ``robust_scale_mm``); pairs whose normals
-    are less aligned than ``normal_cos`` are rejected, ``window`` the pixel neighbourhood
-    searched around each projection; a loop also stops when no point moves by more than
-    ``step_tolerance_mm`` in a step. ``"closest"``: closest points (the k-d block search;
-    ``schedule``, ``multiview_*``, ``block``). ``"auto"`` (default): projective when every
-    view is a pinhole grid (the virtual scanner's), else closest (the Stanford scans);
-    ``None`` takes ``settings.association``.
+    point-to-plane, the pairwise stages of ``projective_distances`` / ``projective_points``
+    then the multi-view stages of ``projective_multiview_*``, with the robust loss; pairs
+    whose normals agree less than ``normal_cos`` are rejected, ``window`` the pixel
+    neighbourhood searched around each projection; a loop also stops when no point moves by
+    more than ``step_tolerance_mm`` in a step. ``"closest"``: closest points (the k-d block
+    search in blocks of ``block`` points; the stages of ``closest_*``, then the multi-view
+    refinement at ``multiview_*``). ``"auto"``: projective when every view is a pinhole
+    grid (the virtual scanner's), else closest (the Stanford scans).
     """
-    association = settings.association if association is None else association
+    association = settings.association
     if association not in ASSOCIATIONS:
         raise ValueError(f"association must be one of {ASSOCIATIONS}, got {association!r}")
     k = len(views)
@@ -507,25 +479,28 @@ def align_views(views: list[RangeImage], poses, settings, *, fixed: int = 0,
                              "view is not one (use association='closest')")
         if intrinsics is not None:
             result = _align_projective(views, poses, settings, intrinsics, fixed=fixed, mm=mm,
-                                       schedule=projective_schedule,
-                                       multiview_schedule=projective_multiview,
-                                       min_overlap=min_overlap,
-                                       residual_distance_mm=residual_distance_mm,
-                                       normal_cos=normal_cos, window=window,
-                                       step_tolerance_mm=step_tolerance_mm)
+                                       schedule=settings.projective_schedule,
+                                       multiview_schedule=settings.projective_multiview,
+                                       min_overlap=settings.min_overlap,
+                                       residual_distance_mm=settings.residual_distance_mm,
+                                       normal_cos=settings.normal_cos, window=settings.window,
+                                       step_tolerance_mm=settings.step_tolerance_mm)
             return dataclasses.replace(result, units=units)
     prep = _Prepared(views)
+    block, min_overlap = settings.block, settings.min_overlap
     pw, iters, codes, order = _pairwise(
-        prep, poses, fixed=fixed, schedule=schedule, mm=mm, method=settings.icp_method,
-        max_iterations=settings.icp_max_iterations, tolerance=settings.icp_tolerance,
-        min_overlap=min_overlap, block=block)
-    pairs, _ = overlapping_pairs(views, pw, max_distance=multiview_distance_mm * mm,
-                                 min_overlap=min_overlap, block=block, prep=prep)
+        prep, poses, fixed=fixed, schedule=settings.closest_schedule, mm=mm,
+        method=settings.icp_method, max_iterations=settings.icp_max_iterations,
+        tolerance=settings.icp_tolerance, min_overlap=min_overlap, block=block)
+    distance = settings.multiview_distance_mm * mm
+    pairs, _ = overlapping_pairs(views, pw, max_distance=distance, min_overlap=min_overlap,
+                                 block=block, prep=prep)
     lonely = sorted(set(range(k)) - set(pairs.ravel().tolist()))
     if lonely:
         raise AlignError(f"views {[views[i].name or i for i in lonely]} overlap no other view")
-    sol = _multiview(prep, pw, pairs, max_distance=multiview_distance_mm * mm,
-                     source_step=multiview_source_step, target_step=multiview_target_step,
+    sol = _multiview(prep, pw, pairs, max_distance=distance,
+                     source_step=settings.multiview_source_step,
+                     target_step=settings.multiview_target_step,
                      fixed=fixed, iterations=settings.multiview_iterations,
                      tolerance=settings.icp_tolerance, loss=settings.robust_loss,
                      scale=settings.robust_scale_mm * mm, block=block)
@@ -536,9 +511,9 @@ def align_views(views: list[RangeImage], poses, settings, *, fixed: int = 0,
         raise AlignError(f"multi-view refinement failed: {RESULTS(int(sol.result)).message}")
 
     def view_rms(p):
-        s = _multiview(prep, p, pairs, max_distance=residual_distance_mm * mm, source_step=2,
-                       target_step=1, fixed=fixed, iterations=0, tolerance=1.0, loss="none",
-                       scale=1.0, block=block)
+        s = _multiview(prep, p, pairs, max_distance=settings.residual_distance_mm * mm,
+                       source_step=2, target_step=1, fixed=fixed, iterations=0, tolerance=1.0,
+                       loss="none", scale=1.0, block=block)
         return np.asarray(s.residual)
 
     refined, pw = _rigid(refined), _rigid(pw)
@@ -597,11 +572,11 @@ def pose_differences(poses, reference, *, fixed: int = 0) -> tuple[np.ndarray, n
 
 def align_directory(directory: str | os.PathLike, conf_in: str | os.PathLike,
                     conf_out: str | os.PathLike, settings, *, fixed: int = 0,
-                    units_per_mm: float | None = None, **kwargs) -> AlignResult:
+                    units_per_mm: float | None = None) -> AlignResult:
     """``fowljax align DIR --conf IN.conf -o OUT.conf``: read the scans ``conf_in`` lists
     (file names relative to ``directory``), align them from its poses
-    (:func:`align_views`, ``kwargs`` passed on), and write the refined poses to
-    ``conf_out`` (same names and camera line)."""
+    (:func:`align_views`), and write the refined poses to ``conf_out`` (same names and
+    camera line)."""
     conf = read_conf(conf_in)
     if len(conf.names) < 2:
         raise AlignError(f"{conf_in}: lists {len(conf.names)} view"
@@ -609,7 +584,6 @@ def align_directory(directory: str | os.PathLike, conf_in: str | os.PathLike,
     folder = pathlib.Path(directory)
     views = [read_range_image(folder / name, pose=pose)
              for name, pose in zip(conf.names, conf.poses)]
-    result = align_views(views, conf.poses, settings, fixed=fixed, units_per_mm=units_per_mm,
-                         **kwargs)
+    result = align_views(views, conf.poses, settings, fixed=fixed, units_per_mm=units_per_mm)
     write_conf(conf_out, conf.names, result.poses, camera=conf.camera)
     return result

@@ -72,6 +72,46 @@ class AlignSettings:
     robust_loss: str = setting(choices=("none", "huber", "lorentzian", "tukey"))
     robust_scale_mm: float = setting(lo=0.0, lo_open=True)
     association: str = setting(choices=("auto", "projective", "closest"))
+    min_overlap: float = setting(lo=0.0, hi=1.0)
+    residual_distance_mm: float = setting(lo=0.0, lo_open=True)
+    closest_distances_mm: tuple[float, ...] = setting(lo=0.0, lo_open=True)
+    closest_source_steps: tuple[int, ...] = setting(lo=1, hi=1024)
+    closest_target_steps: tuple[int, ...] = setting(lo=1, hi=1024)
+    multiview_distance_mm: float = setting(lo=0.0, lo_open=True)
+    multiview_source_step: int = setting(lo=1, hi=1024)
+    multiview_target_step: int = setting(lo=1, hi=1024)
+    block: int = setting(lo=1, hi=65536)
+    projective_distances: tuple[float, ...] = setting(lo=0.0, lo_open=True)
+    projective_points: tuple[int, ...] = setting(lo=1, hi=10_000_000)
+    projective_multiview_distances: tuple[float, ...] = setting(lo=0.0, lo_open=True)
+    projective_multiview_points: tuple[int, ...] = setting(lo=1, hi=10_000_000)
+    normal_cos: float = setting(lo=-1.0, hi=1.0)
+    window: int = setting(lo=0, hi=64)
+    step_tolerance_mm: float = setting(lo=0.0)
+
+    def __post_init__(self):
+        for a, b in (("closest_distances_mm", "closest_source_steps"),
+                     ("closest_distances_mm", "closest_target_steps"),
+                     ("projective_distances", "projective_points"),
+                     ("projective_multiview_distances", "projective_multiview_points")):
+            if len(getattr(self, a)) != len(getattr(self, b)) or not getattr(self, a):
+                raise ConfigError(f"{a} and {b} must have the same number of stages (>= 1)")
+
+    @property
+    def closest_schedule(self) -> tuple:
+        """The closest-point pairwise stages: (distance mm, source step, target step)."""
+        return tuple(zip(self.closest_distances_mm, self.closest_source_steps,
+                         self.closest_target_steps))
+
+    @property
+    def projective_schedule(self) -> tuple:
+        """The projective pairwise stages: (distance / scan diagonal, source points)."""
+        return tuple(zip(self.projective_distances, self.projective_points))
+
+    @property
+    def projective_multiview(self) -> tuple:
+        """The projective multi-view stages: (distance / scan diagonal, source points)."""
+        return tuple(zip(self.projective_multiview_distances, self.projective_multiview_points))
 
 
 @dataclasses.dataclass(frozen=True)

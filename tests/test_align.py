@@ -12,15 +12,16 @@ from scipy.spatial.transform import Rotation
 
 from fowljax.align import (AlignError, align_directory, align_views, overlapping_pairs,
                            pair_residuals, perturb_poses, pose_differences)
-from fowljax.config import AlignSettings
+from fowljax.config import load_settings
 from fowljax.io.rangefile import read_conf, read_conf_views, write_conf, write_range_npz
 
 MM = 1e-3  # the bunny is in metres
 
-SETTINGS = AlignSettings(icp_method="point_to_point", icp_max_iterations=50,
-                         icp_tolerance=1e-6, multiview_iterations=30, robust_loss="lorentzian",
-                         robust_scale_mm=0.5, association="auto")
-SETTINGS_P2PLANE = AlignSettings(**{**SETTINGS.__dict__, "icp_method": "point_to_plane"})
+SETTINGS = dataclasses.replace(load_settings().align, icp_method="point_to_point",
+                               icp_max_iterations=50, icp_tolerance=1e-6,
+                               multiview_iterations=30, robust_loss="lorentzian",
+                               robust_scale_mm=0.5, association="auto")
+SETTINGS_P2PLANE = dataclasses.replace(SETTINGS, icp_method="point_to_plane")
 
 
 @pytest.fixture(scope="module")
@@ -54,8 +55,9 @@ def test_bunny_multiview_alignment_from_perturbed_poses(bunny):
     views, conf = bunny
     start = perturb_poses(conf.poses, 5.0, 5 * MM, seed=0, fixed=0,
                           centres=_centroids(views, conf.poses))
-    result = align_views(views, start, SETTINGS_P2PLANE, fixed=0, units_per_mm=MM,
-                         multiview_source_step=4)
+    result = align_views(views, start, dataclasses.replace(SETTINGS_P2PLANE,
+                                                           multiview_source_step=4),
+                         fixed=0, units_per_mm=MM)
     pairs, _ = overlapping_pairs(views, conf.poses, max_distance=1.5 * MM)
     reference = pair_residuals(views, conf.poses, pairs, max_distance=MM, source_step=4).mean()
     lines = []
@@ -89,8 +91,9 @@ def test_align_directory_round_trip_and_errors(bunny, tmp_path):
     start = perturb_poses(poses, 2.0, 2 * MM, seed=3, fixed=0,
                           centres=_centroids([views[i] for i in pick], poses))
     write_conf(tmp_path / "in.conf", names, start, camera=conf.camera)
-    result = align_directory(tmp_path, tmp_path / "in.conf", tmp_path / "out.conf", SETTINGS,
-                             units_per_mm=MM, multiview_source_step=2, multiview_target_step=1)
+    settings = dataclasses.replace(SETTINGS, multiview_source_step=2, multiview_target_step=1)
+    result = align_directory(tmp_path, tmp_path / "in.conf", tmp_path / "out.conf", settings,
+                             units_per_mm=MM)
     out = read_conf(tmp_path / "out.conf")
     assert out.names == names
     np.testing.assert_allclose(out.poses, result.poses, atol=1e-8)

@@ -3,22 +3,25 @@ grids: the pinhole fit, the association against a hand-written numpy projection,
 and multi-view recovery of known motions of rendered views, the non-pinhole fallback, and
 scan -> align -> merge of a built-in skull (thesis 2.1-2.3; SPEC 1)."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import trimesh
 from helpers import surface_distances
 
 from fowljax.align import AlignError, align_views, pose_differences, view_intrinsics
-from fowljax.config import AlignSettings, load_settings
+from fowljax.config import load_settings
 from fowljax.core.projective import multiview_projective, projective_icp, projective_nearest
 from fowljax.io import load_mesh
 from fowljax.io.rangefile import read_conf_views
 from fowljax.rangeimage import RangeImage, fit_pinhole, grid_normals
 from fowljax.scanner.render import Camera, render_range, turntable_pose
 
-SETTINGS = AlignSettings(icp_method="point_to_plane", icp_max_iterations=50,
-                         icp_tolerance=1e-6, multiview_iterations=30, robust_loss="lorentzian",
-                         robust_scale_mm=0.5, association="auto")
+SETTINGS = dataclasses.replace(load_settings().align, icp_method="point_to_plane",
+                               icp_max_iterations=50, icp_tolerance=1e-6,
+                               multiview_iterations=30, robust_loss="lorentzian",
+                               robust_scale_mm=0.5, association="auto")
 CAMERA = Camera.from_fov(160, 120, 12.0)
 
 
@@ -177,9 +180,10 @@ def test_non_pinhole_views_take_the_closest_point_path(data_dir, finch, monkeypa
                                                       "bun.conf")[:2]]
     poses = np.stack([v.pose for v in bunny])
     with pytest.raises(AlignError, match="pinhole"):
-        align_views(bunny, poses, SETTINGS, units_per_mm=1e-3, association="projective")
+        align_views(bunny, poses, dataclasses.replace(SETTINGS, association="projective"),
+                    units_per_mm=1e-3)
     with pytest.raises(ValueError, match="association"):
-        align_views(bunny, poses, SETTINGS, association="nearest")
+        align_views(bunny, poses, dataclasses.replace(SETTINGS, association="nearest"))
 
     class Taken(Exception):
         pass
@@ -198,7 +202,7 @@ def test_non_pinhole_views_take_the_closest_point_path(data_dir, finch, monkeypa
     with pytest.raises(Taken, match="projective"):
         align_views(rendered, rposes, SETTINGS)  # auto
     with pytest.raises(Taken, match="closest"):
-        align_views(rendered, rposes, SETTINGS, association="closest")
+        align_views(rendered, rposes, dataclasses.replace(SETTINGS, association="closest"))
 
 
 @pytest.mark.slow
