@@ -26,6 +26,7 @@ import platform
 import sys
 import time
 import zlib
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -495,7 +496,8 @@ def _stage_sai(ctx: _Context) -> None:
     todo = [s for s in specimens
             if "sai" in ctx.redo or not store.done(s.name, keys[s.name])]
     counts = {"done": 0, "reused": len(specimens) - len(todo), "failed": 0}
-    with ctx.progress_bar("sai", len(specimens)) as bar:
+    with (ctx.progress_bar("sai", len(specimens)) as bar,
+          ThreadPoolExecutor(os.cpu_count() or 1) as pool):  # files and pictures side by side
         for s in specimens:
             if s not in todo:
                 ctx.note(s.name, "sai", store.load(s.name, keys[s.name])["info"])
@@ -503,12 +505,13 @@ def _stage_sai(ctx: _Context) -> None:
         size = ctx.settings.run.sai_batch_size
         for start in range(0, len(todo), size):
             chunk = todo[start:start + size]
-            for fit in fit_sais([(s.name, s.mesh) for s in chunk], settings):
+            fits = fit_sais([(s.name, s.mesh) for s in chunk], settings)
+            written = pool.map(lambda fit: fit.ok and write_sai_outputs(fit, store.root), fits)
+            for fit, files in zip(fits, written):
                 info = {**fit.summary(), "seconds": round(fit.seconds, 3)}
                 del info["name"]
                 ctx.note(fit.name, "sai", info)
                 if fit.ok:
-                    files = write_sai_outputs(fit, store.root)
                     store.commit(fit.name, keys[fit.name], files, info)
                     counts["done"] += 1
                 else:
