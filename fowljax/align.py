@@ -35,7 +35,7 @@ import time
 import jax
 import numpy as np
 
-from .core._results import RESULTS
+from .core.results import RESULTS
 from .core.icp import icp, point_blocks
 from .core.multiview import multiview_refine
 from .core.projective import multiview_projective, projective_icp

@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .cohort import read_groups_csv
-from .core._results import RESULTS
+from .core.results import RESULTS
 from .core.linkage import (LINKAGE_METHODS, bootstrap_clades, clade_support, clade_words,
                            euclidean_distances, neighbour_joining)
 from .core.linkage import linkage as agglomerate

@@ -45,7 +45,7 @@ from .cluster import ClusterResult, cluster_features, cluster_options, groups_fo
 from .cluster import write_cluster_outputs
 from .cohort import LoadFailure, read_groups_csv
 from .config import CompareSettings, InverseSettings, SectionSettings, load_settings
-from .core._results import RESULTS
+from .core.results import RESULTS
 from .core.correspond import node_distance
 from .core.dome import simplex_mesh
 from .core.match import align_to_mean, resample_sai, smooth_sai

@@ -279,7 +279,7 @@ def merge_views(views: list[RangeImage], poses=None, settings: MergeSettings | N
     timings["fuse"] = time.perf_counter() - t
     result = int(sol.result)
     if result != 0:
-        from .core._results import RESULTS
+        from .core.results import RESULTS
         raise MergeError(f"fusion failed: {RESULTS(result).message}")
 
     t = time.perf_counter()

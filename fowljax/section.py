@@ -40,7 +40,7 @@ import numpy as np
 import scipy.spatial
 
 from .config import SectionSettings
-from .core._results import RESULTS
+from .core.results import RESULTS
 from .core.frame import canonical_frame, canonical_order, proper_frame, to_frame
 from .errors import FowljaxError
 from .io.files import write_bytes_atomic, write_csv

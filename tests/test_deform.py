@@ -8,7 +8,7 @@ import pytest
 from helpers import numpy_reference, random_rotation, surface_distances
 
 from fowljax.config import load_settings
-from fowljax.core._results import RESULTS
+from fowljax.core.results import RESULTS
 from fowljax.core.closest import BOUNDED_CHUNK, spatial_order
 from fowljax.core.deform import DeformParams, deform, surface_model
 from fowljax.core.dome import simplex_mesh

@@ -7,7 +7,7 @@ import pytest
 import scipy.linalg
 import scipy.spatial
 
-from fowljax.core._results import RESULTS
+from fowljax.core.results import RESULTS
 from fowljax.core.features import (
     curve_features,
     polyline_heights,

@@ -10,7 +10,7 @@ from helpers import random_rotation
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from fowljax.core._results import RESULTS
+from fowljax.core.results import RESULTS
 from fowljax.core.icp import (PointBlocks, block_nearest, icp, point_blocks, robust_weights,
                               rotation_from_vector)
 from fowljax.core.icp import kabsch as _kabsch

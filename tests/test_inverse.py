@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from fowljax.config import load_settings
-from fowljax.core._results import RESULTS, result_of_optimistix
+from fowljax.core.results import RESULTS, result_of_optimistix
 from fowljax.core.dome import simplex_mesh
 from fowljax.core.inverse import (dome_edge_length, inverse_least_squares, inverse_map,
                                   inverse_thesis, multilevel_basis)

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fowljax.core._results import RESULTS
+from fowljax.core.results import RESULTS
 from fowljax.core.jacobi import jacobi_eigh, round_robin_pairs
 
 eigh = jax.jit(jacobi_eigh, static_argnames=("tol", "max_sweeps"))

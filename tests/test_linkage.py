@@ -10,7 +10,7 @@ import pytest
 import scipy.cluster.hierarchy as sch
 from scipy.spatial.distance import squareform
 
-from fowljax.core._results import RESULTS
+from fowljax.core.results import RESULTS
 from fowljax.core.linkage import (bootstrap_clades, clade_support, clade_words,
                                   euclidean_distances, linkage, linkage_points,
                                   neighbour_joining)

@@ -9,7 +9,7 @@ from scipy.interpolate import BSpline
 from helpers import finch_profile
 
 from fowljax.core import nurbs
-from fowljax.core._results import RESULTS
+from fowljax.core.results import RESULTS
 
 DEGREE, N_CONTROL = 5, 50
 CAPACITY = 2048  # one padded size for every fit below: one compilation

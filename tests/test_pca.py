@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from fowljax.core._results import RESULTS
+from fowljax.core.results import RESULTS
 from fowljax.core.pca import orient_columns, pca, variance_decomposition, weighted_scores
 
 # Thesis Table 3.3 (curvatures): PC scores of the 24 skulls on PC1 and PC2, and Table 3.2's

@@ -14,7 +14,7 @@ from helpers import surface_distances
 
 from fowljax.cli import main
 from fowljax.config import load_settings
-from fowljax.core._results import RESULTS
+from fowljax.core.results import RESULTS
 from fowljax.core.deform import DeformParams, deform, stack_models
 from fowljax.core.dome import simplex_mesh
 from fowljax.io import load_mesh

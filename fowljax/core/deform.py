@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ._results import RESULTS
+from .results import RESULTS
 from .closest import (BOUNDED_CHUNK, VertexFaces, _check_triangles, closest_point_on_faces,
                       morton_order, near_sets, nearest_in_near_sets, nearest_vertex,
                       nearest_vertex_bounded, spatial_order, vertex_faces, with_sentinel)

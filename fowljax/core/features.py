@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from ._results import RESULTS
+from .results import RESULTS
 from .nurbs import nurbs_points
 from ._safe import safe_div, safe_norm
 

@@ -46,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from ._results import RESULTS
+from .results import RESULTS
 from ._rotation import rotation_from_vector
 from ._safe import safe_div
 from .closest import (_box_gap2, _boxes, _search_pairs, _sqdist, nearest_in_near_sets,

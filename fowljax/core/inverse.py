@@ -43,7 +43,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float, Int
 
-from ._results import RESULTS, result_of_optimistix
+from .results import RESULTS, result_of_optimistix
 from .dome import simplex_mesh
 from .simplex import height_from_angle, simplex_angles
 

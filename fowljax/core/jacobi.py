@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
-from ._results import RESULTS
+from .results import RESULTS
 
 __all__ = ["EighSolution", "jacobi_eigh", "round_robin_pairs"]
 

@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int, UInt32
 
-from ._results import RESULTS
+from .results import RESULTS
 from ._safe import safe_sqrt
 
 __all__ = ["LINKAGE_METHODS", "LinkageSolution", "NJSolution", "squared_distances",

@@ -43,7 +43,7 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Array, Float, Int
 
-from ._results import RESULTS, result_of_optimistix
+from .results import RESULTS, result_of_optimistix
 from ._rotation import rotation_from_vector
 from ._vec import Vec3, cross3, dot3
 from .dome import geodesic_dome, simplex_mesh

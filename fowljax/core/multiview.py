@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike
 
-from ._results import RESULTS
+from .results import RESULTS
 from ._safe import safe_div
 from .icp import (LOSSES, PointBlocks, block_nearest, partner_bound, robust_weights,
                   rotation_from_vector, transform_points)

@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ._results import RESULTS
+from .results import RESULTS
 from ._safe import safe_div, safe_norm
 
 __all__ = ["NurbsFit", "bspline_basis", "bspline_basis_banded", "bspline_basis_derivatives",

@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
-from ._results import RESULTS
+from .results import RESULTS
 from ._safe import safe_div
 from .jacobi import EighSolution, jacobi_eigh
 

@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from ._results import RESULTS
+from .results import RESULTS
 from ._safe import safe_div
 from .icp import ICPSolution, LOSSES, point_to_plane_step, robust_weights, transform_points
 from .multiview import MultiviewSolution, _pose_step, multiview_solution, plane_terms

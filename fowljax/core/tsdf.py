@@ -71,7 +71,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ._results import RESULTS
+from .results import RESULTS
 from ._safe import safe_div
 from ._vec import Vec3, cross3, dot3, norm3
 

@@ -32,7 +32,7 @@ import numpy as np
 
 from .. import executables
 from ..config import SaiSettings
-from ..core._results import RESULTS
+from ..core.results import RESULTS
 from ..core.deform import DeformParams, deform, regularise, stack_models
 from ..core.dome import cell_triangles, simplex_mesh
 from ..core.frame import Frame, canonical_frame, from_frame, mirror_nodes, proper_frame

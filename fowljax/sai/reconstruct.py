@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..config import InverseSettings, load_settings
-from ..core._results import RESULTS
+from ..core.results import RESULTS
 from ..core.dome import simplex_mesh
 from ..core.interpolate import interpolate_sais
 from ..core.inverse import inverse_map
