@@ -254,17 +254,16 @@ def _cmd_cluster(args) -> int:
     from .config import load_settings
 
     _enable_x64()
-    options = cluster_options(load_settings(args.config).section)
-    for key, value in (("n_components", args.pcs), ("linkage", args.linkage),
-                       ("bootstrap_replicates", args.bootstrap), ("seed", args.seed)):
-        if value is not None:
-            options[key] = value
+    given = {key: value for key, value in (
+        ("n_components", args.pcs), ("linkage", args.linkage),
+        ("bootstrap_replicates", args.bootstrap), ("seed", args.seed)) if value is not None}
+    options = cluster_options(load_settings(args.config).section, **given)
     with _outputs(args, folder=True) as out:
         result, paths = cluster_files(
             out, features_csv=args.features, scores_csv=args.scores,
             proportions=args.proportions, distances_csv=args.distances,
             groups_csv=args.groups, title=(args.features or args.scores or args.distances).stem,
-            **options)
+            options=options)
     if result.proportions is not None:
         shown = ", ".join(f"{p:.2f}" for p in result.proportions[:result.n_components])
         print(f"PC proportions (%): {shown}")

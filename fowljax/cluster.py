@@ -47,9 +47,9 @@ from .io.landmarks import read_tps
 from .tree import (Tree, adjusted_rand_index, cut_tree, figure_png, nearest_neighbour_accuracy,
                    newick, plot_dendrogram, tree_from_linkage, tree_from_nj, with_support)
 
-__all__ = ["LINKAGES", "TableError", "ClusterWarning", "ClusterResult", "cluster_features",
-           "cluster_options", "write_cluster_outputs", "cluster_files", "read_table_csv",
-           "read_distances_csv", "parse_proportions", "groups_for"]
+__all__ = ["LINKAGES", "TableError", "ClusterWarning", "ClusterResult", "ClusterOptions",
+           "cluster_features", "cluster_options", "write_cluster_outputs", "cluster_files",
+           "read_table_csv", "read_distances_csv", "parse_proportions", "groups_for"]
 
 LINKAGES = LINKAGE_METHODS + ("nj",)
 
@@ -100,12 +100,32 @@ class ClusterResult:
         return len(self.tree.inversions)
 
 
-def cluster_options(section) -> dict:
-    """The keyword arguments of :func:`cluster_features` from ``Settings.section``."""
-    return dict(n_components=section.n_components, linkage=section.linkage,
-                bootstrap_replicates=section.bootstrap_replicates,
-                jacobi_tolerance=section.jacobi_tolerance,
-                jacobi_max_sweeps=section.jacobi_max_sweeps)
+@dataclasses.dataclass(frozen=True)
+class ClusterOptions:
+    """How :func:`cluster_features` analyses a table: ``n_components`` principal components,
+    the tree's ``linkage`` (:data:`LINKAGES`), ``bootstrap_replicates`` (0: none) run in
+    vmapped batches of ``batch_size`` with their PCA by ``bootstrap_solver`` ("jacobi", or
+    "lapack": ``jnp.linalg.eigh``, much faster on CPU; the tree does not depend on it beyond
+    round-off) seeded by ``seed``, and the Jacobi solver's ``jacobi_tolerance`` and
+    ``jacobi_max_sweeps``. :func:`cluster_options` reads them from ``[section]``."""
+
+    n_components: int
+    linkage: str
+    bootstrap_replicates: int
+    jacobi_tolerance: float
+    jacobi_max_sweeps: int
+    seed: int = 0
+    batch_size: int = 100
+    bootstrap_solver: str = "jacobi"
+
+
+def cluster_options(section, **changes) -> ClusterOptions:
+    """The :class:`ClusterOptions` of ``Settings.section``, with ``changes`` applied."""
+    options = ClusterOptions(n_components=section.n_components, linkage=section.linkage,
+                             bootstrap_replicates=section.bootstrap_replicates,
+                             jacobi_tolerance=section.jacobi_tolerance,
+                             jacobi_max_sweeps=section.jacobi_max_sweeps)
+    return dataclasses.replace(options, **changes)
 
 
 def groups_for(names: Sequence[str], table: dict[str, str], where: str = "groups") -> list[str]:
@@ -155,16 +175,16 @@ def _check_matrix(x, what: str, n: int | None = None) -> np.ndarray:
 
 def cluster_features(names: Sequence[str], features=None, *, scores=None, proportions=None,
                      distances=None, groups: Sequence[str] | None = None,
-                     n_components: int, linkage: str, bootstrap_replicates: int,
-                     jacobi_tolerance: float, jacobi_max_sweeps: int, seed: int = 0,
-                     feature_names: Sequence[str] | None = None, batch_size: int = 100,
-                     bootstrap_solver: str = "jacobi") -> ClusterResult:
+                     feature_names: Sequence[str] | None = None,
+                     options: ClusterOptions) -> ClusterResult:
     """Cluster specimens from ``features``, or published ``scores`` + ``proportions``, or
-    ``distances`` (exactly one; module docstring). ``groups``: each specimen's known group
-    (for the variance table, the ARI and the leave-one-out accuracy). Bootstrap replicates
-    run in vmapped batches of ``batch_size``, their PCA by ``bootstrap_solver`` ("jacobi",
-    or "lapack": ``jnp.linalg.eigh``, much faster on CPU; the tree does not depend on it
-    beyond round-off). ``seed`` seeds the replicates."""
+    ``distances`` (exactly one; module docstring) as ``options`` say. ``groups``: each
+    specimen's known group (for the variance table, the ARI and the leave-one-out
+    accuracy)."""
+    n_components, linkage = options.n_components, options.linkage
+    bootstrap_replicates, seed = options.bootstrap_replicates, options.seed
+    jacobi_tolerance, jacobi_max_sweeps = options.jacobi_tolerance, options.jacobi_max_sweeps
+    batch_size, bootstrap_solver = options.batch_size, options.bootstrap_solver
     names = tuple(str(s) for s in names)
     n = len(names)
     method = linkage
@@ -505,8 +525,8 @@ def parse_proportions(text: str | Sequence[float]) -> np.ndarray:
 
 def cluster_files(out_dir: str | os.PathLike, *, features_csv=None, scores_csv=None,
                   proportions=None, distances_csv=None, groups_csv=None, title=None,
-                  **options) -> tuple[ClusterResult, list[Path]]:
-    """Read the tables, run :func:`cluster_features` (``options``: its keywords, e.g. from
+                  options: ClusterOptions) -> tuple[ClusterResult, list[Path]]:
+    """Read the tables, run :func:`cluster_features` with ``options`` (e.g. from
     :func:`cluster_options`) and write the outputs; the CLI's ``fowljax cluster``."""
     if sum(x is not None for x in (features_csv, scores_csv, distances_csv)) != 1:
         raise TableError("give exactly one of a features, a scores or a distances table")
@@ -532,7 +552,7 @@ def cluster_files(out_dir: str | os.PathLike, *, features_csv=None, scores_csv=N
         groups = groups_for(names, read_groups_csv(groups_csv), str(groups_csv))
     table = next(t for t in (features_csv, scores_csv, distances_csv) if t is not None)
     try:
-        result = cluster_features(names, groups=groups, **inputs, **options)
+        result = cluster_features(names, groups=groups, **inputs, options=options)
     except TableError as exc:
         raise TableError(f"{table}: {exc}") from None
     return result, write_cluster_outputs(result, out_dir, title=title)

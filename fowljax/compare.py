@@ -164,11 +164,10 @@ def compare_sais(sais: Sequence[tuple[str, Mapping]], groups: Sequence[str],
     dist, trans = match_all(phis, level, mirror=mirror)
     update("all pairs", n=len(names))
     files = [_write_matrix(out / "distances.csv", names, dist)]
-    options = cluster_options(section)
-    options["n_components"] = min(options["n_components"], len(names) - 1)
+    options = cluster_options(section, n_components=min(section.n_components, len(names) - 1))
     by_distance = cluster_features(names, distances=dist, groups=groups,
-                                   **{**options, "linkage": "upgma",
-                                      "bootstrap_replicates": 0})
+                                   options=dataclasses.replace(options, linkage="upgma",
+                                                               bootstrap_replicates=0))
     files += write_cluster_outputs(by_distance, out / "distances",
                                    title="SAI distances (UPGMA)")
     medoid = int(np.argmin(dist.sum(axis=1)))
@@ -176,7 +175,7 @@ def compare_sais(sais: Sequence[tuple[str, Mapping]], groups: Sequence[str],
         phis, trans[medoid], level, reference=compare.vector_reference,
         smoothing=compare.vector_smoothing)
     matched = np.asarray(resampled_sais(phis, to_vectors, level))
-    by_vector = cluster_features(names, vectors, groups=groups, **options)
+    by_vector = cluster_features(names, vectors, groups=groups, options=options)
     files += write_cluster_outputs(by_vector, out / "vectors",
                                    title=f"matched SAIs ({by_vector.linkage})")
     nodes = np.stack([(np.asarray(s["positions"], np.float64) - s["frame_centre"])
@@ -184,8 +183,9 @@ def compare_sais(sais: Sequence[tuple[str, Mapping]], groups: Sequence[str],
     node_dist = node_distances(nodes, trans, level, size=compare.node_size)
     files.append(_write_matrix(out / "node_distances.csv", names, node_dist))
     by_nodes = cluster_features(names, distances=node_dist, groups=groups,
-                                **{**options, "linkage": compare.node_linkage,
-                                   "bootstrap_replicates": 0})
+                                options=dataclasses.replace(options,
+                                                            linkage=compare.node_linkage,
+                                                            bootstrap_replicates=0))
     kind = "form" if compare.node_size else "shape"
     files += write_cluster_outputs(by_nodes, out / "nodes",
                                    title=f"fitted nodes, Procrustes {kind} distance "

@@ -455,12 +455,13 @@ def _stage_section(ctx: _Context) -> None:
         ok = [r for r in results if r.ok]
         info = {"failed": {r.name: r.reason for r in results if not r.ok}, "trees": {}}
         if len(ok) >= 3:
-            options = cluster_options(settings)
-            options["n_components"] = min(options["n_components"], len(ok) - 1)
+            options = cluster_options(settings,
+                                      n_components=min(settings.n_components, len(ok) - 1))
             for feature in SECTION_FEATURES:
                 x = np.stack([np.asarray(getattr(r, feature)).reshape(-1) for r in ok])
                 result = cluster_features([r.name for r in ok], x,
-                                          groups=[groups[r.name] for r in ok], **options)
+                                          groups=[groups[r.name] for r in ok],
+                                          options=options)
                 files += write_cluster_outputs(result, store.root / feature,
                                                title=f"{feature} ({result.linkage})")
                 info["trees"][feature] = {"ari": result.ari, "loo_accuracy": result.loo_accuracy,

@@ -2,6 +2,7 @@
 must-show), features / scores / distances inputs, bootstrap support, outputs and readers."""
 
 import csv
+from dataclasses import replace
 from io import StringIO
 
 import numpy as np
@@ -9,9 +10,9 @@ import pytest
 import scipy.cluster.hierarchy as sch
 from scipy.spatial.distance import squareform
 
-from fowljax.cluster import (TableError, cluster_features, cluster_files, groups_for,
-                             parse_proportions, read_distances_csv, read_table_csv,
-                             write_cluster_outputs)
+from fowljax.cluster import (ClusterOptions, TableError, cluster_features, cluster_files,
+                             groups_for, parse_proportions, read_distances_csv,
+                             read_table_csv, write_cluster_outputs)
 from fowljax.errors import CohortError, FowljaxError
 from fowljax.tree import newick
 
@@ -91,8 +92,8 @@ GROUP_SS = {"gifu": [491.2878891, 228.9501804, 14.53245, 4.493621, 9.262205],
             "kosyamo": [51.21308475, 239.9746285, 13.20605, 2.823243, 0.78196],
             "wl": [1808.653744, 121.189421, 4.768217, 10.79117, 37.47684]}
 
-OPTIONS = dict(n_components=5, linkage="centroid", bootstrap_replicates=0,
-               jacobi_tolerance=1e-12, jacobi_max_sweeps=50)
+OPTIONS = ClusterOptions(n_components=5, linkage="centroid", bootstrap_replicates=0,
+                         jacobi_tolerance=1e-12, jacobi_max_sweeps=50)
 
 
 def table(text):
@@ -112,7 +113,7 @@ def thesis():
     names, scores = table(SCORES)
     groups = [s.split(" #")[0] for s in names]
     return cluster_features(names, scores=scores, proportions=PROPORTIONS, groups=groups,
-                            **OPTIONS)
+                            options=OPTIONS)
 
 
 def test_table_3_3_reanalysed_from_the_thesis_scores(thesis):
@@ -167,8 +168,8 @@ def true_clade_nodes(result):
 
 def test_features_separated_groups_all_agreement_measures():
     names, x, groups = separated(np.random.default_rng(12))
-    r = cluster_features(names, x, groups=groups, **{**OPTIONS, "n_components": 3,
-                                                    "bootstrap_replicates": 100})
+    with_support = replace(OPTIONS, n_components=3, bootstrap_replicates=100)
+    r = cluster_features(names, x, groups=groups, options=with_support)
     xc = x - x.mean(0)
     values = np.linalg.eigvalsh(xc.T @ xc)[::-1]
     np.testing.assert_allclose(r.eigenvalues, values[:12], rtol=1e-9, atol=1e-9 * values[0])
@@ -181,13 +182,12 @@ def test_features_separated_groups_all_agreement_measures():
     assert np.mean(r.tree.support[others]) < 0.6
     np.testing.assert_allclose(r.weighted_scores, r.scores * r.proportions[:3], rtol=1e-12)
     # The LAPACK eigen-solver in the replicates draws the same columns: the same trees.
-    fast = cluster_features(names, x, groups=groups, **{**OPTIONS, "n_components": 3,
-                                                       "bootstrap_replicates": 100},
-                            bootstrap_solver="lapack")
+    fast = cluster_features(names, x, groups=groups,
+                            options=replace(with_support, bootstrap_solver="lapack"))
     np.testing.assert_array_equal(fast.tree.support, r.tree.support)
     for method in ("upgma", "ward", "nj"):
-        other = cluster_features(names, x, groups=groups, **{**OPTIONS, "n_components": 3,
-                                                            "linkage": method})
+        other = cluster_features(names, x, groups=groups,
+                                 options=replace(OPTIONS, n_components=3, linkage=method))
         assert other.ari == 1.0, method
 
 
@@ -198,7 +198,7 @@ def test_distances_input_upgma_and_nj():
     names = [f"t{i}" for i in range(12)]
     groups = ["a"] * 6 + ["b"] * 6
     r = cluster_features(names, distances=d, groups=groups,
-                         **{**OPTIONS, "linkage": "upgma", "bootstrap_replicates": 10})
+                         options=replace(OPTIONS, linkage="upgma", bootstrap_replicates=10))
     assert r.variance is None and r.scores is None and r.bootstrap_replicates == 0
     bio = phylo().read(StringIO(newick(r.tree)), "newick")
     coph = squareform(sch.cophenet(sch.linkage(squareform(d), "average")))
@@ -206,7 +206,8 @@ def test_distances_input_upgma_and_nj():
     assert r.loo_accuracy == np.mean([groups[np.argmin(np.where(np.eye(12, dtype=bool),
                                                                 np.inf, d)[i])] == groups[i]
                                       for i in range(12)])
-    nj = cluster_features(names, distances=d, groups=groups, **{**OPTIONS, "linkage": "nj"})
+    nj = cluster_features(names, distances=d, groups=groups,
+                          options=replace(OPTIONS, linkage="nj"))
     assert not nj.tree.rooted and nj.tree.n_leaves == 12
 
 
@@ -221,7 +222,8 @@ def test_outputs_and_files_end_to_end(tmp_path):
     out = tmp_path / "out"
     result, paths = cluster_files(out, features_csv=tmp_path / "features.csv",
                                   groups_csv=tmp_path / "groups.csv", title="test",
-                                  **{**OPTIONS, "n_components": 3, "bootstrap_replicates": 100})
+                                  options=replace(OPTIONS, n_components=3,
+                                                  bootstrap_replicates=100))
     expected = {"pca.csv", "loadings.csv", "scores.csv", "weighted_scores.csv", "variance.csv",
                 "distances.csv", "agreement.csv", "clusters.csv", "tree.nwk", "dendrogram.png",
                 "eigenvectors.png", "scatter.png"}
@@ -285,7 +287,8 @@ def test_reader_errors_name_file_line_and_column(tmp_path):
         groups_for(["a", "b", "c"], {"a": "g"}, "groups.csv")
     with pytest.raises(CohortError, match="'name' and 'group'"):
         cluster_files(tmp_path / "o", features_csv=write(tmp_path / "g.csv", "name,h1\nx,1\n"),
-                      groups_csv=write(tmp_path / "grp.csv", "name,breed\nx,a\n"), **OPTIONS)
+                      groups_csv=write(tmp_path / "grp.csv", "name,breed\nx,a\n"),
+                      options=OPTIONS)
     with pytest.raises(TableError, match="row order"):
         read_distances_csv(write(tmp_path / "h.csv", "name,b,a\na,0,1\nb,1,0\n"))
     assert parse_proportions("35.8589, 24.0289").tolist() == [35.8589, 24.0289]
@@ -296,13 +299,13 @@ def test_reader_errors_name_file_line_and_column(tmp_path):
 def test_option_errors_are_fowljax_errors():
     names, x, groups = separated(np.random.default_rng(15))
     with pytest.raises(TableError, match="n_components = 13 must be in 1..12"):
-        cluster_features(names, x, **{**OPTIONS, "n_components": 13})
+        cluster_features(names, x, options=replace(OPTIONS, n_components=13))
     with pytest.raises(TableError, match="linkage must be one of"):
-        cluster_features(names, x, **{**OPTIONS, "linkage": "single"})
+        cluster_features(names, x, options=replace(OPTIONS, linkage="single"))
     with pytest.raises(TableError, match="exactly one"):
-        cluster_features(names, x, scores=x, proportions=[1.0] * 30, **OPTIONS)
+        cluster_features(names, x, scores=x, proportions=[1.0] * 30, options=OPTIONS)
     with pytest.raises(TableError, match="symmetric"):
-        cluster_features(names, distances=np.triu(np.ones((12, 12)), 1), **OPTIONS)
+        cluster_features(names, distances=np.triu(np.ones((12, 12)), 1), options=OPTIONS)
     assert issubclass(TableError, FowljaxError)
 
 
@@ -312,9 +315,9 @@ def test_loadings_are_the_principal_axes_of_the_centred_features(tmp_path):
     rng = np.random.default_rng(4)
     x = rng.normal(size=(12, 6)) * np.array([5.0, 3.0, 2.0, 1.0, 0.5, 0.2])
     names = [f"s{i}" for i in range(12)]
-    r = cluster_features(names, x, n_components=3, linkage="centroid",
-                         bootstrap_replicates=0, jacobi_tolerance=1e-14, jacobi_max_sweeps=60,
-                         feature_names=[f"h{j}" for j in range(6)])
+    r = cluster_features(names, x, feature_names=[f"h{j}" for j in range(6)],
+                         options=replace(OPTIONS, n_components=3, jacobi_tolerance=1e-14,
+                                         jacobi_max_sweeps=60))
     write_cluster_outputs(r, tmp_path, figures=False)
     with open(tmp_path / "loadings.csv", newline="") as f:
         rows = list(csv.DictReader(f))

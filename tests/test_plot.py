@@ -83,14 +83,15 @@ def test_pictures_leave_the_callers_matplotlib_alone(tmp_path):
 import sys
 import numpy as np
 import matplotlib
-from fowljax.cluster import cluster_features, write_cluster_outputs
+from fowljax.cluster import ClusterOptions, cluster_features, write_cluster_outputs
 from fowljax.core.dome import simplex_mesh
 from fowljax.sai.reconstruct import save_reconstruction
 from fowljax.tree import plot_dendrogram
 x = np.random.default_rng(0).normal(size=(8, 5))
 r = cluster_features([f"s{{i}}" for i in range(8)], x, groups=list("aabbccdd"),
-                     n_components=3, linkage="centroid", bootstrap_replicates=0,
-                     jacobi_tolerance=1e-12, jacobi_max_sweeps=50)
+                     options=ClusterOptions(n_components=3, linkage="centroid",
+                                            bootstrap_replicates=0, jacobi_tolerance=1e-12,
+                                            jacobi_max_sweeps=50))
 write_cluster_outputs(r, r"{tmp_path}", figures=True)
 plot_dendrogram(r.tree, groups=r.groups)
 save_reconstruction(simplex_mesh(2).sphere, 2, r"{tmp_path / 'rec.ply'}",

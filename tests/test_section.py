@@ -267,11 +267,11 @@ def test_outputs(batch, tmp_path):
     with open(tmp_path / "centroid_sizes.csv") as f:
         table = [float(row["centroid_size_mm"]) for row in csv.DictReader(f)]
     np.testing.assert_allclose(table, sizes, rtol=1e-8)
-    options = {**cluster_options(SETTINGS), "n_components": 2, "bootstrap_replicates": 0}
+    options = cluster_options(SETTINGS, n_components=2, bootstrap_replicates=0)
     tps = tmp_path / "semilandmarks_aligned.tps"
-    by_tps, _ = cluster_files(tmp_path / "c1", features_csv=tps, **options)
+    by_tps, _ = cluster_files(tmp_path / "c1", features_csv=tps, options=options)
     by_csv, _ = cluster_files(tmp_path / "c2", features_csv=tmp_path / "semilandmarks.csv",
-                              **options)
+                              options=options)
     np.testing.assert_allclose(by_tps.proportions, by_csv.proportions, rtol=1e-6)
     with open(tmp_path / "planes.csv") as f:
         planes = {row["name"]: row for row in csv.DictReader(f)}
@@ -322,8 +322,8 @@ def test_curvatures_put_every_breed_in_its_own_cluster(builtin, builtin_profiles
     labels, _ = weighted_score_clusters(curvatures, 5, SETTINGS.n_components)
     assert adjusted_rand_index(labels, groups) == pytest.approx(1.0)
     # ... and the pipeline's own clustering (fowljax.cluster, as `fowljax run` calls it).
-    options = {**cluster_options(SETTINGS), "bootstrap_replicates": 0}
-    result = cluster_features(names, curvatures, groups=groups, **options)
+    options = cluster_options(SETTINGS, bootstrap_replicates=0)
+    result = cluster_features(names, curvatures, groups=groups, options=options)
     assert result.linkage == "centroid" and result.n_components == 5
     assert adjusted_rand_index(result.cut_labels, groups) == pytest.approx(1.0)
     assert result.ari == pytest.approx(1.0)
