@@ -64,7 +64,10 @@ def main():
 
     cohort = builtin_cohort()
     specimens = [(s.name, s.mesh) for s in list(cohort)[: args.specimens]]
-    sai = dataclasses.replace(load_settings().sai, max_steps=args.steps)
+    # Every step runs, as in the peer: no stop rule (the stall rule would end most fits
+    # after 300-600 steps and the time per step would be counted over steps not run).
+    sai = dataclasses.replace(load_settings().sai, max_steps=args.steps, stop_error=0.0,
+                              stall_tolerance=0.0)
     if args.chunk is not None:
         sai = dataclasses.replace(sai, batch_chunk=args.chunk)
     print(f"{len(specimens)} specimens, {sum(m.n_vertices for _, m in specimens)} model "
@@ -80,6 +83,7 @@ def main():
         # The fit alone (no regularisation phase), as the NumPy peer runs it.
         fits = fit_sais(specimens, sai, method=args.method, regularise_steps=0)
         walls.append(time.perf_counter() - t0)
+        assert all(f.steps == args.steps for f in fits), [f.steps for f in fits]
         ours.append(fits[0].seconds / args.steps)
         compile_s.append(fits[0].params["compile_seconds"])
         times, base_errs = [], []
