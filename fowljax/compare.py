@@ -54,9 +54,7 @@ from .io import write_bytes_atomic, write_csv
 from .io.saifile import SaiFileError
 
 __all__ = ["SAI_SUFFIX", "CompareResult", "compare_sais", "matched_vectors", "node_distances",
-           "resampled_sais",
-           "read_sai_folder",
-           "groups_of_sais", "compare_folder"]
+           "resampled_sais", "read_sai_folder", "groups_of_sais", "compare_folder"]
 
 SAI_SUFFIX = ".sai.npz"
 
@@ -229,14 +227,13 @@ def matched_vectors(phis, to_medoid, level: int, *, reference: str = "mean",
     info = {"reference": reference, "smoothing": int(smoothing)}
     if reference == "mean":
         sol = align_to_mean(phis, to_medoid, level, smoothing=int(smoothing))
-        transforms = np.asarray(sol.transforms)
         info.update(steps=int(sol.steps), result=RESULTS(int(sol.result)).name)
-    elif reference == "medoid":
-        transforms = np.asarray(to_medoid, np.float64)
-    else:
+        return np.asarray(sol.transforms), np.asarray(sol.aligned), info
+    if reference != "medoid":
         raise ValueError(f"reference must be 'medoid' or 'mean', got {reference!r}")
     smoothed = _smoothed_sais(phis, level, int(smoothing))
-    return transforms, np.asarray(resampled_sais(smoothed, transforms, level)), info
+    return (np.asarray(to_medoid, np.float64),
+            np.asarray(resampled_sais(smoothed, to_medoid, level)), info)
 
 
 @functools.partial(jax.jit, static_argnums=(1, 2))

@@ -5,10 +5,10 @@ SHA-256 of its inputs' keys, its parameters and the code
 (:func:`~fowljax.versions.code_fingerprint`: the package's source files and the versions of
 the libraries it computes with, so a unit made by another build is redone). Its files are
 written atomically (:mod:`fowljax.io.files`) and then a small manifest,
-``DIR/.done/NAME.json``, is written last, naming the key and the files. A unit is finished when its manifest exists,
-its key matches and its files exist; anything else (a crash halfway, changed parameters,
-a deleted file) is redone. So an interrupted run loses no finished unit and a re-run with
-the same inputs does no work twice.
+``DIR/.done/NAME.json``, is written last, naming the key and the files. A unit is finished
+when its manifest exists, its key matches and its files exist; anything else (a crash
+halfway, changed parameters, a deleted file) is redone. So an interrupted run loses no
+finished unit and a re-run with the same inputs does no work twice.
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ from .io.files import write_bytes_atomic
 from .versions import code_fingerprint
 
 __all__ = ["content_key", "Store"]
+
 
 def _canonical(value: Any) -> Any:
     """A JSON-able, order-independent form of ``value`` (arrays by their bytes' digest)."""

@@ -187,7 +187,8 @@ def test_rotated_copies_aligned_to_their_mean_agree_on_one_frame(plain_bunny_phi
                          for c, t in zip(copies, ts)])
 
     end, begin = read(np.asarray(sol.transforms)), read(start)
-    np.testing.assert_allclose(np.asarray(sol.mean), end.mean(0), atol=1e-9)
+    np.testing.assert_allclose(np.asarray(sol.aligned), end, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(sol.aligned).mean(0), end.mean(0), atol=1e-9)
     np.testing.assert_allclose(float(sol.deviation), np.abs(end - end.mean(0)).mean(),
                                rtol=1e-9)
     assert float(sol.deviation) < 0.95 * np.abs(begin - begin.mean(0)).mean()

@@ -427,13 +427,14 @@ def resample_sai(phi_b: Float[Array, " n"], transform: Float[Array, "3 3"],
 
 class MeanAlignment(NamedTuple):
     """Result of :func:`align_to_mean`: ``transforms`` (n, 3, 3), T_i with the mean
-    ~ phi_i(T_i s); ``mean`` (nodes,) the mean of the smoothed SAIs resampled at them;
-    ``deviation`` mean |S(phi_i)(T_i s) - mean(s)| over SAIs and nodes (rad); ``steps`` the
-    rounds run; ``result``: :class:`RESULTS` ``successful`` when a round improved the
-    deviation by less than the relative tolerance, else ``max_steps_reached``."""
+    ~ phi_i(T_i s); ``aligned`` (n, nodes) the smoothed SAIs resampled at them,
+    S(phi_i)(T_i s), whose mean over i is the mean SAI; ``deviation`` mean |S(phi_i)(T_i s)
+    - mean(s)| over SAIs and nodes (rad); ``steps`` the rounds run; ``result``:
+    :class:`RESULTS` ``successful`` when a round improved the deviation by less than the
+    relative tolerance, else ``max_steps_reached``."""
 
     transforms: Float[Array, "n 3 3"]
-    mean: Float[Array, " nodes"]
+    aligned: Float[Array, "n nodes"]
     deviation: Float[Array, ""]
     steps: Int[Array, ""]
     result: Int[Array, ""]
@@ -459,31 +460,29 @@ def align_to_mean(phis: Float[Array, "n nodes"], transforms: Float[Array, "n 3 3
     smoothed = jax.vmap(smooth_sai, (0, None, None))(phis, neighbours, smoothing)
     nodes = jnp.asarray(coarse_samples(level, refine_level))
 
-    def stats(t):
+    def state(t):  # (T, S(phi_i)(T_i s), D)
         read = jax.vmap(resample_sai, (0, 0, None))(smoothed, t, level)
-        mean = jnp.mean(read, axis=0)
-        return mean, jnp.mean(jnp.abs(read - mean))
-
-    def step(carry):
-        _, t, mean, _, deviation, k = carry
-        new = jax.vmap(lambda b, t0: _refine(mean, b, t0, level, neighbours,
-                                             refine_smoothing, refine_steps, nodes)[0])(phis, t)
-        new_mean, new_deviation = stats(new)
-        return t, new, new_mean, deviation, new_deviation, k + 1
+        return t, read, jnp.mean(jnp.abs(read - jnp.mean(read, axis=0)))
 
     def improving(before, after):
         return before - after > rtol * before
 
+    def step(carry):  # (the state before the last round, after it, rounds run)
+        _, current, k = carry
+        t, read, _ = current
+        mean = jnp.mean(read, axis=0)
+        new = jax.vmap(lambda b, t0: _refine(mean, b, t0, level, neighbours,
+                                             refine_smoothing, refine_steps, nodes)[0])(phis, t)
+        return current, state(new), k + 1
+
     def more(carry):
-        *_, before, after, k = carry
+        (*_, before), (*_, after), k = carry
         return ((k == 0) | improving(before, after)) & (k < max_steps)
 
-    t0 = jnp.asarray(transforms, phis.dtype)
-    mean0, d0 = stats(t0)
-    prev, t, mean, before, deviation, k = jax.lax.while_loop(
-        more, step, (t0, t0, mean0, d0, d0, jnp.asarray(0)))
-    better = deviation <= before
-    return MeanAlignment(jnp.where(better, t, prev), jnp.where(better, mean, stats(prev)[0]),
-                         jnp.minimum(deviation, before), k,
-                         jnp.where(improving(before, deviation), int(RESULTS.max_steps_reached),
+    start = state(jnp.asarray(transforms, phis.dtype))
+    prev, last, k = jax.lax.while_loop(more, step, (start, start, jnp.asarray(0)))
+    keep_last = last[2] <= prev[2]
+    t, aligned, deviation = jax.tree.map(lambda a, b: jnp.where(keep_last, a, b), last, prev)
+    return MeanAlignment(t, aligned, deviation, k,
+                         jnp.where(improving(prev[2], last[2]), int(RESULTS.max_steps_reached),
                                    int(RESULTS.successful)))
