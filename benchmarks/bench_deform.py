@@ -31,7 +31,7 @@ import trimesh  # noqa: E402
 
 from fowljax.config import load_settings  # noqa: E402
 from fowljax.core.dome import simplex_mesh  # noqa: E402
-from fowljax.phantom import builtin_cohort  # noqa: E402
+from fowljax.data.phantom import builtin_cohort  # noqa: E402
 from fowljax.sai import METHODS, fit_sais  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))

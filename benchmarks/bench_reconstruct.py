@@ -6,7 +6,7 @@
     bun.conf's relative pose perturbed by a 5 degree rotation and a 5 mm translation (fixed
     seed): :func:`fowljax.core.icp.icp` against ``open3d.pipelines.registration.
     registration_icp`` with ``TransformationEstimationPointToPlane``, the same target normals
-    (the range grid's, :func:`fowljax.rangeimage.grid_normals`) and the same correspondence
+    (the range grid's, :func:`fowljax.data.rangeimage.grid_normals`) and the same correspondence
     distance. fowljax twice: an exact search every iteration, and the thesis's fast search
     (4.7.2; ``target_near`` = each target point's 16 nearest, an exact search every 10
     iterations). Time per iteration (all forced to run a fixed number of iterations, best
@@ -14,7 +14,7 @@
     and, run to convergence, the inlier RMSE and the pose error against bun.conf's
     relative pose.
 (b) Signed-distance merging of the 10 scans at bun.conf's poses at ``--voxel-mm``:
-    :func:`fowljax.merge.merge_views` against Open3D's ``t.geometry.VoxelBlockGrid`` (8^3
+    :func:`fowljax.scan.merge.merge_views` against Open3D's ``t.geometry.VoxelBlockGrid`` (8^3
     blocks, truncation 4 voxels as in configs/thesis.toml). Open3D integrates depth images,
     so each scan's range-grid triangles are rasterised into a pinhole depth image (camera on
     the scan's +z axis 1.1 m away, looking along -z as the Cyberware does, pixels of half the
@@ -49,8 +49,8 @@ import trimesh  # noqa: E402
 from fowljax.config import MergeSettings, data_dir, load_settings  # noqa: E402
 from fowljax.io.meshfile import load_mesh  # noqa: E402
 from fowljax.io.rangefile import read_conf_views  # noqa: E402
-from fowljax.merge import merge_views  # noqa: E402
-from fowljax.rangeimage import grid_normals, range_triangles  # noqa: E402
+from fowljax.scan.merge import merge_views  # noqa: E402
+from fowljax.data.rangeimage import grid_normals, range_triangles  # noqa: E402
 
 BUNNY = data_dir() / "stanford-bunny"
 

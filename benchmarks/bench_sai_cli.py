@@ -28,11 +28,11 @@ from pathlib import Path
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
-from fowljax.cohort import write_cohort  # noqa: E402
+from fowljax.data.cohort import write_cohort  # noqa: E402
 from fowljax.config import load_settings  # noqa: E402
 from fowljax.core.dome import simplex_mesh  # noqa: E402
 from fowljax.io.saifile import load_sai  # noqa: E402
-from fowljax.phantom import builtin_cohort  # noqa: E402
+from fowljax.data.phantom import builtin_cohort  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from numpy_deform import numpy_deform  # noqa: E402

@@ -3,8 +3,9 @@
 ``fowljax.core.deform`` and an independent reference for its tests.
 
 The model is centred on its vertex mean and scaled by its bounding-box diagonal (or taken as
-given, e.g. already in fowljax's canonical frame); the sphere starts at 1.02 x the largest centre-to-vertex distance; the closest
-model vertex comes from a full k-d tree query every step (the "conventional" search).
+given, e.g. already in fowljax's canonical frame); the sphere starts at 1.02 x the largest
+centre-to-vertex distance; the closest model vertex comes from a full k-d tree query every
+step (the "conventional" search).
 """
 
 import time

@@ -14,8 +14,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
-from fowljax.mesh import mesh_info  # noqa: E402
-from fowljax.phantom import load_cohort_spec, phantom_skull, sample_skulls  # noqa: E402
+from fowljax.data.mesh import mesh_info  # noqa: E402
+from fowljax.data.phantom import load_cohort_spec, phantom_skull, sample_skulls  # noqa: E402
 from fowljax.plot import draw_mesh  # noqa: E402
 
 

@@ -26,7 +26,7 @@ import trimesh  # noqa: E402
 
 from fowljax.config import data_dir, load_settings  # noqa: E402
 from fowljax.io import load_mesh, write_csv  # noqa: E402
-from fowljax.phantom import load_cohort_spec, phantom_skull, sample_skulls  # noqa: E402
+from fowljax.data.phantom import load_cohort_spec, phantom_skull, sample_skulls  # noqa: E402
 from fowljax.sai import METHODS, fit_sais  # noqa: E402
 
 LABELS = {"thesis": "conventional", "spring": "+ spring force", "fast": "+ fast search",

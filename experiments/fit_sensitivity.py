@@ -29,7 +29,7 @@ from scipy.spatial.transform import Rotation
 from fowljax.config import data_dir, load_settings
 from fowljax.core.frame import to_frame
 from fowljax.io import load_mesh, write_csv
-from fowljax.mesh import Mesh
+from fowljax.data.mesh import Mesh
 from fowljax.sai import fit_sais
 
 SKULLS = ("G.FortisA", "C.flaveolaA", "T.BicolorA", "L.violaceaA")

@@ -94,7 +94,7 @@ def with_reverse(settings, samples: int, weight: float):
 
 
 def models(n_skulls: int, real: bool = True):
-    from fowljax.phantom import load_cohort_spec, phantom_skull, sample_skulls
+    from fowljax.data.phantom import load_cohort_spec, phantom_skull, sample_skulls
 
     d = data_dir()
     out = [("bunny", load_mesh(d / "meshes" / "libigl_bunny.off")),

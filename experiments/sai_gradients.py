@@ -37,7 +37,7 @@ from fowljax.core.match import rotation_from_vector  # noqa: E402
 from fowljax.core.simplex import simplex_angles  # noqa: E402
 from fowljax.io import load_mesh, write_csv  # noqa: E402
 from fowljax.io.files import write_bytes_atomic  # noqa: E402
-from fowljax.mesh import Mesh  # noqa: E402
+from fowljax.data.mesh import Mesh  # noqa: E402
 from fowljax.sai import fit_sais  # noqa: E402
 
 

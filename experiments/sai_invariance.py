@@ -26,7 +26,7 @@ from scipy.spatial.transform import Rotation
 
 from fowljax.config import data_dir, load_settings
 from fowljax.io import load_mesh, write_csv
-from fowljax.mesh import Mesh
+from fowljax.data.mesh import Mesh
 from fowljax.sai.reconstruct import match_fits
 from fowljax.sai import fit_sais
 

@@ -12,7 +12,7 @@ its UPGMA and Ward trees cut at k = 5 against the species):
 - ``sai_pca``: every SAI resampled in the medoid's node order, PCA (90 % of the variance),
   Euclidean distance between the scores (the thesis's vectors);
 - ``sai_pca_mean``: the same with the SAIs smoothed and their rotations refined to their
-  own mean (the main job's ``vectors``, :func:`fowljax.compare.matched_vectors`);
+  own mean (the main job's ``vectors``, :func:`fowljax.sai.compare.matched_vectors`);
 - ``nodes_form`` / ``nodes_shape``: the dense correspondence the match gives (node m of A
   with B's fitted surface at T s_m, and back), Procrustes distance of the fitted node
   positions (:func:`fowljax.core.correspond.node_distance`: ``form`` the RMS after the best
@@ -47,7 +47,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from fowljax.compare import matched_vectors, node_distances, resampled_sais
+from fowljax.sai.compare import matched_vectors, node_distances, resampled_sais
 from fowljax.config import data_dir, load_settings
 from fowljax.core.correspond import matched_nodes
 from fowljax.core.dome import simplex_mesh
@@ -55,11 +55,11 @@ from fowljax.core.linkage import linkage
 from fowljax.core.frame import to_frame
 from fowljax.core.match import smooth_sai
 from fowljax.io import load_mesh, write_csv
-from fowljax.mesh import Mesh, surface_samples
+from fowljax.data.mesh import Mesh, surface_samples
 from fowljax.sai.reconstruct import match_all
 from fowljax.sai import fit_sais
-from fowljax.tree import adjusted_rand_index, cut_tree, nearest_neighbour_accuracy
-from fowljax.tree import tree_from_linkage
+from fowljax.section.metrics import adjusted_rand_index, nearest_neighbour_accuracy
+from fowljax.section.trees import cut_tree, tree_from_linkage
 
 COHORTS = {"five": ("C.flaveola", "E.campestris", "G.Fortis", "L.violacea", "T.Bicolor"),
            "heldout": ("C.Pallidus", "C.Psittacula", "M.nigra", "P.Crassirostris",
@@ -137,7 +137,7 @@ def smoothed_distances(phis, trans, level: int, rounds=(0, 4, 16, 64)):
 
 def pca_distances(phis, trans, medoid: int, level: int, variance: float = 0.9, **vectors):
     """Euclidean distances of the PCA scores (``variance`` kept) of the matched SAIs
-    (:func:`fowljax.compare.matched_vectors` with ``vectors``)."""
+    (:func:`fowljax.sai.compare.matched_vectors` with ``vectors``)."""
     x = matched_vectors(phis, trans[medoid], level, **vectors)[1]
     x = x - x.mean(0)
     u, s, _ = np.linalg.svd(x, full_matrices=False)

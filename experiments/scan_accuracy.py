@@ -29,13 +29,13 @@ import numpy as np  # noqa: E402
 import scipy.spatial  # noqa: E402
 import trimesh  # noqa: E402
 
-from fowljax.align import align_views, pose_differences  # noqa: E402
+from fowljax.scan.align import align_views, pose_differences  # noqa: E402
 from fowljax.config import data_dir, load_settings  # noqa: E402
 from fowljax.io import load_mesh, write_csv  # noqa: E402
-from fowljax.merge import merge_views  # noqa: E402
-from fowljax.phantom import load_cohort_spec, phantom_skull, sample_skulls  # noqa: E402
-from fowljax.scan import read_scan, scan_mesh  # noqa: E402
-from fowljax.scanner.render import Camera, render_range, turntable_pose  # noqa: E402
+from fowljax.scan.merge import merge_views  # noqa: E402
+from fowljax.data.phantom import load_cohort_spec, phantom_skull, sample_skulls  # noqa: E402
+from fowljax.scan.capture import read_scan, scan_mesh  # noqa: E402
+from fowljax.scan.rig.render import Camera, render_range, turntable_pose  # noqa: E402
 
 FINCHES = ("C.PallidusA", "G.FortisA", "L.violaceaA", "T.BicolorA", "E.campestrisA",
            "C.flaveolaA")

@@ -23,8 +23,8 @@ import numpy as np
 from sai_species import COHORTS, cohort
 
 from fowljax.io import save_mesh, write_csv
-from fowljax.mesh import Mesh
-from fowljax.tree import adjusted_rand_index
+from fowljax.data.mesh import Mesh
+from fowljax.section.metrics import adjusted_rand_index
 
 TREES = ["section/heights", "section/curvatures", "section/size_free_heights",
          "section/semilandmarks", "compare/distances", "compare/vectors", "compare/nodes"]

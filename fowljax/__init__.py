@@ -3,8 +3,8 @@
 The Python API (docs/API.md) is re-exported here from :mod:`fowljax.api` and imported on
 first use, so ``import fowljax`` stays light (no JAX until a function needs it)."""
 
-from .mesh import Mesh as Mesh, MeshInfo as MeshInfo, mesh_from_arrays as mesh_from_arrays
-from .mesh import mesh_info as mesh_info
+from .data.mesh import Mesh as Mesh, MeshInfo as MeshInfo, mesh_from_arrays as mesh_from_arrays
+from .data.mesh import mesh_info as mesh_info
 
 __version__ = "0.1.0"
 

@@ -1,10 +1,10 @@
 """The Python API: the system's steps on meshes and SAIs in memory (docs/API.md).
 
-A mesh argument is anything :func:`as_mesh` takes: a :class:`~fowljax.mesh.Mesh`, a
+A mesh argument is anything :func:`as_mesh` takes: a :class:`~fowljax.data.mesh.Mesh`, a
 ``trimesh.Trimesh`` or a ``(vertices, faces)`` pair. Settings default to the shipped
 ``configs/thesis.toml`` (:func:`load_settings`). Results are the stages' own objects:
 :class:`~fowljax.sai.SaiFit`, :class:`Match`, :class:`~fowljax.sai.reconstruct.Reconstruction`,
-:class:`~fowljax.section.ProfileResult`. ``match``, ``reconstruct`` and ``profile`` work in
+:class:`~fowljax.section.stage.ProfileResult`. ``match``, ``reconstruct`` and ``profile`` work in
 float64 for the call alone (:func:`~fowljax.precision.in_float64`); the fits in float32
 unless the caller has JAX's 64-bit mode on (``[sai] precision``).
 """
@@ -19,7 +19,7 @@ import numpy as np
 from .config import Settings, load_settings
 from .io import load_mesh
 from .io import save_mesh as _save_mesh
-from .mesh import Mesh, mesh_from_arrays
+from .data.mesh import Mesh, mesh_from_arrays
 from .precision import in_float64
 
 __all__ = ["Match", "as_mesh", "load_mesh", "save_mesh", "load_settings", "fit_sai",
@@ -122,8 +122,8 @@ def reconstruct(fit, *, settings: Settings | None = None, method: str | None = N
 def profile(mesh, *, settings: Settings | None = None, name: str = "mesh"):
     """Cross-section analysis of one skull (thesis ch. 3; the settings' ``[section]``):
     the characteristic plane, the outer profile, the least-squares NURBS and the features
-    (heights, curvatures), as a :class:`~fowljax.section.ProfileResult`."""
-    from .section import profile_specimens
+    (heights, curvatures), as a :class:`~fowljax.section.stage.ProfileResult`."""
+    from .section.stage import profile_specimens
 
     return profile_specimens([(name, as_mesh(mesh))], _settings(settings).section)[0]
 

@@ -39,8 +39,8 @@ def _exit_code(failed: int, flagged) -> int:
 
 
 def _cmd_cohort(args) -> int:
-    from .cohort import write_cohort
-    from .phantom import builtin_cohort, load_cohort_spec
+    from .data.cohort import write_cohort
+    from .data.phantom import builtin_cohort, load_cohort_spec
 
     spec = load_cohort_spec(args.spec)
     cohort = builtin_cohort(args.seed, spec)
@@ -53,7 +53,7 @@ def _cmd_cohort(args) -> int:
 
 def _cmd_info(args) -> int:
     from .io import load_mesh
-    from .mesh import mesh_info
+    from .data.mesh import mesh_info
 
     failed = 0
     for path in args.meshes:
@@ -221,7 +221,7 @@ def _cmd_sai(args) -> int:
 
 def _cmd_profile(args) -> int:
     from .config import load_settings
-    from .section import profile_specimens, write_profile_outputs
+    from .section.stage import profile_specimens, write_profile_outputs
     from .units import extent_of, median_units
 
     _enable_x64()
@@ -250,7 +250,7 @@ def _cmd_profile(args) -> int:
 
 
 def _cmd_cluster(args) -> int:
-    from .cluster import cluster_files, cluster_options
+    from .section.cluster import cluster_files, cluster_options
     from .config import load_settings
 
     _enable_x64()
@@ -279,7 +279,7 @@ def _cmd_cluster(args) -> int:
 def _cmd_scan(args) -> int:
     from .config import load_settings
     from .io import load_mesh
-    from .scan import scan_mesh
+    from .scan.capture import scan_mesh
 
     settings = load_settings(args.config)
     mesh = None if args.port else load_mesh(args.mesh)
@@ -293,7 +293,7 @@ def _cmd_scan(args) -> int:
 
 
 def _cmd_align(args) -> int:
-    from .align import align_directory
+    from .scan.align import align_directory
     from .config import load_settings
 
     _enable_x64()
@@ -311,7 +311,7 @@ def _cmd_align(args) -> int:
 
 def _cmd_merge(args) -> int:
     from .config import load_settings
-    from .merge import merge_directory
+    from .scan.merge import merge_directory
 
     _enable_x64()
     with _outputs(args, folder=False) as out:
@@ -383,7 +383,7 @@ def _cmd_interpolate(args) -> int:
 
 
 def _cmd_compare(args) -> int:
-    from .compare import compare_folder
+    from .sai.compare import compare_folder
     from .config import load_settings
 
     _enable_x64()
@@ -415,7 +415,7 @@ def _cmd_compare(args) -> int:
 
 def _cmd_run(args) -> int:
     from .config import load_settings
-    from .pipeline import STAGES, run
+    from .run.pipeline import STAGES, run
 
     settings = load_settings(args.config)
     stages = STAGES if args.stages is None else tuple(args.stages.split(","))
@@ -440,8 +440,8 @@ def _add_units(p: argparse.ArgumentParser, whose: str) -> None:
 
 
 def _progress(args, stage: str, total: int):
-    """A :class:`~fowljax.progress.Progress` of the command's mode (``--progress``)."""
-    from .progress import Progress
+    """A :class:`~fowljax.run.progress.Progress` of the command's mode (``--progress``)."""
+    from .run.progress import Progress
 
     return Progress(stage, total, mode=args.progress)
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .mesh import Mesh
+from .data.mesh import Mesh
 
 __all__ = ["VIEWS", "draw_mesh", "render_mesh", "view_axes"]
 

@@ -1,5 +1,5 @@
 """What a result was computed with: the libraries' versions and a fingerprint of fowljax's
-source, part of every stored result's key (:mod:`fowljax.store`, :mod:`fowljax.executables`)."""
+source, part of every stored result's key (:mod:`fowljax.run.store`, :mod:`fowljax.executables`)."""
 
 from __future__ import annotations
 

@@ -52,16 +52,16 @@ def data_dir():
 @pytest.fixture(scope="session")
 def builtin():
     """The built-in cohort (24 phantom skulls, generated once per test session)."""
-    from fowljax.phantom import builtin_cohort
+    from fowljax.data.phantom import builtin_cohort
 
     return builtin_cohort()
 
 
 @pytest.fixture(scope="session")
 def builtin_profiles(builtin):
-    """Cross-section results (fowljax.section.profile_specimens, thesis settings) of the
+    """Cross-section results (fowljax.section.stage.profile_specimens, thesis settings) of the
     built-in cohort, each skull in its random pose; computed once per test session."""
     from fowljax.config import load_settings
-    from fowljax.section import profile_specimens
+    from fowljax.section.stage import profile_specimens
 
     return profile_specimens([(s.name, s.mesh) for s in builtin], load_settings().section)

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from fowljax.align import (AlignError, align_directory, align_views, overlapping_pairs,
-                           pair_residuals, perturb_poses, pose_differences)
+from fowljax.scan.align import (AlignError, align_directory, align_views, overlapping_pairs,
+                                pair_residuals, perturb_poses, pose_differences)
 from fowljax.config import load_settings
 from fowljax.io.rangefile import read_conf, read_conf_views, write_conf, write_range_npz
 

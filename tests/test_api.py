@@ -8,7 +8,7 @@ import pytest
 import trimesh
 
 import fowljax
-from fowljax.mesh import Mesh
+from fowljax.data.mesh import Mesh
 
 API_DOC = Path(__file__).resolve().parents[1] / "docs" / "API.md"
 

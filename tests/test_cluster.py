@@ -10,11 +10,11 @@ import pytest
 import scipy.cluster.hierarchy as sch
 from scipy.spatial.distance import squareform
 
-from fowljax.cluster import (ClusterOptions, TableError, cluster_features, cluster_files,
-                             groups_for, parse_proportions, read_distances_csv,
-                             read_table_csv, write_cluster_outputs)
+from fowljax.section.cluster import (ClusterOptions, TableError, cluster_features, cluster_files,
+                                     groups_for, parse_proportions, read_distances_csv,
+                                     read_table_csv, write_cluster_outputs)
 from fowljax.errors import CohortError, FowljaxError
-from fowljax.tree import newick
+from fowljax.section.trees import newick
 
 
 

@@ -4,7 +4,7 @@ import shutil
 
 import pytest
 
-from fowljax.cohort import Cohort, Specimen, group_from_name, load_cohort, read_groups_csv
+from fowljax.data.cohort import Cohort, Specimen, group_from_name, load_cohort, read_groups_csv
 from fowljax.errors import CohortError, SkippedSpecimenWarning
 from fowljax.io import load_mesh, save_mesh
 

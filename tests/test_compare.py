@@ -18,11 +18,11 @@ from helpers import adjusted_rand_index
 
 
 from fowljax.cli import main
-from fowljax.cluster import TableError
-from fowljax.compare import compare_folder
+from fowljax.section.cluster import TableError
+from fowljax.sai.compare import compare_folder
 from fowljax.config import load_settings
 from fowljax.errors import CohortError, SkippedSpecimenWarning
-from fowljax.mesh import Mesh
+from fowljax.data.mesh import Mesh
 
 LEVEL = 2
 # Elongated and flattened ellipsoids with a bump, three of each, in random orientations.
@@ -178,7 +178,7 @@ def test_trees_and_agreement_match_scipy_and_direct_formulas(compared):
 
 
 def test_node_distances_and_their_ward_tree(sais, compared):
-    from fowljax.compare import node_distances
+    from fowljax.sai.compare import node_distances
     from fowljax.sai.reconstruct import match_all, read_sai
 
     out, stdout = compared

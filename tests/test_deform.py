@@ -203,7 +203,7 @@ def test_shape_constraint_leaves_no_needle_node():
     # 0.73-1.57 over four skulls and 300-1000 steps, with it 0.40-0.51).
     from fowljax.core.deform import regularise
     from fowljax.core.simplex import simplex_angles
-    from fowljax.phantom import load_cohort_spec, phantom_skull, sample_skulls
+    from fowljax.data.phantom import load_cohort_spec, phantom_skull, sample_skulls
 
     spec = load_cohort_spec()
     _, _, shape, _, _ = next(iter(sample_skulls(spec)))

@@ -16,7 +16,7 @@ from fowljax.core.icp import (PointBlocks, block_nearest, icp, point_blocks, rob
 from fowljax.core.icp import kabsch as _kabsch
 from fowljax.core.icp import point_to_plane_step as _p2plane
 from fowljax.io.rangefile import read_range_ply
-from fowljax.rangeimage import grid_normals
+from fowljax.data.rangeimage import grid_normals
 
 kabsch = jax.jit(_kabsch)
 point_to_plane_step = jax.jit(_p2plane)

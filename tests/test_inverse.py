@@ -177,7 +177,7 @@ def test_thesis_iteration_vmaps_over_specimens():
 @pytest.fixture(scope="module")
 def real_fits(data_dir):
     from fowljax.io import load_mesh
-    from fowljax.phantom import load_cohort_spec, phantom_skull, sample_skulls
+    from fowljax.data.phantom import load_cohort_spec, phantom_skull, sample_skulls
     from fowljax.sai import fit_sais
 
     spec = load_cohort_spec()

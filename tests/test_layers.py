@@ -51,3 +51,37 @@ def test_no_module_outside_the_core_imports_a_private_core_name(path):
         private = [part for part in module.split(".") if part.startswith("_")]
         private += [n for n in names if n.startswith("_")]
         assert not private, f"{path.name} imports {module}: {private}"
+
+
+# The layers outside the core, lowest first (docs/ARCHITECTURE.md); a module may import its
+# own layer and those below. Of the stages only the SAI comparison reaches sideways, for the
+# clustering and the trees of the cross-section analysis.
+LAYERS = [{"errors", "config", "units", "precision", "versions", "_lazy"}, {"core"},
+          {"data", "io", "plot", "executables"}, {"scan", "section", "sai"}, {"run"},
+          {"api"}, {"cli", "__main__", "__init__"}]
+SIDEWAYS = {("sai", "section")}
+
+
+def _part(module: str) -> str:
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else "__init__"
+
+
+def _layer(part: str) -> int:
+    return next(i for i, layer in enumerate(LAYERS) if part in layer)
+
+
+@pytest.mark.parametrize("path", HOST, ids=lambda p: str(p.relative_to(CORE.parent)))
+def test_imports_point_down_the_layers(path):
+    here = _part(".".join(path.relative_to(CORE.parent.parent).with_suffix("").parts))
+    for module, names in _core_imports(path):
+        if not module.startswith("fowljax"):
+            continue
+        targets = [module] if module != "fowljax" else [f"fowljax.{n}" for n in names]
+        for target in targets:
+            there = _part(target)
+            if there in ("__version__",) or there == here:
+                continue
+            sideways = _layer(there) == _layer(here) and (here, there) not in SIDEWAYS
+            assert _layer(there) <= _layer(here) and not (
+                sideways and _layer(here) == 3), f"{path.name} ({here}) imports {target}"

@@ -14,7 +14,7 @@ from fowljax.core import match as M
 from fowljax.core.dome import geodesic_dome, simplex_mesh
 from fowljax.core.interpolate import interpolate_sais, mean_sai
 from fowljax.io.saifile import SaiFileError
-from fowljax.mesh import Mesh
+from fowljax.data.mesh import Mesh
 from helpers import random_rotation
 
 LEVEL = 3

@@ -1,4 +1,4 @@
-"""Signed-distance merging (fowljax.core.tsdf, fowljax.merge): closed forms on synthetic range
+"""Signed-distance merging (fowljax.core.tsdf, fowljax.scan.merge): closed forms on synthetic range
 images of spheres and planes, the weights, the capacities, the errors, and the real bunny."""
 
 import dataclasses
@@ -10,9 +10,9 @@ import trimesh
 
 from fowljax.config import MergeSettings, load_settings
 from fowljax.core import tsdf
-from fowljax.mesh import face_components, mesh_from_arrays, mesh_info
-from fowljax.merge import MergeError, _drop_fragments, _prepare, extract_surface, merge_views
-from fowljax.rangeimage import RangeImage
+from fowljax.data.mesh import face_components, mesh_from_arrays, mesh_info
+from fowljax.scan.merge import MergeError, _drop_fragments, _prepare, extract_surface, merge_views
+from fowljax.data.rangeimage import RangeImage
 
 from helpers import surface_distances
 
@@ -204,7 +204,7 @@ def test_block_overflow_flag_and_reallocation():
     # The kernel itself: flags and true counts when the capacity is too small, against a
     # numpy count of the blocks that the cubes [p - T, p + T] of the valid points touch.
     import jax.numpy as jnp
-    from fowljax.merge import _dev
+    from fowljax.scan.merge import _dev
     fv, _, _ = _prepare(views, np.stack([v.pose for v in views]))
     origin = np.array([-20.0, -20.0, -20.0])
     alloc = tsdf.allocate_blocks(_dev(fv), jnp.asarray(origin, jnp.float32), jnp.float32(1.0),
@@ -240,7 +240,7 @@ def test_small_fragments_are_dropped():
 def test_fragments_match_edge_connected_pieces_at_pinch_vertices():
     """A sphere's field with 12 % of its voxels unseen: marching cubes skips every cube
     with an unseen corner, so many pieces touch only at a vertex (a pinch). The pieces found
-    from the split fans are the edge-connected ones of fowljax.mesh.face_components (a sort
+    from the split fans are the edge-connected ones of fowljax.data.mesh.face_components (a sort
     of the half-edges), and differ from the plain vertex-connected ones."""
     import scipy.sparse
     import scipy.sparse.csgraph
@@ -327,7 +327,7 @@ def test_bunny_merge_matches_the_zipper_surface(data_dir):
 def test_merge_directory_reads_the_conf_and_writes_the_mesh(tmp_path):
     from fowljax.io.meshfile import load_mesh
     from fowljax.io.rangefile import write_conf, write_range_ply
-    from fowljax.merge import merge_directory
+    from fowljax.scan.merge import merge_directory
 
     views = _sphere_views(np.zeros(3), 12.0, 0.6, n_views=4)
     names = [f"view{i}.ply" for i in range(len(views))]

@@ -9,9 +9,9 @@ import scipy.spatial
 import skimage.measure
 import trimesh
 
-from fowljax.cohort import write_cohort
-from fowljax.mesh import mesh_info
-from fowljax.phantom import (
+from fowljax.data.cohort import write_cohort
+from fowljax.data.mesh import mesh_info
+from fowljax.data.phantom import (
     _bounds,
     builtin_cohort,
     load_cohort_spec,

@@ -20,9 +20,9 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from fowljax.config import config_path, load_settings  # noqa: E402
-from fowljax.progress import Progress  # noqa: E402
-from fowljax.report import Section, write_report  # noqa: E402
-from fowljax.store import Store, content_key  # noqa: E402
+from fowljax.run.progress import Progress  # noqa: E402
+from fowljax.run.report import Section, write_report  # noqa: E402
+from fowljax.run.store import Store, content_key  # noqa: E402
 from helpers import render_in_chromium  # noqa: E402
 
 
@@ -164,7 +164,7 @@ def float32():
 
 @pytest.mark.slow
 def test_killed_run_resumes_without_redoing_finished_specimens(tmp_path, float32):
-    from fowljax.pipeline import run
+    from fowljax.run.pipeline import run
 
     spec, config = _mini_configs(tmp_path, count=1)  # 5 specimens, fitted 2 at a time
     settings = load_settings(config)
@@ -250,7 +250,7 @@ def test_main_job_end_to_end_writes_every_stage_and_a_report_that_loads(tmp_path
 def test_a_later_run_of_some_stages_keeps_the_record_of_the_others(data_dir, tmp_path):
     import shutil
 
-    from fowljax.pipeline import run
+    from fowljax.run.pipeline import run
 
     folder = tmp_path / "meshes"
     folder.mkdir()

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from fowljax.mesh import Mesh
+from fowljax.data.mesh import Mesh
 from fowljax.plot import render_mesh, view_axes
 
 
@@ -83,10 +83,10 @@ def test_pictures_leave_the_callers_matplotlib_alone(tmp_path):
 import sys
 import numpy as np
 import matplotlib
-from fowljax.cluster import ClusterOptions, cluster_features, write_cluster_outputs
+from fowljax.section.cluster import ClusterOptions, cluster_features, write_cluster_outputs
 from fowljax.core.dome import simplex_mesh
 from fowljax.sai.reconstruct import save_reconstruction
-from fowljax.tree import plot_dendrogram
+from fowljax.section.trees import plot_dendrogram
 x = np.random.default_rng(0).normal(size=(8, 5))
 r = cluster_features([f"s{{i}}" for i in range(8)], x, groups=list("aabbccdd"),
                      options=ClusterOptions(n_components=3, linkage="centroid",

@@ -10,13 +10,13 @@ import pytest
 import trimesh
 from helpers import surface_distances
 
-from fowljax.align import AlignError, align_views, pose_differences, view_intrinsics
+from fowljax.scan.align import AlignError, align_views, pose_differences, view_intrinsics
 from fowljax.config import load_settings
 from fowljax.core.projective import multiview_projective, projective_icp, projective_nearest
 from fowljax.io import load_mesh
 from fowljax.io.rangefile import read_conf_views
-from fowljax.rangeimage import RangeImage, fit_pinhole, grid_normals
-from fowljax.scanner.render import Camera, render_range, turntable_pose
+from fowljax.data.rangeimage import RangeImage, fit_pinhole, grid_normals
+from fowljax.scan.rig.render import Camera, render_range, turntable_pose
 
 SETTINGS = dataclasses.replace(load_settings().align, icp_method="point_to_plane",
                                icp_max_iterations=50, icp_tolerance=1e-6,
@@ -174,7 +174,7 @@ def test_multiview_projective_recovers_perturbed_poses(finch):
 
 
 def test_non_pinhole_views_take_the_closest_point_path(data_dir, finch, monkeypatch):
-    import fowljax.align as align
+    import fowljax.scan.align as align
 
     bunny = [v.subsampled(4) for v in read_conf_views(data_dir / "stanford-bunny" /
                                                       "bun.conf")[:2]]
@@ -210,9 +210,9 @@ def test_scan_align_merge_of_a_cohort_skull_within_half_a_percent(tmp_path):
     """A built-in skull through the virtual scanner (11 views, default noise, the configured
     turntable error), aligned from the nominal poses and merged: within 0.5 % of the
     bounding-box diagonal (mean symmetric exact distance, 20k samples each way)."""
-    from fowljax.merge import merge_views
-    from fowljax.phantom import load_cohort_spec, phantom_skull, sample_skulls
-    from fowljax.scan import read_scan, scan_mesh
+    from fowljax.scan.merge import merge_views
+    from fowljax.data.phantom import load_cohort_spec, phantom_skull, sample_skulls
+    from fowljax.scan.capture import read_scan, scan_mesh
 
     spec = load_cohort_spec()
     _, _, params, rot, shift = next(iter(sample_skulls(spec)))

@@ -10,8 +10,8 @@ import pytest
 import serial
 
 from fowljax.errors import FowljaxError
-from fowljax.scanner import protocol as P
-from fowljax.scanner.client import ScannerClient, read_frame
+from fowljax.scan.rig import protocol as P
+from fowljax.scan.rig.client import ScannerClient, read_frame
 
 
 def _spec_frame(ftype, seq, payload, version=1):

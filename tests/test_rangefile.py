@@ -13,8 +13,8 @@ from fowljax.io.rangefile import (RangeFileError, RangeFileNotFoundError, bmesh_
                                   pose_from_bmesh, read_conf, read_conf_views, read_range_image,
                                   read_range_npz, read_range_ply, write_conf,
                                   write_range_image, write_range_ply)
-from fowljax.rangeimage import (RangeImage, RangeImageError, grid_normals, range_triangles,
-                                sight_directions)
+from fowljax.data.rangeimage import (RangeImage, RangeImageError, grid_normals, range_triangles,
+                                     sight_directions)
 
 SCANS = ["bun000.ply", "bun045.ply", "bun090.ply", "bun180.ply", "bun270.ply", "bun315.ply",
          "chin.ply", "ear_back.ply", "top2.ply", "top3.ply"]

@@ -1,5 +1,5 @@
 """The virtual scanner's renderer against closed forms, exact point-to-triangle distances
-and trimesh's ray casting (fowljax/scanner/render.py)."""
+and trimesh's ray casting (fowljax/scan/rig/render.py)."""
 
 import dataclasses
 import math
@@ -11,7 +11,7 @@ from helpers import random_rotation, surface_distances
 
 from fowljax.config import load_settings
 from fowljax.io import load_mesh
-from fowljax.scanner.render import (
+from fowljax.scan.rig.render import (
     Camera,
     perturbed_pose,
     render_range,

@@ -19,7 +19,7 @@ from fowljax.core.deform import DeformParams, deform, stack_models
 from fowljax.core.dome import simplex_mesh
 from fowljax.io import load_mesh
 from fowljax.io.saifile import SaiFileError, load_sai
-from fowljax.mesh import Mesh
+from fowljax.data.mesh import Mesh
 from fowljax.sai import angle_colors, fit_sais, write_sai_outputs
 
 # Short settings: a level-3 dome, a short regularisation phase, float64.
@@ -314,7 +314,7 @@ def test_fit_coverage_finds_a_missed_protrusion():
 
 
 def test_surface_samples_are_uniform_by_area_and_on_the_faces():
-    from fowljax.mesh import surface_samples
+    from fowljax.data.mesh import surface_samples
 
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [3, 0, 1], [0, 1, 1.0]])
     f = np.array([[0, 1, 2], [3, 4, 5]])  # areas 1/2 and 3/2, in the planes z = 0 and z = 1

@@ -13,7 +13,7 @@ from helpers import random_rotation
 from fowljax.config import load_settings
 from fowljax.core.correspond import node_distance
 from fowljax.io import load_mesh
-from fowljax.mesh import Mesh
+from fowljax.data.mesh import Mesh
 from fowljax.sai.reconstruct import match_fits
 from fowljax.sai import fit_sais
 

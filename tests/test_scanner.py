@@ -1,5 +1,5 @@
 """The virtual scanner on a real pty, the host client's recovery from faults, and the
-resumable scan stage (fowljax/scanner/virtual.py, client.py, fowljax/scan.py)."""
+resumable scan stage (fowljax/scan/rig/virtual.py, client.py, fowljax/scan/capture.py)."""
 
 import dataclasses
 import math
@@ -14,10 +14,10 @@ from helpers import surface_distances
 from fowljax.config import load_settings
 from fowljax.errors import FowljaxError
 from fowljax.io.rangefile import read_conf, read_conf_views, read_range_ply
-from fowljax.mesh import mesh_from_arrays
-from fowljax.scan import ScanDirectoryError, read_scan, scan_mesh, view_file_name
-from fowljax.scanner.client import ScannerClient, read_frame
-from fowljax.scanner.protocol import (
+from fowljax.data.mesh import mesh_from_arrays
+from fowljax.scan.capture import ScanDirectoryError, read_scan, scan_mesh, view_file_name
+from fowljax.scan.rig.client import ScannerClient, read_frame
+from fowljax.scan.rig.protocol import (
     ErrorCode,
     FrameType,
     ScannerDeviceError,
@@ -28,8 +28,8 @@ from fowljax.scanner.protocol import (
     encode_frame,
     encode_image_data,
 )
-from fowljax.scanner.render import turntable_pose
-from fowljax.scanner.virtual import Faults, VirtualScanner
+from fowljax.scan.rig.render import turntable_pose
+from fowljax.scan.rig.virtual import Faults, VirtualScanner
 
 SETTINGS = load_settings()
 SCAN = dataclasses.replace(SETTINGS.scan, image_width=64, image_height=48)

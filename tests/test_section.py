@@ -10,13 +10,13 @@ import trimesh
 from helpers import adjusted_rand_index, random_rotation
 
 
-from fowljax.cluster import cluster_features, cluster_files, cluster_options
+from fowljax.section.cluster import cluster_features, cluster_files, cluster_options
 from fowljax.config import load_settings
 from fowljax.io import load_mesh
 from fowljax.io.landmarks import read_tps
-from fowljax.mesh import Mesh
-from fowljax.phantom import load_cohort_spec, phantom_skull, sample_skulls
-from fowljax.section import (
+from fowljax.data.mesh import Mesh
+from fowljax.data.phantom import load_cohort_spec, phantom_skull, sample_skulls
+from fowljax.section.stage import (
     SectionError,
     characteristic_plane,
     extract_profile,
@@ -321,7 +321,7 @@ def test_curvatures_put_every_breed_in_its_own_cluster(builtin, builtin_profiles
     # The thesis's settings (5 PCs, weighted scores, centroid linkage), numpy + scipy.
     labels, _ = weighted_score_clusters(curvatures, 5, SETTINGS.n_components)
     assert adjusted_rand_index(labels, groups) == pytest.approx(1.0)
-    # ... and the pipeline's own clustering (fowljax.cluster, as `fowljax run` calls it).
+    # ... and the pipeline's own clustering (fowljax.section.cluster, as `fowljax run` calls it).
     options = cluster_options(SETTINGS, bootstrap_replicates=0)
     result = cluster_features(names, curvatures, groups=groups, options=options)
     assert result.linkage == "centroid" and result.n_components == 5

@@ -9,9 +9,9 @@ import pytest
 import scipy.cluster.hierarchy as sch
 
 from fowljax.core.linkage import linkage_points, neighbour_joining
-from fowljax.tree import (adjusted_rand_index, cut_tree, figure_png, nearest_neighbour_accuracy,
-                          newick, newick_name, plot_dendrogram, tree_from_linkage, tree_from_nj,
-                          with_support)
+from fowljax.section.metrics import adjusted_rand_index, nearest_neighbour_accuracy
+from fowljax.section.trees import (cut_tree, figure_png, newick, newick_name, plot_dendrogram,
+                                   tree_from_linkage, tree_from_nj, with_support)
 
 
 

@@ -49,10 +49,10 @@ def test_given_units_override_and_bad_values_are_refused():
 def test_the_cohort_table_is_in_millimetres_whatever_the_meshes_units(data_dir):
     import trimesh
 
-    from fowljax.cohort import Cohort, Specimen
+    from fowljax.data.cohort import Cohort, Specimen
     from fowljax.io import load_mesh
-    from fowljax.mesh import Mesh
-    from fowljax.pipeline import cohort_table
+    from fowljax.data.mesh import Mesh
+    from fowljax.run.pipeline import cohort_table
 
     paths = sorted((data_dir / "finch-skulls").glob("G.Fortis*.stl"))[:3]
     meshes = [load_mesh(p) for p in paths]

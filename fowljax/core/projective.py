@@ -3,7 +3,7 @@
 pinhole grids (thesis 2.2; SPEC 1 "Alignment").
 
 A pinhole range image is a pixel grid: the point of pixel (row i, column j) lies on the ray
-``((j - cx) / f, (cy - i) / f, -1)`` of the sensor frame (``fowljax.scanner.render.Camera``;
+``((j - cx) / f, (cy - i) / f, -1)`` of the sensor frame (``fowljax.scan.rig.render.Camera``;
 the sensor looks along -z). A point ``x`` (in the target view's sensor frame, ``x_z < 0``)
 therefore projects to the pixel
 

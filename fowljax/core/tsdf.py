@@ -385,7 +385,7 @@ def grid_geometry(points: Float[Array, "V H W 3"], mask: Bool[Array, "V H W"],
     """Per-pixel normals and grid spacings of padded range grids, and bounds of their
     points.
 
-    Normals as :func:`fowljax.rangeimage.grid_normals`: ``n = (P[r, c+1] - P[r, c-1]) x
+    Normals as :func:`fowljax.data.rangeimage.grid_normals`: ``n = (P[r, c+1] - P[r, c-1]) x
     (P[r+1, c] - P[r-1, c])`` normalised, flipped toward the sensor (the sight frame's +z for
     an orthographic view, ``c - p`` for a perspective one), valid where the pixel and its four
     neighbours are valid and n != 0. Returns ``normals`` (V, H, W, 3), ``normal_ok``

@@ -5,9 +5,9 @@ file. PLY and STL are parsed by trimesh with ``process=False`` (so nothing is re
 silently), after a structural check of the raw data trimesh lacks (a truncated PLY or STL
 reads as fewer elements). Parsed here: a binary PLY with lists of several lengths
 (polygons of mixed sizes), which trimesh cannot read, and OBJ and OFF, whose variants
-trimesh reads loosely or not at all. Polygon faces are triangulated (:mod:`fowljax.polygons`)
+trimesh reads loosely or not at all. Polygon faces are triangulated (:mod:`fowljax.data.polygons`)
 with a warning that counts them, PLY triangle strips decoded; the arrays then go through
-:func:`fowljax.mesh.mesh_from_arrays`, which checks coordinates, index range, and degenerate
+:func:`fowljax.data.mesh.mesh_from_arrays`, which checks coordinates, index range, and degenerate
 and duplicate faces.
 """
 
@@ -33,8 +33,8 @@ from ..errors import (
     NoTrianglesError,
     UnsupportedMeshFormatError,
 )
-from ..mesh import Mesh, mesh_from_arrays, unique_rows
-from ..polygons import strip_triangles, triangulate_polygons
+from ..data.mesh import Mesh, mesh_from_arrays, unique_rows
+from ..data.polygons import strip_triangles, triangulate_polygons
 from .files import write_bytes_atomic
 
 __all__ = ["MESH_SUFFIXES", "load_mesh", "save_mesh"]
@@ -446,9 +446,9 @@ def _check_indices(polygons, n_vertices: int, path) -> None:
 
 def _triangulated(vertices: np.ndarray, polygons, path) -> np.ndarray:
     """Triangles of the file's faces (an (F, k) array or a list of index arrays): polygons
-    of 4 or more corners triangulated (:func:`fowljax.polygons.triangulate_polygons`) with a
+    of 4 or more corners triangulated (:func:`fowljax.data.polygons.triangulate_polygons`) with a
     warning that counts them; faces with fewer than 3 corners are refused. Triangles are
-    returned as they are (:func:`fowljax.mesh.mesh_from_arrays` checks their indices)."""
+    returned as they are (:func:`fowljax.data.mesh.mesh_from_arrays` checks their indices)."""
     if isinstance(polygons, np.ndarray):
         corners = np.full(len(polygons), polygons.shape[1], dtype=np.int64)
     else:

@@ -19,7 +19,7 @@ is read with the same convention and otherwise ignored.
 (float64), the pose, optional intensity and viewpoint, the name and header facts.
 
 Every problem with a file raises :class:`RangeFileError` (a
-:class:`fowljax.rangeimage.RangeImageError`) whose message starts with the file's path.
+:class:`fowljax.data.rangeimage.RangeImageError`) whose message starts with the file's path.
 Writers are atomic (:func:`fowljax.io.files.write_bytes_atomic`).
 """
 
@@ -35,7 +35,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..rangeimage import RangeImage, RangeImageError, check_pose
+from ..data.rangeimage import RangeImage, RangeImageError, check_pose
 from .files import write_bytes_atomic
 
 __all__ = ["RangeFileError", "RangeFileNotFoundError", "Conf", "read_range_ply",

@@ -39,7 +39,7 @@ from ..core.frame import Frame, canonical_frame, from_frame, mirror_nodes, prope
 from ..core.simplex import simplex_angles
 from ..io import save_mesh
 from ..io.saifile import load_sai, save_sai
-from ..mesh import Mesh, face_areas, surface_samples
+from ..data.mesh import Mesh, face_areas, surface_samples
 
 __all__ = ["METHODS", "SUMMARY_COLUMNS", "SaiFit", "FitCoverage", "settings_method",
            "fit_sais", "fit_coverage", "node_mesh", "write_sai_outputs", "angle_colors",
@@ -342,8 +342,8 @@ def fit_coverage(fit_positions: np.ndarray, fit_triangles: np.ndarray,
     """How well a fitted mesh (``fit_positions`` (n, 3), ``fit_triangles``, e.g. the dome's
     cells fanned by :func:`~fowljax.core.dome.cell_triangles`, as in ``NAME.fit.ply``)
     covers its model, both ways, by exact point-to-triangle distances (trimesh): nodes ->
-    model surface, and ``n_samples`` model-surface points (:func:`fowljax.mesh.surface_samples`) ->
-    fitted surface. See :class:`FitCoverage`."""
+    model surface, and ``n_samples`` model-surface points
+    (:func:`fowljax.data.mesh.surface_samples`) -> fitted surface. See :class:`FitCoverage`."""
     import trimesh
 
     fit_positions = np.asarray(fit_positions, np.float64)

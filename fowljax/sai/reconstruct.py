@@ -30,7 +30,7 @@ from ..core.match import MIRROR, match_sais
 from ..io import save_mesh
 from ..errors import NonFiniteResultError
 from ..io.saifile import SaiFileError, load_sai
-from ..mesh import Mesh
+from ..data.mesh import Mesh
 from .fit import angle_colors, node_mesh
 
 __all__ = ["Reconstruction", "read_sai", "reconstruct", "reconstruct_file", "match_files",

@@ -22,7 +22,7 @@ to within a few degrees).
 
 Pinhole grids. :func:`fit_pinhole` tells whether a grid is a pinhole camera's (each valid
 pixel's point on the ray ``((j - cx) / f, (cy - i) / f, -1)``, the virtual scanner's model,
-``fowljax.scanner.render.Camera``) and fits ``f, cx, cy`` from the points themselves, so the
+``fowljax.scan.rig.render.Camera``) and fits ``f, cx, cy`` from the points themselves, so the
 alignment can use projective association on any such file, old ones included.
 
 Vertex order. Everything that lists *valid* points (:meth:`RangeImage.sensor_points`,
@@ -37,7 +37,7 @@ import os
 
 import numpy as np
 
-from .errors import FowljaxError
+from ..errors import FowljaxError
 
 __all__ = ["RangeImage", "RangeImageError", "grid_normals", "range_triangles",
            "sight_directions", "pixel_indices", "rigid_inverse", "check_pose", "Pinhole",

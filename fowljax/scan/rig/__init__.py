@@ -1,6 +1,6 @@
 """The scanner rig (thesis 2.1; SPEC 1; docs/SCANNER.md): the serial protocol, the host
 client, the virtual scanner on a pseudo-terminal and its range-image renderer. Host side
-(numpy, pyserial); the stage that captures a specimen is :func:`fowljax.scan.scan_mesh`."""
+(numpy, pyserial); the stage that captures a specimen is :func:`fowljax.scan.capture.scan_mesh`."""
 
 from .client import CapturedView as CapturedView
 from .client import ClientStats as ClientStats

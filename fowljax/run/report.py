@@ -18,7 +18,7 @@ import json
 import os
 from pathlib import Path
 
-from .io.files import write_bytes_atomic
+from ..io.files import write_bytes_atomic
 
 __all__ = ["Section", "SECTIONS", "write_report"]
 

@@ -13,7 +13,7 @@ and runs
    view as the gauge.
 
 Correspondences (``association``): for pinhole grids (the virtual scanner's; intrinsics
-fitted from the points, :func:`fowljax.rangeimage.fit_pinhole`) by projective association
+fitted from the points, :func:`fowljax.data.rangeimage.fit_pinhole`) by projective association
 (:mod:`fowljax.core.projective`: project into the target view, one gather per point, normal
 compatibility check), else by closest points (:func:`fowljax.core.icp.block_nearest`).
 
@@ -35,14 +35,14 @@ import time
 import jax
 import numpy as np
 
-from .core.results import RESULTS
-from .core.icp import icp, point_blocks
-from .core.multiview import multiview_refine
-from .core.projective import multiview_projective, projective_icp
-from .units import Units, detect_units, extent_of
-from .errors import FowljaxError
-from .io.rangefile import read_conf, read_range_image, write_conf
-from .rangeimage import RangeImage, check_pose, fit_pinhole, grid_normals
+from ..core.results import RESULTS
+from ..core.icp import icp, point_blocks
+from ..core.multiview import multiview_refine
+from ..core.projective import multiview_projective, projective_icp
+from ..units import Units, detect_units, extent_of
+from ..errors import FowljaxError
+from ..io.rangefile import read_conf, read_range_image, write_conf
+from ..data.rangeimage import RangeImage, check_pose, fit_pinhole, grid_normals
 
 __all__ = ["AlignResult", "AlignError", "align_views", "align_directory", "pair_residuals",
            "overlapping_pairs", "perturb_poses", "pose_differences", "ASSOCIATIONS",
@@ -257,7 +257,7 @@ def _union(prep, poses, placed, step):
 
 
 def view_intrinsics(views: list[RangeImage]) -> np.ndarray | None:
-    """``(f, cx, cy)`` (k, 3) of every view's grid (:func:`fowljax.rangeimage.fit_pinhole`),
+    """``(f, cx, cy)`` (k, 3) of every view's grid (:func:`fowljax.data.rangeimage.fit_pinhole`),
     or None when some view is not a pinhole grid (or the grids differ in shape)."""
     if len({v.shape for v in views}) != 1:
         return None

@@ -39,14 +39,14 @@ from pathlib import Path
 import numpy as np
 import scipy.spatial
 
-from .config import SectionSettings
-from .core.results import RESULTS
-from .core.frame import canonical_frame, canonical_order, proper_frame, to_frame
-from .errors import FowljaxError
-from .io.files import write_bytes_atomic, write_csv
-from .io.landmarks import write_tps
-from .mesh import Mesh, face_areas, surface_samples
-from .units import Units, extent_of, median_units
+from ..config import SectionSettings
+from ..core.results import RESULTS
+from ..core.frame import canonical_frame, canonical_order, proper_frame, to_frame
+from ..errors import FowljaxError
+from ..io.files import write_bytes_atomic, write_csv
+from ..io.landmarks import write_tps
+from ..data.mesh import Mesh, face_areas, surface_samples
+from ..units import Units, extent_of, median_units
 
 __all__ = ["SectionError", "CharacteristicPlane", "Profile", "ProfileResult",
            "characteristic_plane", "mirror_asymmetry", "plane_section", "extract_profile",
@@ -424,7 +424,7 @@ class ProfileResult:
 def _jitted_jacobi(tolerance: float, max_sweeps: int):
     import jax
 
-    from .core.jacobi import jacobi_eigh
+    from ..core.jacobi import jacobi_eigh
 
     return jax.jit(lambda a: jacobi_eigh(a, tol=tolerance, max_sweeps=max_sweeps))
 
@@ -433,7 +433,7 @@ def _jitted_jacobi(tolerance: float, max_sweeps: int):
 def _curve_points(degree: int):
     import jax
 
-    from .core.nurbs import nurbs_points
+    from ..core.nurbs import nurbs_points
 
     return jax.jit(lambda c, w, k, u: nurbs_points(c, w, k, u, degree))
 
@@ -502,8 +502,8 @@ def profile_specimens(specimens: list[tuple[str, Mesh]], settings: SectionSettin
     refine_plane = settings.refine_plane if refine_plane is None else refine_plane
     dense = settings.feature_dense_samples if dense is None else dense
 
-    from .core.features import procrustes_superimpose, profile_features_batch
-    from .core.nurbs import fit_nurbs_batch
+    from ..core.features import procrustes_superimpose, profile_features_batch
+    from ..core.nurbs import fit_nurbs_batch
 
     for key, d in (("beak_direction", beak_direction), ("dorsal_direction", dorsal_direction)):
         if d is not None and (np.shape(d) != (3,) or not np.linalg.norm(d) > 0):

@@ -15,7 +15,7 @@ A turntable plus range scanner is driven over a serial line with binary frames::
 A reply carries the sequence number of its request; a request resent with the same number
 is answered from the device's cache without being executed again, so retries are idempotent.
 This module is pure: bytes in, bytes out, typed errors. The serial side is
-:mod:`fowljax.scanner.client` and :mod:`fowljax.scanner.virtual`.
+:mod:`fowljax.scan.rig.client` and :mod:`fowljax.scan.rig.virtual`.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ import zlib
 
 import numpy as np
 
-from ..errors import FowljaxError
+from ...errors import FowljaxError
 
 __all__ = [
     "PROTOCOL_VERSION", "MAGIC", "HEADER_SIZE", "TRAILER_SIZE", "MAX_PAYLOAD", "FrameType",
@@ -305,7 +305,7 @@ class Calibration:
     """CALIBRATION payload ``>d d d d d``: the turntable centre in world coordinates (the
     specimen's frame), the stand-off (centre to optical centre) in world units, and the
     rig's millimetres per world unit. Nominal poses follow from it
-    (:func:`fowljax.scanner.render.turntable_pose`)."""
+    (:func:`fowljax.scan.rig.render.turntable_pose`)."""
 
     centre: tuple[float, float, float]
     stand_off: float

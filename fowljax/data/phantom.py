@@ -31,8 +31,8 @@ import numpy as np
 import skimage.measure
 
 from .cohort import Cohort, Specimen
-from .config import config_path, parse_table, read_toml, setting
-from .errors import ConfigError
+from ..config import config_path, parse_table, read_toml, setting
+from ..errors import ConfigError
 from .mesh import Mesh, mesh_from_arrays, face_components
 
 __all__ = ["BreedParams", "CohortSpec", "SkullParams", "load_cohort_spec", "sample_skulls",

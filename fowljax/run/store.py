@@ -22,8 +22,8 @@ from typing import Any
 
 import numpy as np
 
-from .io.files import write_bytes_atomic
-from .versions import code_fingerprint
+from ..io.files import write_bytes_atomic
+from ..versions import code_fingerprint
 
 __all__ = ["content_key", "Store"]
 

@@ -35,17 +35,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .cohort import read_groups_csv
-from .core.results import RESULTS
-from .core.linkage import (LINKAGE_METHODS, bootstrap_clades, clade_support, clade_words,
-                           euclidean_distances, neighbour_joining)
-from .core.linkage import linkage as agglomerate
-from .core.pca import pca, variance_decomposition
-from .errors import FowljaxError, FowljaxWarning
-from .io import write_bytes_atomic, write_csv
-from .io.landmarks import read_tps
-from .tree import (Tree, adjusted_rand_index, cut_tree, figure_png, nearest_neighbour_accuracy,
-                   newick, plot_dendrogram, tree_from_linkage, tree_from_nj, with_support)
+from ..data.cohort import read_groups_csv
+from ..core.results import RESULTS
+from ..core.linkage import (LINKAGE_METHODS, bootstrap_clades, clade_support, clade_words,
+                            euclidean_distances, neighbour_joining)
+from ..core.linkage import linkage as agglomerate
+from ..core.pca import pca, variance_decomposition
+from ..errors import FowljaxError, FowljaxWarning
+from ..io import write_bytes_atomic, write_csv
+from ..io.landmarks import read_tps
+from .metrics import adjusted_rand_index, nearest_neighbour_accuracy
+from .trees import (Tree, cut_tree, figure_png, newick, plot_dendrogram, tree_from_linkage,
+                    tree_from_nj, with_support)
 
 __all__ = ["LINKAGES", "TableError", "ClusterWarning", "ClusterResult", "ClusterOptions",
            "cluster_features", "cluster_options", "write_cluster_outputs", "cluster_files",

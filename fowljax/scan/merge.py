@@ -38,12 +38,12 @@ import scipy.sparse
 import scipy.sparse.csgraph
 from jaxtyping import ArrayLike
 
-from .config import MergeSettings
-from .core import tsdf
-from .errors import FowljaxError
-from .mesh import Mesh, face_areas
-from .rangeimage import RangeImage, check_pose
-from .units import Units, detect_units
+from ..config import MergeSettings
+from ..core import tsdf
+from ..errors import FowljaxError
+from ..data.mesh import Mesh, face_areas
+from ..data.rangeimage import RangeImage, check_pose
+from ..units import Units, detect_units
 
 __all__ = ["MergeError", "MergeStats", "MergeResult", "merge_views", "merge_directory",
            "extract_surface"]
@@ -81,7 +81,7 @@ class MergeStats:
 
 @dataclasses.dataclass(frozen=True)
 class MergeResult:
-    """The merged ``mesh`` (:class:`fowljax.mesh.Mesh`, in world units), its ``stats`` and
+    """The merged ``mesh`` (:class:`fowljax.data.mesh.Mesh`, in world units), its ``stats`` and
     the data's ``units`` (None when the voxel size was given in data units)."""
 
     mesh: Mesh
@@ -206,7 +206,7 @@ def merge_views(views: list[RangeImage], poses=None, settings: MergeSettings | N
             raise ValueError(f"poses must be ({len(views)}, 4, 4), got {poses.shape}")
         poses = np.stack([check_pose(p, source=v.name or None) for p, v in zip(poses, views)])
     if settings is None:
-        from .config import load_settings
+        from ..config import load_settings
         settings = load_settings().merge
     if sum(v.n_points for v in views) == 0:
         names = ", ".join(v.name or "?" for v in views)
@@ -279,7 +279,7 @@ def merge_views(views: list[RangeImage], poses=None, settings: MergeSettings | N
     timings["fuse"] = time.perf_counter() - t
     result = int(sol.result)
     if result != 0:
-        from .core.results import RESULTS
+        from ..core.results import RESULTS
         raise MergeError(f"fusion failed: {RESULTS(result).message}")
 
     t = time.perf_counter()
@@ -310,7 +310,7 @@ def _dev(fv: tsdf.FusionViews) -> tsdf.FusionViews:
 def _drop_fragments(faces: np.ndarray, fans: np.ndarray, fraction: float
                     ) -> tuple[np.ndarray, int]:
     """Faces without the edge-connected pieces (faces meeting only at a vertex are apart,
-    as in :func:`fowljax.mesh.face_components`) holding fewer than ``fraction`` x all faces;
+    as in :func:`fowljax.data.mesh.face_components`) holding fewer than ``fraction`` x all faces;
     and how many pieces were dropped. ``fans`` (f, 3) from :func:`extract_surface`: with the
     vertices where two separate fans meet split, pieces joined through a vertex are joined
     through an edge, so the components of the (cheaper) vertex graph are the pieces."""
@@ -332,7 +332,7 @@ def _drop_fragments(faces: np.ndarray, fans: np.ndarray, fraction: float
 def _surface_mesh(vertices: np.ndarray, faces: np.ndarray) -> Mesh:
     """The :class:`Mesh` of the extracted surface, unused vertices dropped.
 
-    The extraction guarantees what :func:`fowljax.mesh.mesh_from_arrays` checks and repairs
+    The extraction guarantees what :func:`fowljax.data.mesh.mesh_from_arrays` checks and repairs
     (finite vertices, faces (F, 3) in range, no zero-area face under its own area rule,
     no duplicate face: every cube belongs to one tile), so the Mesh is built directly; with
     numpy 2.4 the ``np.unique`` calls in ``mesh_from_arrays`` alone cost over a second on the
@@ -351,7 +351,7 @@ def extract_surface(sdf: ArrayLike, weight: ArrayLike, coords: ArrayLike, lookup
     cubes, as one deduplicated mesh: vertices (n, 3) in global voxel-index coordinates
     (voxel (i, j, k) at (i, j, k)), faces (f, 3) with outward normals (D > 0 outside), in
     Fortran order, none with a repeated corner or of zero area under
-    :func:`fowljax.mesh.mesh_from_arrays`'s rule. Only cubes whose eight corners have W > 0
+    :func:`fowljax.data.mesh.mesh_from_arrays`'s rule. Only cubes whose eight corners have W > 0
     are used. Also ``fans`` (f, 3): the faces with each *pinch* vertex split, one id per fan
     of faces around it (ids >= n for the copies).
 
@@ -506,8 +506,8 @@ def merge_directory(directory: str | os.PathLike, conf: str | os.PathLike,
     """``fowljax merge DIR --conf POSES.conf -o MESH [--voxel SIZE]``: read every scan the
     conf lists from ``directory`` at its pose, merge (:func:`merge_views`) and write the mesh
     (any format :func:`fowljax.io.save_mesh` knows) atomically."""
-    from .io.meshfile import save_mesh
-    from .io.rangefile import read_conf_views
+    from ..io.meshfile import save_mesh
+    from ..io.rangefile import read_conf_views
 
     views = read_conf_views(conf, directory)
     result = merge_views(views, None, settings, voxel=voxel, units_per_mm=units_per_mm)

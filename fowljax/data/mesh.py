@@ -14,7 +14,7 @@ import numpy as np
 import scipy.sparse
 import scipy.sparse.csgraph
 
-from .errors import (
+from ..errors import (
     FaceIndexError,
     MeshError,
     MeshRepairWarning,
@@ -208,7 +208,7 @@ def _as_triangle_array(triangles, path) -> np.ndarray:
     if isinstance(triangles, (list, tuple)) and triangles and len({len(t) for t in triangles}) > 1:
         sizes = sorted({len(t) for t in triangles})
         raise NonTriangularFacesError(path, f"faces have {sizes} corners; a Mesh holds "
-                                            f"triangles (fowljax.polygons."
+                                            f"triangles (fowljax.data.polygons."
                                             f"triangulate_polygons makes them)")
     f = np.asarray(triangles)
     if f.size == 0:
@@ -216,7 +216,7 @@ def _as_triangle_array(triangles, path) -> np.ndarray:
     if f.ndim != 2 or f.shape[1] != 3:
         corners = f.shape[1] if f.ndim == 2 else "ragged"
         raise NonTriangularFacesError(path, f"faces have {corners} corners; a Mesh holds "
-                                            f"triangles (fowljax.polygons."
+                                            f"triangles (fowljax.data.polygons."
                                             f"triangulate_polygons makes them)")
     if not np.issubdtype(f.dtype, np.integer):
         if not np.all(np.isfinite(f)) or np.any(f != np.round(f)):

@@ -1,9 +1,9 @@
 """The virtual scanner: a turntable plus range scanner on a pseudo-terminal (thesis 2.1).
 
 :class:`VirtualScanner` opens a pty (``os.openpty``), serves the protocol of
-:mod:`fowljax.scanner.protocol` on the master side in a background thread, and renders
-range images of a mesh with :mod:`fowljax.scanner.render`. The host opens :attr:`port`
-(the slave's path) with :class:`fowljax.scanner.client.ScannerClient` as it would a
+:mod:`fowljax.scan.rig.protocol` on the master side in a background thread, and renders
+range images of a mesh with :mod:`fowljax.scan.rig.render`. The host opens :attr:`port`
+(the slave's path) with :class:`fowljax.scan.rig.client.ScannerClient` as it would a
 ``/dev/ttyUSB0``.
 
 The device executes each request once: a request resent with the sequence number and bytes
@@ -31,7 +31,7 @@ import zlib
 
 import numpy as np
 
-from ..mesh import Mesh
+from ...data.mesh import Mesh
 from .protocol import (
     ANGLE,
     MAX_PAYLOAD,
@@ -123,7 +123,7 @@ class VirtualScanner:
 
     ``mesh``: the specimen (world frame = the mesh's frame). ``scan``: the ``[scan]``
     settings (image size, field of view, window, noise, dropout, seed). ``units_mm`` and
-    ``stand_off_mm``: see :func:`fowljax.scanner.render.rig_for_mesh`.
+    ``stand_off_mm``: see :func:`fowljax.scan.rig.render.rig_for_mesh`.
     ``turntable_error_deg``: the actual pose of every view is the nominal one turned about
     the turntable centre by a random rotation of exactly this angle (deterministic per
     view). ``chunk_size``: bytes of image data per CHUNK reply. ``noise``: False renders

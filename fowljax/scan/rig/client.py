@@ -18,7 +18,7 @@ import zlib
 import numpy as np
 import serial
 
-from ..rangeimage import RangeImage
+from ...data.rangeimage import RangeImage
 from .protocol import (
     ANGLE,
     HEADER_SIZE,

@@ -11,7 +11,7 @@ their features, PCA and clustering; thesis ch. 3), ``sai`` (fit the 2-simplex me
 each SAI), ``compare`` (all-pairs SAI matching, PCA and trees of the matched SAIs, each
 group's typical shape by inverse mapping; thesis 4.4-4.5, 4.8.2) and ``report``. Each unit
 of work (one specimen in one stage) is written atomically under a content key of its inputs
-and parameters (:mod:`fowljax.store`): a re-run reuses finished work, an interrupted run
+and parameters (:mod:`fowljax.run.store`): a re-run reuses finished work, an interrupted run
 resumes, and a specimen that fails is recorded with its reason while the others go on.
 ``out/run.json`` records settings, versions, seeds, device, per-stage timings and
 per-specimen diagnostics.
@@ -31,19 +31,19 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__
-from .cohort import Cohort, LoadFailure, Specimen, load_cohort, write_cohort
-from .config import Settings
-from .errors import FowljaxError
-from .io import write_csv
-from .io.files import write_bytes_atomic
-from .mesh import mesh_info
-from .phantom import builtin_cohort, load_cohort_spec
-from .precision import in_float64
+from .. import __version__
+from ..data.cohort import Cohort, LoadFailure, Specimen, load_cohort, write_cohort
+from ..config import Settings
+from ..errors import FowljaxError
+from ..io import write_csv
+from ..io.files import write_bytes_atomic
+from ..data.mesh import mesh_info
+from ..data.phantom import builtin_cohort, load_cohort_spec
+from ..precision import in_float64
 from .progress import Progress
 from .store import Store, content_key
-from .versions import code_fingerprint, package_versions
-from .units import Units, median_units
+from ..versions import code_fingerprint, package_versions
+from ..units import Units, median_units
 
 __all__ = ["STAGES", "RunSummary", "StageError", "run", "cohort_table"]
 
@@ -333,7 +333,7 @@ def _per_specimen(ctx: _Context, stage: str, key_fn, work, needs: str | None) ->
 
 
 def _stage_scan(ctx: _Context) -> None:
-    from .scan import scan_mesh
+    from ..scan.capture import scan_mesh
 
     scan = ctx.settings.scan
 
@@ -351,9 +351,9 @@ def _stage_scan(ctx: _Context) -> None:
 
 
 def _stage_align(ctx: _Context) -> None:
-    from .align import align_views, pose_differences
-    from .io.rangefile import read_conf, write_conf
-    from .scan import read_scan
+    from ..scan.align import align_views, pose_differences
+    from ..io.rangefile import read_conf, write_conf
+    from ..scan.capture import read_scan
 
     def work(s: Specimen, store: Store):
         folder = ctx.out / "scan" / s.name
@@ -381,9 +381,9 @@ def _stage_align(ctx: _Context) -> None:
 
 
 def _stage_merge(ctx: _Context) -> None:
-    from .io import save_mesh
-    from .merge import merge_views
-    from .scan import read_scan
+    from ..io import save_mesh
+    from ..scan.merge import merge_views
+    from ..scan.capture import read_scan
 
     def work(s: Specimen, store: Store):
         views = read_scan(ctx.out / "scan" / s.name, ctx.out / "align" / f"{s.name}.conf")
@@ -411,7 +411,7 @@ def _stage_merge(ctx: _Context) -> None:
 
 def _load_merged(ctx: _Context) -> None:
     """The finished merged meshes (and their keys) of this run's specimens."""
-    from .io import load_mesh
+    from ..io import load_mesh
 
     store = ctx.store("merge")
     for s in ctx.cohort:
@@ -436,8 +436,8 @@ def _stage_section(ctx: _Context) -> None:
     """Profiles and features of every specimen (one batched NURBS fit; the semilandmarks'
     Procrustes superimposition spans the cohort, so the stage is one unit), then PCA and
     clustering of each feature set into ``section/FEATURES/``."""
-    from .cluster import cluster_features, cluster_options, write_cluster_outputs
-    from .section import profile_specimens, write_profile_outputs
+    from ..section.cluster import cluster_features, cluster_options, write_cluster_outputs
+    from ..section.stage import profile_specimens, write_profile_outputs
 
     settings = ctx.settings.section
     store = ctx.store("section")
@@ -487,7 +487,7 @@ def _stage_section(ctx: _Context) -> None:
 def _stage_sai(ctx: _Context) -> None:
     """Fit every specimen's SAI in batches of ``sai.batch_size`` (one jitted, vmapped call
     each); each finished specimen is committed at once, so an interrupted stage resumes."""
-    from .sai import SUMMARY_COLUMNS, convergence_picture, fit_sais, write_sai_outputs
+    from ..sai import SUMMARY_COLUMNS, convergence_picture, fit_sais, write_sai_outputs
 
     settings = ctx.settings.sai
     store = ctx.store("sai")
@@ -541,8 +541,8 @@ def _stage_compare(ctx: _Context) -> None:
     """All-pairs matching of the fitted SAIs (one unit for the cohort): the distance matrix
     and its UPGMA tree, the SAIs matched to the medoid as vectors through PCA and the
     thesis's centroid clustering, and every group's typical SAI reconstructed as a mesh."""
-    from .compare import compare_sais
-    from .sai.reconstruct import read_sai
+    from ..sai.compare import compare_sais
+    from ..sai.reconstruct import read_sai
 
     sai_store, store = ctx.store("sai"), ctx.store("compare")
     specimens = _analysis_meshes(ctx)

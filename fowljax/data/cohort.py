@@ -18,8 +18,8 @@ from typing import Iterator, Mapping
 
 import numpy as np
 
-from .errors import CohortError, FowljaxError, SkippedSpecimenWarning
-from .io import MESH_SUFFIXES, load_mesh, save_mesh, write_csv
+from ..errors import CohortError, FowljaxError, SkippedSpecimenWarning
+from ..io import MESH_SUFFIXES, load_mesh, save_mesh, write_csv
 from .mesh import Mesh
 
 __all__ = ["Specimen", "Cohort", "LoadFailure", "load_cohort", "group_from_name",

@@ -9,7 +9,7 @@ From the SAIs of n specimens on one dome (:func:`compare_sais`):
   UPGMA into ``distances/`` (tree, dendrogram, agreement);
 - every SAI matched to the medoid (least summed distance) and resampled in its node order,
   the vectors through PCA and the thesis's centroid clustering into ``vectors/``
-  (:func:`~fowljax.cluster.cluster_features`, the cross-section work's code and tables);
+  (:func:`~fowljax.section.cluster.cluster_features`, the cross-section work's code and tables);
   beyond the thesis, by default the SAIs are smoothed and their rotations refined to their
   own mean first (:func:`matched_vectors`);
 - beyond the thesis, the fitted nodes each match pairs up compared by their Procrustes
@@ -22,7 +22,7 @@ From the SAIs of n specimens on one dome (:func:`compare_sais`):
 
 :func:`compare_folder` is ``fowljax compare DIR --groups G.csv -o OUT``: it reads a folder of
 ``NAME.sai.npz`` (a corrupt file is skipped with a warning, the rest go on), takes the groups
-from a ``name,group`` table (:func:`~fowljax.cohort.read_groups_csv`) and adds
+from a ``name,group`` table (:func:`~fowljax.data.cohort.read_groups_csv`) and adds
 ``compare.json`` (the summary) to the outputs.
 """
 
@@ -41,17 +41,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .cluster import ClusterResult, cluster_features, cluster_options, groups_for
-from .cluster import write_cluster_outputs
-from .cohort import LoadFailure, read_groups_csv
-from .config import CompareSettings, InverseSettings, SectionSettings, load_settings
-from .core.results import RESULTS
-from .core.correspond import node_distance
-from .core.dome import simplex_mesh
-from .core.match import align_to_mean, resample_sai, smooth_sai
-from .errors import CohortError, SkippedSpecimenWarning
-from .io import write_bytes_atomic, write_csv
-from .io.saifile import SaiFileError
+from ..section.cluster import ClusterResult, cluster_features, cluster_options, groups_for
+from ..section.cluster import write_cluster_outputs
+from ..data.cohort import LoadFailure, read_groups_csv
+from ..config import CompareSettings, InverseSettings, SectionSettings, load_settings
+from ..core.results import RESULTS
+from ..core.correspond import node_distance
+from ..core.dome import simplex_mesh
+from ..core.match import align_to_mean, resample_sai, smooth_sai
+from ..errors import CohortError, SkippedSpecimenWarning
+from ..io import write_bytes_atomic, write_csv
+from ..io.saifile import SaiFileError
 
 __all__ = ["SAI_SUFFIX", "CompareResult", "compare_sais", "matched_vectors", "node_distances",
            "resampled_sais", "read_sai_folder", "groups_of_sais", "compare_folder"]
@@ -136,9 +136,9 @@ def compare_sais(sais: Sequence[tuple[str, Mapping]], groups: Sequence[str],
     capped at n - 1); ``inverse``: the inverse mapping's; ``compare``: the node distance's
     and which tree leads. ``mirror``: matching also tries
     the mirror image. ``typical``: rebuild each group's typical shape (the slow part).
-    ``progress(label, n=1)`` (e.g. :meth:`fowljax.progress.Progress.update`) is called after
+    ``progress(label, n=1)`` (e.g. :meth:`fowljax.run.progress.Progress.update`) is called after
     the all-pairs matching (``n`` = number of SAIs) and after each typical shape."""
-    from .sai.reconstruct import match_all, reconstruct, save_reconstruction
+    from .reconstruct import match_all, reconstruct, save_reconstruction
 
     names = [str(n) for n, _ in sais]
     groups = [str(g) for g in groups]
@@ -290,7 +290,7 @@ def read_sai_folder(folder: str | os.PathLike) -> tuple[list[tuple[str, dict]],
     :class:`LoadFailure` for each unreadable one (skipped with a
     :class:`SkippedSpecimenWarning`). A missing folder, a folder without SAI files, one where
     no file is readable, or SAIs on different domes is a :class:`CohortError`."""
-    from .sai.reconstruct import read_sai
+    from .reconstruct import read_sai
 
     root = Path(folder)
     if not root.is_dir():
@@ -320,8 +320,8 @@ def read_sai_folder(folder: str | os.PathLike) -> tuple[list[tuple[str, dict]],
 def groups_of_sais(names: Sequence[str], table: Mapping[str, str], where: str,
                    known: Sequence[str] | None = None) -> list[str]:
     """The group of each of ``names`` from the ``{name: group}`` ``table`` read from
-    ``where`` (:func:`~fowljax.cluster.groups_for`: a name without a group is a
-    :class:`~fowljax.cluster.TableError`); a table entry for a specimen not among ``known``
+    ``where`` (:func:`~fowljax.section.cluster.groups_for`: a name without a group is a
+    :class:`~fowljax.section.cluster.TableError`); a table entry for a specimen not among ``known``
     (default ``names``) is a :class:`CohortError`."""
     known = set(names if known is None else known)
     unknown = [n for n in table if n not in known]

@@ -28,19 +28,19 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from .errors import FowljaxError, FowljaxWarning
-from .io.files import write_bytes_atomic
-from .io.rangefile import (
+from ..errors import FowljaxError, FowljaxWarning
+from ..io.files import write_bytes_atomic
+from ..io.rangefile import (
     RangeFileError,
     read_conf_views,
     read_range_ply,
     write_conf,
     write_range_ply,
 )
-from .mesh import Mesh
-from .rangeimage import RangeImage
-from .scanner.client import ClientStats, ScannerClient
-from .scanner.protocol import (
+from ..data.mesh import Mesh
+from ..data.rangeimage import RangeImage
+from .rig.client import ClientStats, ScannerClient
+from .rig.protocol import (
     Calibration,
     DeviceInfo,
     FrameError,
@@ -48,8 +48,8 @@ from .scanner.protocol import (
     ScannerError,
     ScannerTimeout,
 )
-from .scanner.render import turntable_pose
-from .scanner.virtual import VirtualScanner
+from .rig.render import turntable_pose
+from .rig.virtual import VirtualScanner
 
 __all__ = ["scan_mesh", "read_scan", "ScanResult", "ScanDirectoryError",
            "RecapturedViewWarning", "view_file_name", "CONF_NAME", "MANIFEST_NAME"]
