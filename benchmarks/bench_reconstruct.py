@@ -225,25 +225,27 @@ def bench_icp(views, repeat: int, iterations: int = 20, max_distance: float = 0.
     rows = {}
     import scipy.spatial
 
-    from fowljax.core.icp import icp
+    from fowljax.core.icp import ICPOptions, ICPSearch, icp
 
     t = time.perf_counter()
     near = scipy.spatial.cKDTree(tgt).query(tgt, k=16)[1]  # the fast search's near sets
     print(f"    near sets of the target (16 nearest, cKDTree): {time.perf_counter() - t:.3f} s")
-    base = dict(max_distance=max_distance, target_normals=np.where(usable[:, None], tn, 0.0),
-                target_usable=usable, init=init, method="point_to_plane")
+    base = dict(target_normals=np.where(usable[:, None], tn, 0.0), target_usable=usable,
+                init=init)
     for name, kw in (("fowljax", base),
-                     ("fowljax-fs", {**base, "target_near": near, "full_search_every": 10})):
+                     ("fowljax-fs", {**base, "search": ICPSearch(target_near=near,
+                                                                 full_search_every=10)})):
         best = {}
         for its in (iterations, 2 * iterations):
-            icp(src, tgt, max_iterations=its, tolerance=0.0, **kw)  # compile
+            options = ICPOptions(max_distance, "point_to_plane", its, tolerance=0.0)
+            icp(src, tgt, options, **kw)  # compile
             best[its] = np.inf
             for _ in range(repeat):
                 t = time.perf_counter()
-                sol = icp(src, tgt, max_iterations=its, tolerance=0.0, **kw)
+                sol = icp(src, tgt, options, **kw)
                 np.asarray(sol.transform)
                 best[its] = min(best[its], time.perf_counter() - t)
-        conv = icp(src, tgt, max_iterations=100, tolerance=1e-7, **kw)
+        conv = icp(src, tgt, ICPOptions(max_distance, "point_to_plane", 100, 1e-7), **kw)
         tf = np.asarray(conv.transform)
         rows[name] = (best[iterations] / iterations, _marginal(best, iterations),
                       *_evaluate(tf, src, tgt, tn, usable, max_distance),

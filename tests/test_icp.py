@@ -11,8 +11,8 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from fowljax.core.results import RESULTS
-from fowljax.core.icp import (PointBlocks, block_nearest, icp, point_blocks, robust_weights,
-                              rotation_from_vector)
+from fowljax.core.icp import (ICPOptions, ICPSearch, PointBlocks, block_nearest, icp,
+                              point_blocks, robust_weights, rotation_from_vector)
 from fowljax.core.icp import kabsch as _kabsch
 from fowljax.core.icp import point_to_plane_step as _p2plane
 from fowljax.io.rangefile import read_range_ply
@@ -221,8 +221,8 @@ def test_icp_recovers_a_known_motion_of_a_real_scan(scan, method):
     pts, normals, ok = scan
     motion = _motion(3.0, 2.0, pts.mean(axis=0))  # moves points by up to ~5 mm
     source = pts[::2] @ motion[:3, :3].T + motion[:3, 3]  # half the points, moved
-    sol = icp(source, pts, target_normals=normals, target_usable=ok, max_distance=0.01,
-              method=method, max_iterations=200, tolerance=1e-10)
+    sol = icp(source, pts, ICPOptions(0.01, method, max_iterations=200, tolerance=1e-10),
+              target_normals=normals, target_usable=ok)
     err = np.asarray(sol.transform) @ motion  # identity if recovered
     assert _angle_deg(err[:3, :3]) < 1e-5
     assert np.linalg.norm(err[:3, 3]) < 1e-8  # metres: 1e-5 mm
@@ -240,38 +240,40 @@ def test_fast_search_icp_recovers_the_motion_as_the_exact_search_does(scan):
     source = pts[::2] @ motion[:3, :3].T + motion[:3, 3]
     near = scipy.spatial.cKDTree(pts).query(pts, k=16)[1]
     near[:5, -1] = len(pts)  # padding entries are allowed
-    kw = dict(target_normals=normals, target_usable=ok, max_distance=0.01,
-              method="point_to_plane", max_iterations=200, tolerance=1e-10)
-    fast = icp(source, pts, target_near=near, full_search_every=5, **kw)
+    options = ICPOptions(0.01, "point_to_plane", max_iterations=200, tolerance=1e-10)
+    kw = dict(target_normals=normals, target_usable=ok)
+    fast = icp(source, pts, options, search=ICPSearch(target_near=near, full_search_every=5),
+               **kw)
     err = np.asarray(fast.transform) @ motion
     assert _angle_deg(err[:3, :3]) < 1e-5 and np.linalg.norm(err[:3, 3]) < 1e-8
     assert int(fast.result) == RESULTS.successful and float(fast.fitness) > 0.97
     with pytest.raises(ValueError, match="target_near"):
-        icp(source, pts, target_near=near[:10], **kw)
+        icp(source, pts, options, search=ICPSearch(target_near=near[:10]), **kw)
     with pytest.raises(ValueError, match="full_search_every"):
-        icp(source, pts, target_near=near, full_search_every=0, **kw)
+        icp(source, pts, options, search=ICPSearch(target_near=near, full_search_every=0),
+            **kw)
 
 
 def test_icp_degenerate_input_gives_result_codes_not_nan(scan):
     pts, normals, ok = scan
     same = np.tile(pts[0], (100, 1))
-    sol = icp(same, pts, max_distance=0.01, method="point_to_point")
+    sol = icp(same, pts, ICPOptions(0.01, "point_to_point"))
     assert int(sol.result) == RESULTS.degenerate_input
     assert np.isfinite(np.asarray(sol.transform)).all()
     far = pts[:500] + [1.0, 0.0, 0.0]  # nothing within the distance
     for method in ("point_to_point", "point_to_plane"):
-        sol = icp(far, pts, target_normals=normals, max_distance=0.01, method=method)
+        sol = icp(far, pts, ICPOptions(0.01, method), target_normals=normals)
         assert int(sol.result) == RESULTS.degenerate_input
         np.testing.assert_array_equal(sol.transform, np.eye(4))
         assert float(sol.fitness) == 0.0 and float(sol.rmse) == 0.0
     bad = pts[:500].copy()
     bad[3] = np.nan
-    sol = icp(bad, pts, max_distance=0.01, method="point_to_point")
+    sol = icp(bad, pts, ICPOptions(0.01, "point_to_point"))
     assert int(sol.result) == RESULTS.degenerate_input
     assert np.isfinite(np.asarray(sol.transform)).all()
     with pytest.raises(RuntimeError, match="not run"):
-        icp(same, pts, max_distance=0.01, method="point_to_point", throw=True)
+        icp(same, pts, ICPOptions(0.01, "point_to_point"), throw=True)
     with pytest.raises(ValueError, match="normals"):
-        icp(pts, pts, max_distance=0.01, method="point_to_plane")
+        icp(pts, pts, ICPOptions(0.01, "point_to_plane"))
     with pytest.raises(ValueError, match="method"):
-        icp(pts, pts, max_distance=0.01, method="plane")
+        icp(pts, pts, ICPOptions(0.01, "plane"))

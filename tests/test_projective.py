@@ -12,7 +12,8 @@ from helpers import surface_distances
 
 from fowljax.scan.align import AlignError, align_views, pose_differences, view_intrinsics
 from fowljax.config import load_settings
-from fowljax.core.projective import multiview_projective, projective_icp, projective_nearest
+from fowljax.core.projective import (PinholeGrids, ProjectiveOptions, multiview_projective,
+                                     projective_icp, projective_nearest)
 from fowljax.io import load_mesh
 from fowljax.io.rangefile import read_conf_views
 from fowljax.data.rangeimage import RangeImage, fit_pinhole, grid_normals
@@ -131,10 +132,14 @@ def test_projective_icp_recovers_a_known_motion_between_rendered_views(finch):
     def undo(motion):
         """The source moved by ``motion``; what is left of it after ICP."""
         sol = projective_icp(p @ motion[:3, :3].T + motion[:3, 3], n @ motion[:3, :3].T,
-                             np.ones(len(p), bool), grids, gn, use, intr,
-                             np.stack([v.pose for v in views]), views[0].shape,
-                             max_distance=2.0, active=[True, False], max_iterations=100,
-                             tolerance=0.0, step_tolerance=1e-7, normal_cos=0.95, window=0)
+                             np.ones(len(p), bool),
+                             PinholeGrids(grids, gn, use, intr, views[0].shape),
+                             np.stack([v.pose for v in views]),
+                             ProjectiveOptions(max_distance=2.0, max_iterations=100,
+                                               tolerance=0.0, step_tolerance=1e-7,
+                                               robust_loss="none", robust_scale=1.0,
+                                               normal_cos=0.95, window=0),
+                             active=[True, False])
         assert int(sol.result) == 0 and int(sol.iterations) < 100
         assert float(sol.fitness) > 0.3 and float(sol.plane_rmse) < 0.01
         est = np.asarray(sol.transform) @ motion  # identity when the motion is undone
@@ -163,10 +168,13 @@ def test_multiview_projective_recovers_perturbed_poses(finch):
     start = np.stack([true[0]] + [_motion(1.0, 0.2, centre, seed=10 + i) @ true[i]
                                   for i in range(1, k)])
     pairs = np.array([(i, j) for i in range(k) for j in range(k) if i != j])
-    sol = multiview_projective(pts, nn, mask, grids, gn, use, view_intrinsics(views), start,
-                               pairs, views[0].shape, max_distance=1.5, fixed=0,
-                               max_iterations=60, tolerance=0.0, step_tolerance=1e-3,
-                               robust_loss="none", normal_cos=0.95, window=0)
+    sol = multiview_projective(pts, nn, mask,
+                               PinholeGrids(grids, gn, use, view_intrinsics(views),
+                                            views[0].shape), start, pairs,
+                               ProjectiveOptions(max_distance=1.5, max_iterations=60,
+                                                 tolerance=0.0, step_tolerance=1e-3,
+                                                 robust_loss="none", robust_scale=1.0,
+                                                 normal_cos=0.95, window=0), fixed=0)
     ang, _ = pose_differences(np.asarray(sol.poses), true)
     a0, _ = pose_differences(start, true)
     assert a0[1:].min() > 0.99 and ang.max() < 0.03

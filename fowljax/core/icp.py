@@ -54,7 +54,7 @@ from .closest import (_box_gap2, _boxes, _search_pairs, _sqdist, nearest_in_near
 
 __all__ = ["PointBlocks", "point_blocks", "block_nearest", "partner_bound", "kabsch",
            "point_to_plane_step", "rotation_from_vector", "robust_weights", "ICPSolution",
-           "icp", "transform_points", "LOSSES", "METHODS"]
+           "ICPOptions", "ICPSearch", "icp", "transform_points", "LOSSES", "METHODS"]
 
 METHODS = ("point_to_point", "point_to_plane")
 LOSSES = ("none", "huber", "lorentzian", "tukey")
@@ -346,6 +346,42 @@ class ICPSolution(eqx.Module):
     result: Array
 
 
+class ICPOptions(NamedTuple):
+    """Settings of :func:`icp`. ``max_distance``: correspondences farther apart are
+    rejected. ``method``: ``point_to_point`` or ``point_to_plane``. ``tolerance``: stop when
+    the relative change of the mean squared error is at most this, or after
+    ``max_iterations``. ``trim`` in (0, 1]: keep that fraction of the closest inliers.
+    ``robust_loss`` / ``robust_scale``: IRLS weights (:func:`robust_weights`). The align
+    stage fills them from ``[align]`` (``configs/thesis.toml``)."""
+
+    max_distance: float
+    method: str = "point_to_plane"
+    max_iterations: int = 50
+    tolerance: float = 1e-6
+    trim: float = 1.0
+    robust_loss: str = "none"
+    robust_scale: float = 1.0
+
+
+class ICPSearch(NamedTuple):
+    """How :func:`icp` finds closest points (results change only by round-off, or not at
+    all). ``block``: the exact search's block size (:func:`point_blocks`);
+    ``source_blocks`` / ``target_blocks``: prebuilt :func:`point_blocks` (to reuse across
+    calls, or padded to common sizes); ``pad_to``: pad the per-point target arrays to this
+    length (with the blocks' sizes, calls on different data then share one compilation).
+    ``target_near`` (m, K) int: the fast search (module docstring), each target point's K
+    nearest target points (entries >= m are padding), with an exact search every
+    ``full_search_every`` iterations (and at the first); None: an exact search every
+    iteration."""
+
+    block: int = 64
+    source_blocks: PointBlocks | None = None
+    target_blocks: PointBlocks | None = None
+    pad_to: int | None = None
+    target_near: ArrayLike | None = None
+    full_search_every: int = 5
+
+
 class _Params(NamedTuple):
     method: str
     max_iterations: int
@@ -396,8 +432,11 @@ def _inliers(source: PointBlocks, usable, idx, d2, size, max_distance, trim):
 
 
 @functools.partial(jax.jit, static_argnames=("params",))
-def _icp_run(source: PointBlocks, target: PointBlocks, target_points, normals, usable, near,
-             init, max_distance, tolerance, scale, params: _Params):
+def _icp_run(source: PointBlocks, target: PointBlocks, arrays, init, numbers, params: _Params):
+    """``arrays``: the target's (points, normals, usable, near sets), padded; ``numbers``:
+    (max_distance, tolerance, robust scale), traced."""
+    target_points, normals, usable, near = arrays
+    max_distance, tolerance, scale = numbers
     point_plane = params.method == "point_to_plane"
     size = target.size
     targets_t = with_sentinel(target_points)  # sentinel at index len(target_points)
@@ -470,38 +509,26 @@ def _icp_run(source: PointBlocks, target: PointBlocks, target_points, normals, u
     return ICPSolution(transform, rmse, prmse, fitness, count, it, result)
 
 
-def icp(source: ArrayLike, target: ArrayLike, *, max_distance: float,
+def icp(source: ArrayLike, target: ArrayLike, options: ICPOptions, *,
         target_normals: ArrayLike | None = None, source_mask: ArrayLike | None = None,
         target_usable: ArrayLike | None = None, init: ArrayLike | None = None,
-        method: str = "point_to_plane", max_iterations: int = 50, tolerance: float = 1e-6,
-        trim: float = 1.0, robust_loss: str = "none", robust_scale: float = 1.0,
-        block: int = 64, source_blocks: PointBlocks | None = None,
-        target_blocks: PointBlocks | None = None, pad_to: int | None = None,
-        target_near: ArrayLike | None = None, full_search_every: int = 5,
-        throw: bool = False) -> ICPSolution:
-    """Align ``source`` (n, 3) to ``target`` (m, 3) by ICP; returns :class:`ICPSolution`.
+        search: ICPSearch = ICPSearch(), throw: bool = False) -> ICPSolution:
+    """Align ``source`` (n, 3) to ``target`` (m, 3) by ICP with ``options``
+    (:class:`ICPOptions`); returns :class:`ICPSolution`.
 
-    ``max_distance``: correspondences farther apart are rejected. ``target_normals`` (m, 3)
-    unit normals (needed for ``point_to_plane``; zero rows are fine where ``target_usable``
-    is False). ``source_mask`` (n,) real source points; ``target_usable`` (m,) target points
-    a correspondence may end on (e.g. False on a range image's boundary, Turk & Levoy 1994:
-    the nearest point is still searched among all). ``init`` (4, 4) starting transform.
-    ``method``: ``point_to_point`` or ``point_to_plane``. ``tolerance``: stop when the
-    relative change of the mean squared error is at most this. ``trim`` in (0, 1]: keep that
-    fraction of the closest inliers. ``robust_loss`` / ``robust_scale``: IRLS weights
-    (:func:`robust_weights`). ``block``: the closest-point search's block size
-    (:func:`point_blocks`). ``source_blocks`` /
-    ``target_blocks``: prebuilt :func:`point_blocks` (to reuse across calls, or padded to
-    common sizes); ``pad_to``: pad the per-point target arrays to this length (with the
-    blocks' sizes, calls on different data then share one compilation). ``target_near``
-    (m, K) int: the fast search (module docstring), each target point's K nearest target
-    points (entries >= m are padding), with an exact search every ``full_search_every``
-    iterations (and at the first); None: an exact search every iteration. ``throw``:
-    raise RuntimeError unless the result is ``successful``. A non-finite real source point
-    or ``init`` gives ``degenerate_input`` without running (mask such points out instead).
+    ``target_normals`` (m, 3) unit normals (needed for ``point_to_plane``; zero rows are
+    fine where ``target_usable`` is False). ``source_mask`` (n,) real source points;
+    ``target_usable`` (m,) target points a correspondence may end on (e.g. False on a range
+    image's boundary, Turk & Levoy 1994: the nearest point is still searched among all).
+    ``init`` (4, 4) starting transform. ``search``: how closest points are found
+    (:class:`ICPSearch`). ``throw``: raise RuntimeError unless the result is
+    ``successful``. A non-finite real source point or ``init`` gives ``degenerate_input``
+    without running (mask such points out instead).
 
     Host wrapper: validates and prepares on the host, then one jitted call.
     """
+    max_distance, method, max_iterations, tolerance, trim, robust_loss, robust_scale = options
+    block, source_blocks, target_blocks, pad_to, target_near, full_search_every = search
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     if robust_loss not in LOSSES:
@@ -562,11 +589,11 @@ def icp(source: ArrayLike, target: ArrayLike, *, max_distance: float,
                              f"{near.dtype} {near.shape}")
         near = np.where((near >= 0) & (near < len(tgt)), near, size).astype(np.int32)
         every = int(full_search_every)
-    args = (jnp.asarray(tgt_p, dtype), jnp.asarray(nrm_p, dtype), jnp.asarray(use_p),
-            jnp.asarray(near), jnp.asarray(init, dtype), jnp.asarray(max_distance, dtype),
-            jnp.asarray(tolerance, dtype), jnp.asarray(robust_scale, dtype))
+    arrays = (jnp.asarray(tgt_p, dtype), jnp.asarray(nrm_p, dtype), jnp.asarray(use_p),
+              jnp.asarray(near))
+    numbers = tuple(jnp.asarray(x, dtype) for x in (max_distance, tolerance, robust_scale))
     params = _Params(method, int(max_iterations), float(trim), robust_loss, every)
-    sol = _icp_run(sblocks, tblocks, *args, params=params)
+    sol = _icp_run(sblocks, tblocks, arrays, jnp.asarray(init, dtype), numbers, params=params)
     if throw and int(sol.result) != RESULTS.successful:
         raise RuntimeError(f"icp: {RESULTS(int(sol.result)).message}")
     return sol

@@ -43,7 +43,7 @@ from ._safe import safe_div
 from .icp import (LOSSES, PointBlocks, block_nearest, partner_bound, robust_weights,
                   rotation_from_vector, transform_points)
 
-__all__ = ["MultiviewSolution", "multiview_refine", "relative_transforms"]
+__all__ = ["MultiviewSolution", "ClosestTargets", "multiview_refine", "relative_transforms"]
 
 
 class MultiviewSolution(eqx.Module):
@@ -60,6 +60,18 @@ class MultiviewSolution(eqx.Module):
     pair_inliers: Array
     iterations: Array
     result: Array
+
+
+class ClosestTargets(NamedTuple):
+    """The points each of k views is searched in: ``blocks`` their stacked
+    :class:`PointBlocks` (sensor frames, common sizes), ``points`` (k, m, 3) (padded),
+    ``normals`` (k, m, 3) unit normals, ``usable`` (k, m) (False on padding and boundary
+    points)."""
+
+    blocks: PointBlocks
+    points: ArrayLike
+    normals: ArrayLike
+    usable: ArrayLike
 
 
 class _Params(NamedTuple):
@@ -82,12 +94,13 @@ def _take(blocks: PointBlocks, i) -> PointBlocks:
     return jax.tree.map(lambda x: x[i], blocks)
 
 
-def _pair_terms(sources, targets, tpoints, tnormals, tusable, poses, pair, previous, centre,
-                max_distance, scale, params: _Params):
+def _pair_terms(sources, targets: ClosestTargets, poses, pair, previous, centre, max_distance,
+                scale, params: _Params):
     """One pair's 6 x 6 normal matrix, right-hand side, statistics and closest points
     (which bound the next iteration's search: ``previous``, ``tgt.size`` where none)."""
+    tpoints, tnormals, tusable = targets.points, targets.normals, targets.usable
     i, j = pair[0], pair[1]
-    src, tgt = _take(sources, i), _take(targets, j)
+    src, tgt = _take(sources, i), _take(targets.blocks, j)
     ti, tj = poses[i], poses[j]
     rel = relative_transforms(poses, pair[None])[0]
     flat = transform_points(rel, src.points.reshape(-1, 3))
@@ -158,8 +171,8 @@ def _pose_step(s, g, stats, poses, pairs, centre, col, fixed: int):
 
 
 @functools.partial(jax.jit, static_argnames=("params",))
-def _refine(sources, targets, tpoints, tnormals, tusable, poses, pairs, centre, extent,
-            max_distance, tolerance, scale, params: _Params):
+def _refine(sources, targets: ClosestTargets, poses, pairs, centre, extent, max_distance,
+            tolerance, scale, params: _Params):
     k = poses.shape[0]
     dtype = poses.dtype
     # columns for the rotation scaled by the extent, for conditioning
@@ -167,8 +180,8 @@ def _refine(sources, targets, tpoints, tnormals, tusable, poses, pairs, centre, 
 
     def terms(poses, previous):
         return jax.lax.map(lambda a: _pair_terms(
-            sources, targets, tpoints, tnormals, tusable, poses, a[0], a[1], centre,
-            max_distance, scale, params), (pairs, previous))
+            sources, targets, poses, a[0], a[1], centre, max_distance, scale, params),
+            (pairs, previous))
 
     def body(state):
         poses, it, err_prev, result, previous = state
@@ -186,7 +199,8 @@ def _refine(sources, targets, tpoints, tnormals, tusable, poses, pairs, centre, 
         _, it, _, result, _ = state
         return (result == RESULTS.max_steps_reached) & (it < params.max_iterations)
 
-    none = jnp.full((pairs.shape[0], sources.mask[0].size), jnp.max(targets.size), jnp.int32)
+    none = jnp.full((pairs.shape[0], sources.mask[0].size), jnp.max(targets.blocks.size),
+                    jnp.int32)
     init = (poses, jnp.int32(0), jnp.asarray(jnp.inf, dtype),
             jnp.int32(RESULTS.max_steps_reached), none)
     if params.max_iterations > 0:
@@ -211,8 +225,7 @@ def multiview_solution(poses, stats, pairs, k: int, steps, result) -> "Multiview
                              steps, result)
 
 
-def multiview_refine(sources: PointBlocks, targets: PointBlocks, target_points: ArrayLike,
-                     target_normals: ArrayLike, target_usable: ArrayLike, poses: ArrayLike,
+def multiview_refine(sources: PointBlocks, targets: ClosestTargets, poses: ArrayLike,
                      pairs: ArrayLike, *, max_distance: float, fixed: int = 0,
                      max_iterations: int = 30, tolerance: float = 1e-6,
                      robust_loss: str = "lorentzian", robust_scale: float = 1.0
@@ -220,23 +233,23 @@ def multiview_refine(sources: PointBlocks, targets: PointBlocks, target_points: 
     """Refine the poses (k, 4, 4) of k views together; returns :class:`MultiviewSolution`.
 
     ``sources``: stacked :class:`PointBlocks` (k views, sensor frames, common sizes) of the
-    points each view contributes; ``targets``: stacked blocks of the points each view is
-    searched in, which are ``target_points`` (k, m, 3) (sensor frames, padded), with unit
-    ``target_normals`` (k, m, 3) and ``target_usable`` (k, m) (False on padding and boundary
-    points). ``pairs`` (P, 2): ordered (source view, target view) pairs to use, typically the
-    overlapping ones both ways. ``max_distance``: correspondences farther apart are
-    rejected. ``fixed``: the gauge view. ``robust_loss`` / ``robust_scale`` (in the data's
-    units): IRLS weights (:func:`fowljax.core.icp.robust_weights`). ``max_iterations`` 0
-    only evaluates the residuals at ``poses``.
+    points each view contributes; ``targets``: the points each view is searched in
+    (:class:`ClosestTargets`). ``pairs`` (P, 2): ordered (source view, target view) pairs
+    to use, typically the overlapping ones both ways. ``max_distance``: correspondences
+    farther apart are rejected. ``fixed``: the gauge view. ``robust_loss`` /
+    ``robust_scale`` (in the data's units): IRLS weights
+    (:func:`fowljax.core.icp.robust_weights`). ``max_iterations`` 0 only evaluates the
+    residuals at ``poses``.
     """
     if robust_loss not in LOSSES:
         raise ValueError(f"robust_loss must be one of {LOSSES}, got {robust_loss!r}")
     poses = jnp.asarray(poses)
     k = poses.shape[0]
     pairs_np = np.asarray(pairs, dtype=np.int32).reshape(-1, 2)
-    if poses.shape != (k, 4, 4) or sources.points.shape[0] != k or targets.points.shape[0] != k:
+    blocks = targets.blocks
+    if poses.shape != (k, 4, 4) or sources.points.shape[0] != k or blocks.points.shape[0] != k:
         raise ValueError(f"poses must be (k, 4, 4) with k views of sources and targets, got "
-                         f"{poses.shape}, {sources.points.shape[0]}, {targets.points.shape[0]}")
+                         f"{poses.shape}, {sources.points.shape[0]}, {blocks.points.shape[0]}")
     if len(pairs_np) == 0:
         raise ValueError("pairs is empty: no overlapping views to register")
     if (pairs_np < 0).any() or (pairs_np >= k).any() or (pairs_np[:, 0] == pairs_np[:, 1]).any():
@@ -245,9 +258,9 @@ def multiview_refine(sources: PointBlocks, targets: PointBlocks, target_points: 
         raise ValueError(f"fixed must be in 0..{k - 1}, got {fixed}")
     if max_iterations < 0:
         raise ValueError(f"max_iterations must be >= 0, got {max_iterations}")
-    tp = jnp.asarray(target_points, poses.dtype)
-    tn = jnp.asarray(target_normals, poses.dtype)
-    tu = jnp.asarray(target_usable, bool)
+    targets = ClosestTargets(blocks, jnp.asarray(targets.points, poses.dtype),
+                             jnp.asarray(targets.normals, poses.dtype),
+                             jnp.asarray(targets.usable, bool))
     world = jnp.einsum("kij,kbj->kbi", poses[:, :3, :3], sources.points.reshape(k, -1, 3)) \
         + poses[:, None, :3, 3]
     m = sources.mask.reshape(k, -1)
@@ -256,6 +269,6 @@ def multiview_refine(sources: PointBlocks, targets: PointBlocks, target_points: 
                       / jnp.sum(m))
     extent = jnp.where(extent > 0, extent, 1.0)
     params = _Params(int(max_iterations), robust_loss, int(fixed))
-    return _refine(sources, targets, tp, tn, tu, poses, jnp.asarray(pairs_np), centre, extent,
+    return _refine(sources, targets, poses, jnp.asarray(pairs_np), centre, extent,
                    jnp.asarray(max_distance, poses.dtype), jnp.asarray(tolerance, poses.dtype),
                    jnp.asarray(robust_scale, poses.dtype), params=params)

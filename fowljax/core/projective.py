@@ -39,8 +39,8 @@ from ._safe import safe_div
 from .icp import ICPSolution, LOSSES, point_to_plane_step, robust_weights, transform_points
 from .multiview import MultiviewSolution, _pose_step, multiview_solution, plane_terms
 
-__all__ = ["project_to_pixels", "projective_nearest", "projective_icp",
-           "multiview_projective", "rigid_inverse"]
+__all__ = ["PinholeGrids", "ProjectiveOptions", "project_to_pixels", "projective_nearest",
+           "projective_icp", "multiview_projective", "rigid_inverse"]
 
 
 def rigid_inverse(t: Float[Array, "4 4"]) -> Array:
@@ -95,11 +95,66 @@ def projective_nearest(points: Float[Array, "n 3"], mask: Bool[Array, " n"],
     return best, best_d2
 
 
+class PinholeGrids(NamedTuple):
+    """k pinhole range images as targets: ``grids`` (k, H*W, 3) the sensor-frame points of
+    each view's grid (row-major), ``normals`` (k, H*W, 3) their unit normals, ``usable``
+    (k, H*W) the pixels with a normal, ``intrinsics`` (k, 3) = (f, cx, cy) in pixels,
+    ``shape`` (H, W)."""
+
+    grids: ArrayLike
+    normals: ArrayLike
+    usable: ArrayLike
+    intrinsics: ArrayLike
+    shape: tuple[int, int]
+
+
+class ProjectiveOptions(NamedTuple):
+    """Settings of a projective registration: pairs beyond ``max_distance`` or with
+    normals less aligned than ``normal_cos`` are rejected; ``window`` the pixel neighbourhood
+    searched around each projection (:func:`projective_nearest`); the pairs are weighted by
+    ``robust_loss`` / ``robust_scale`` (:func:`fowljax.core.icp.robust_weights`). A loop
+    stops after ``max_iterations``, when the relative change of its error is at most
+    ``tolerance``, or when no point moves by more than ``step_tolerance`` (data units) in a
+    step. The align stage fills them from ``[align]`` (``configs/thesis.toml``)."""
+
+    max_distance: float
+    max_iterations: int
+    tolerance: float
+    step_tolerance: float
+    robust_loss: str
+    robust_scale: float
+    normal_cos: float
+    window: int
+
+
 class _Targets(NamedTuple):
     grids: Array      # (k * H*W, 3) sensor-frame points, view after view
     normals: Array    # (k * H*W, 3) sensor-frame unit normals
     usable: Array     # (k * H*W,)
     intrinsics: Array  # (k, 3)
+
+
+class _Numbers(NamedTuple):
+    """The traced settings of a run (one compilation for all their values)."""
+
+    max_distance: Array
+    tolerance: Array
+    step_tolerance: Array
+    scale: Array
+    normal_cos: Array
+    loss: Array            # index into LOSSES
+    max_iterations: Array
+    fixed: Array           # the gauge view (multi-view only)
+
+
+def _numbers(options: ProjectiveOptions, dtype, fixed: int = 0) -> _Numbers:
+    if options.robust_loss not in LOSSES:
+        raise ValueError(f"robust_loss must be one of {LOSSES}, got {options.robust_loss!r}")
+    f = [jnp.asarray(x, dtype) for x in (options.max_distance, options.tolerance,
+                                         options.step_tolerance, options.robust_scale,
+                                         options.normal_cos)]
+    return _Numbers(*f, jnp.int32(LOSSES.index(options.robust_loss)),
+                    jnp.int32(options.max_iterations), jnp.int32(fixed))
 
 
 def _pairs_into(target: _Targets, j, pose_j, world, world_normals, mask, max_distance,
@@ -119,19 +174,19 @@ def _pairs_into(target: _Targets, j, pose_j, world, world_normals, mask, max_dis
     return q, n, d2, inlier
 
 
-def _targets(grids, normals, usable, intrinsics, poses, shape, dtype) -> _Targets:
+def _targets(t: PinholeGrids, poses, dtype) -> tuple[_Targets, tuple[int, int]]:
     """Validated target arrays (still (k, H*W, ...); flattened inside ``jit``, where that
-    is free: outside, every call would copy the grids)."""
-    h, w = shape
+    is free: outside, every call would copy the grids) and the grid shape."""
+    h, w = shape = (int(t.shape[0]), int(t.shape[1]))
     k = poses.shape[0]
-    gs, ns, us = jnp.shape(grids), jnp.shape(normals), jnp.shape(usable)
+    gs, ns, us = jnp.shape(t.grids), jnp.shape(t.normals), jnp.shape(t.usable)
     if gs != (k, h * w, 3) or ns != (k, h * w, 3) or us != (k, h * w) or \
-            jnp.shape(intrinsics) != (k, 3) or poses.shape != (k, 4, 4):
+            jnp.shape(t.intrinsics) != (k, 3) or poses.shape != (k, 4, 4):
         raise ValueError(f"targets must be grids (k, H*W, 3), normals (k, H*W, 3), usable "
                          f"(k, H*W), intrinsics (k, 3), poses (k, 4, 4) with (H, W) = {shape};"
-                         f" got {gs}, {ns}, {us}, {jnp.shape(intrinsics)}, {poses.shape}")
-    return _Targets(jnp.asarray(grids, dtype), jnp.asarray(normals, dtype),
-                    jnp.asarray(usable, bool), jnp.asarray(intrinsics, dtype))
+                         f" got {gs}, {ns}, {us}, {jnp.shape(t.intrinsics)}, {poses.shape}")
+    return _Targets(jnp.asarray(t.grids, dtype), jnp.asarray(t.normals, dtype),
+                    jnp.asarray(t.usable, bool), jnp.asarray(t.intrinsics, dtype)), shape
 
 
 def _flat(t: _Targets) -> _Targets:
@@ -152,9 +207,9 @@ def _weights(r, code, scale):
 
 
 @functools.partial(jax.jit, static_argnames=("params",))
-def _icp_run(points, normals, mask, target: _Targets, target_poses, active, init,
-             max_distance, tolerance, step_tolerance, scale, normal_cos, loss,
-             max_iterations, params: _ICPParams):
+def _icp_run(source, target: _Targets, target_poses, active, init, num: _Numbers,
+             params: _ICPParams):
+    points, normals, mask = source
     k = target_poses.shape[0]
     target = _flat(target)
 
@@ -164,7 +219,7 @@ def _icp_run(points, normals, mask, target: _Targets, target_poses, active, init
 
         def one(j):
             q, n, d2, inlier = _pairs_into(target, j, target_poses[j], world, wn, mask,
-                                           max_distance, normal_cos, params.shape,
+                                           num.max_distance, num.normal_cos, params.shape,
                                            params.window)
             return q, n, d2, inlier & active[j]
 
@@ -177,7 +232,7 @@ def _icp_run(points, normals, mask, target: _Targets, target_poses, active, init
         transform, it, mse_prev, result = state
         p, q, n, _, inlier = correspond(transform)
         res = jnp.sum((p - q) * n, axis=1)
-        w = jnp.where(inlier, _weights(res, loss, scale), 0.0)
+        w = jnp.where(inlier, _weights(res, num.loss, num.scale), 0.0)
         rot, t, ok = point_to_plane_step(p, q, n, w)
         mse = safe_div(jnp.sum(jnp.where(inlier, res**2, 0.0)),
                        jnp.sum(inlier).astype(res.dtype))
@@ -186,8 +241,8 @@ def _icp_run(points, normals, mask, target: _Targets, target_poses, active, init
         finite = jnp.all(jnp.isfinite(new)) & jnp.isfinite(mse)
         # the largest displacement the step gives a source point
         moved = jnp.sqrt(jnp.max(jnp.where(inlier, jnp.sum((p @ rot.T + t - p) ** 2, 1), 0.0)))
-        converged = ((jnp.abs(mse_prev - mse) <= tolerance * mse)
-                     | (mse <= (1e-12 * max_distance) ** 2) | (moved <= step_tolerance))
+        converged = ((jnp.abs(mse_prev - mse) <= num.tolerance * mse)
+                     | (mse <= (1e-12 * num.max_distance) ** 2) | (moved <= num.step_tolerance))
         result = jnp.where(~finite, RESULTS.nonfinite,
                            jnp.where(~ok, RESULTS.degenerate_input,
                                      jnp.where(converged, RESULTS.successful, result)))
@@ -195,7 +250,7 @@ def _icp_run(points, normals, mask, target: _Targets, target_poses, active, init
         return new, it + 1, mse, result.astype(jnp.int32)
 
     def cond(state):
-        return (state[3] == RESULTS.max_steps_reached) & (state[1] < max_iterations)
+        return (state[3] == RESULTS.max_steps_reached) & (state[1] < num.max_iterations)
 
     state = (init, jnp.int32(0), jnp.asarray(jnp.inf, init.dtype),
              jnp.int32(RESULTS.max_steps_reached))
@@ -212,39 +267,32 @@ def _icp_run(points, normals, mask, target: _Targets, target_poses, active, init
     return ICPSolution(transform, rmse, prmse, fitness, count, it, result)
 
 
-def projective_icp(points: ArrayLike, normals: ArrayLike, mask: ArrayLike, grids: ArrayLike,
-                   grid_normals: ArrayLike, grid_usable: ArrayLike, intrinsics: ArrayLike,
-                   target_poses: ArrayLike, shape: tuple[int, int], *, max_distance: float,
-                   active: ArrayLike | None = None, init: ArrayLike | None = None,
-                   max_iterations: int = 50, tolerance: float = 1e-6,
-                   step_tolerance: float = 0.0, robust_loss: str = "none",
-                   robust_scale: float = 1.0, normal_cos: float = 0.5, window: int = 1
-                   ) -> ICPSolution:
+def projective_icp(points: ArrayLike, normals: ArrayLike, mask: ArrayLike,
+                   targets: PinholeGrids, target_poses: ArrayLike,
+                   options: ProjectiveOptions, *, active: ArrayLike | None = None,
+                   init: ArrayLike | None = None) -> ICPSolution:
     """Point-to-plane ICP of one view against k pinhole target views by projective
     association; returns :class:`fowljax.core.icp.ICPSolution` (``transform`` a world-frame
     motion: the source's world points ``p`` go to ``R p + t``).
 
     ``points`` (n, 3) and unit ``normals`` (n, 3) of the source in the world frame, ``mask``
-    (n,) real ones. Targets: ``grids`` (k, H*W, 3) sensor-frame points of each view's grid
-    (row-major), ``grid_normals`` (k, H*W, 3), ``grid_usable`` (k, H*W), ``intrinsics``
-    (k, 3) = (f, cx, cy) in pixels of that grid, ``target_poses`` (k, 4, 4)
-    sensor-to-world, ``shape`` (H, W); ``active`` (k,) the targets to use (default all).
-    Every source point pairs with one pixel in each active target (:func:`projective_nearest`
-    with ``window``); pairs beyond ``max_distance`` or with normals less aligned than
-    ``normal_cos`` are rejected; the rest, weighted by ``robust_loss`` / ``robust_scale``,
-    give one point-to-plane step. Stops when the relative change of the mean squared
-    point-to-plane residual is at most ``tolerance`` (``successful``), after
-    ``max_iterations``, on a non-finite value or a singular step (``degenerate_input``).
+    (n,) real ones; ``targets`` the k views' grids, ``target_poses`` (k, 4, 4)
+    sensor-to-world, ``active`` (k,) the targets to use (default all). Every source point
+    pairs with one pixel in each active target (:func:`projective_nearest`); the pairs that
+    ``options`` keeps (:class:`ProjectiveOptions`), weighted by its robust loss, give one
+    point-to-plane step. Stops when the relative change of the mean squared point-to-plane
+    residual is at most ``options.tolerance`` (``successful``), after
+    ``options.max_iterations``, on a non-finite value or a singular step
+    (``degenerate_input``).
     """
-    if robust_loss not in LOSSES:
-        raise ValueError(f"robust_loss must be one of {LOSSES}, got {robust_loss!r}")
-    if max_iterations < 1 or not max_distance > 0 or window < 0:
+    o = options
+    if o.max_iterations < 1 or not o.max_distance > 0 or o.window < 0:
         raise ValueError(f"need max_iterations >= 1, max_distance > 0, window >= 0; got "
-                         f"{max_iterations}, {max_distance}, {window}")
+                         f"{o.max_iterations}, {o.max_distance}, {o.window}")
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+    num = _numbers(o, dtype)
     tp = jnp.asarray(target_poses, dtype)
-    shape = (int(shape[0]), int(shape[1]))
-    target = _targets(grids, grid_normals, grid_usable, intrinsics, tp, shape, dtype)
+    target, shape = _targets(targets, tp, dtype)
     p = jnp.asarray(points, dtype)
     if p.ndim != 2 or p.shape[1] != 3 or jnp.shape(normals) != p.shape or \
             jnp.shape(mask) != p.shape[:1]:
@@ -253,12 +301,8 @@ def projective_icp(points: ArrayLike, normals: ArrayLike, mask: ArrayLike, grids
     k = tp.shape[0]
     act = jnp.ones(k, bool) if active is None else jnp.asarray(active, bool)
     init = jnp.eye(4, dtype=dtype) if init is None else jnp.asarray(init, dtype)
-    params = _ICPParams(shape, int(window))
-    return _icp_run(p, jnp.asarray(normals, dtype), jnp.asarray(mask, bool), target, tp, act,
-                    init, jnp.asarray(max_distance, dtype), jnp.asarray(tolerance, dtype),
-                    jnp.asarray(step_tolerance, dtype), jnp.asarray(robust_scale, dtype),
-                    jnp.asarray(normal_cos, dtype), jnp.int32(LOSSES.index(robust_loss)),
-                    jnp.int32(max_iterations), params=params)
+    source = (p, jnp.asarray(normals, dtype), jnp.asarray(mask, bool))
+    return _icp_run(source, target, tp, act, init, num, params=_ICPParams(shape, int(o.window)))
 
 
 # ----------------------------------------------------------------------------------------
@@ -270,23 +314,24 @@ class _MVParams(NamedTuple):
     window: int
 
 
-def _mv_pair_terms(points, normals, masks, target: _Targets, poses, pair, use, centre,
-                   max_distance, normal_cos, scale, loss, params: _MVParams):
+def _mv_pair_terms(sources, target: _Targets, poses, pair, use, centre, num: _Numbers,
+                   params: _MVParams):
     """One ordered pair's 6 x 6 normal matrix, right-hand side and statistics (the terms of
     :mod:`fowljax.core.multiview`, projective pairs)."""
+    points, normals, masks = sources
     i, j = pair[0], pair[1]
     ti = poses[i]
     world = transform_points(ti, points[i])
     wn = normals[i] @ ti[:3, :3].T
-    q, n, _, inlier = _pairs_into(target, j, poses[j], world, wn, masks[i], max_distance,
-                                  normal_cos, params.shape, params.window)
-    return plane_terms(world, q, n, inlier & use, centre, lambda r: _weights(r, loss, scale))
+    q, n, _, inlier = _pairs_into(target, j, poses[j], world, wn, masks[i], num.max_distance,
+                                  num.normal_cos, params.shape, params.window)
+    return plane_terms(world, q, n, inlier & use, centre,
+                       lambda r: _weights(r, num.loss, num.scale))
 
 
 @functools.partial(jax.jit, static_argnames=("params",))
-def _mv_run(points, normals, masks, target: _Targets, poses, pairs, pair_use, centre, extent,
-            max_distance, tolerance, step_tolerance, scale, normal_cos, loss, fixed,
-            max_iterations, params: _MVParams):
+def _mv_run(sources, target: _Targets, poses, pairs, pair_use, centre, extent, num: _Numbers,
+            params: _MVParams):
     k = poses.shape[0]
     target = _flat(target)
     dtype = poses.dtype
@@ -294,21 +339,21 @@ def _mv_run(points, normals, masks, target: _Targets, poses, pairs, pair_use, ce
 
     def terms(poses):
         return jax.vmap(lambda pair, use: _mv_pair_terms(
-            points, normals, masks, target, poses, pair, use, centre, max_distance,
-            normal_cos, scale, loss, params))(pairs, pair_use)
+            sources, target, poses, pair, use, centre, num, params))(pairs, pair_use)
 
     def body(state):
         poses, it, err_prev, result = state
         s, g, stats = terms(poses)
         new, werr, finite, no_data = _pose_step(s, g, stats, poses, pairs, centre, col,
-                                                fixed)
+                                                num.fixed)
         # largest displacement of a point within ``extent`` of the centre, over the views
         delta = jnp.einsum("kij,kjl->kil", new, jnp.linalg.inv(poses))
         angle = jnp.sqrt(jnp.sum((delta[:, :3, :3] - jnp.eye(3, dtype=dtype)) ** 2,
                                  axis=(1, 2)) / 2.0)
         shift = jnp.linalg.norm(delta[:, :3, :3] @ centre + delta[:, :3, 3] - centre, axis=1)
         moved = jnp.max(angle * extent + shift)
-        converged = (jnp.abs(err_prev - werr) <= tolerance * werr) | (moved <= step_tolerance)
+        converged = ((jnp.abs(err_prev - werr) <= num.tolerance * werr)
+                     | (moved <= num.step_tolerance))
         result = jnp.where(~finite, RESULTS.nonfinite,
                            jnp.where(no_data, RESULTS.degenerate_input,
                                      jnp.where(converged, RESULTS.successful, result)))
@@ -316,7 +361,7 @@ def _mv_run(points, normals, masks, target: _Targets, poses, pairs, pair_use, ce
         return new, it + 1, werr, result.astype(jnp.int32)
 
     def cond(state):
-        return (state[3] == RESULTS.max_steps_reached) & (state[1] < max_iterations)
+        return (state[3] == RESULTS.max_steps_reached) & (state[1] < num.max_iterations)
 
     init = (poses, jnp.int32(0), jnp.asarray(jnp.inf, dtype),
             jnp.int32(RESULTS.max_steps_reached))
@@ -326,34 +371,28 @@ def _mv_run(points, normals, masks, target: _Targets, poses, pairs, pair_use, ce
 
 
 def multiview_projective(points: ArrayLike, normals: ArrayLike, masks: ArrayLike,
-                         grids: ArrayLike, grid_normals: ArrayLike, grid_usable: ArrayLike,
-                         intrinsics: ArrayLike, poses: ArrayLike, pairs: ArrayLike,
-                         shape: tuple[int, int], *, max_distance: float, fixed: int = 0,
-                         max_iterations: int = 30, tolerance: float = 1e-6,
-                         robust_loss: str = "lorentzian", robust_scale: float = 1.0,
-                         normal_cos: float = 0.5, window: int = 1,
-                         pair_use: ArrayLike | None = None, step_tolerance: float = 0.0
-                         ) -> MultiviewSolution:
+                         targets: PinholeGrids, poses: ArrayLike, pairs: ArrayLike,
+                         options: ProjectiveOptions, *, fixed: int = 0,
+                         pair_use: ArrayLike | None = None) -> MultiviewSolution:
     """Refine the poses (k, 4, 4) of k pinhole views together (Nishino & Ikeuchi's
     objective, :mod:`fowljax.core.multiview`) with projective pairs; returns
     :class:`fowljax.core.multiview.MultiviewSolution`.
 
     Sources: ``points`` (k, n, 3), unit ``normals`` (k, n, 3) in each view's sensor frame,
-    ``masks`` (k, n). Targets: each view's full grid (see :func:`projective_icp`).
-    ``pairs`` (P, 2) ordered (source, target) views, ``pair_use`` (P,) the ones to use
-    (default all; a mask keeps the shapes, so one compilation serves every pair list).
-    ``fixed``: the gauge view. Stops when the relative change of the weighted error is at
-    most ``tolerance`` or no view's points (within the data's RMS extent of its centre)
-    move by more than ``step_tolerance`` (data units) in a step.
-    ``max_iterations`` 0 only evaluates the residuals at ``poses``.
+    ``masks`` (k, n). Targets: each view's full grid (``targets``, see
+    :func:`projective_icp`). ``pairs`` (P, 2) ordered (source, target) views, ``pair_use``
+    (P,) the ones to use (default all; a mask keeps the shapes, so one compilation serves
+    every pair list). ``fixed``: the gauge view. ``options`` (:class:`ProjectiveOptions`):
+    stops when the relative change of the weighted error is at most ``tolerance`` or no
+    view's points (within the data's RMS extent of its centre) move by more than
+    ``step_tolerance`` in a step; ``max_iterations`` 0 only evaluates the residuals at
+    ``poses``.
     """
-    if robust_loss not in LOSSES:
-        raise ValueError(f"robust_loss must be one of {LOSSES}, got {robust_loss!r}")
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
     poses = jnp.asarray(poses, dtype)
     k = poses.shape[0]
-    shape = (int(shape[0]), int(shape[1]))
-    target = _targets(grids, grid_normals, grid_usable, intrinsics, poses, shape, dtype)
+    num = _numbers(options, dtype, fixed)
+    target, shape = _targets(targets, poses, dtype)
     pts = jnp.asarray(points, dtype)
     if pts.ndim != 3 or pts.shape[0] != k or pts.shape[2] != 3 or \
             jnp.shape(normals) != pts.shape or jnp.shape(masks) != pts.shape[:2]:
@@ -362,24 +401,18 @@ def multiview_projective(points: ArrayLike, normals: ArrayLike, masks: ArrayLike
     pairs = jnp.asarray(pairs, jnp.int32).reshape(-1, 2)
     if pairs.shape[0] == 0:
         raise ValueError("pairs is empty: no overlapping views to register")
-    if not 0 <= fixed < k or max_iterations < 0:
+    if not 0 <= fixed < k or options.max_iterations < 0:
         raise ValueError(f"fixed must be in 0..{k - 1} and max_iterations >= 0, got {fixed}, "
-                         f"{max_iterations}")
+                         f"{options.max_iterations}")
     m = jnp.asarray(masks, bool)
     world = jnp.einsum("kij,knj->kni", poses[:, :3, :3], pts) + poses[:, None, :3, 3]
     centre = jnp.sum(jnp.where(m[..., None], world, 0.0), axis=(0, 1)) / jnp.sum(m)
     extent = jnp.sqrt(jnp.sum(jnp.where(m, jnp.sum((world - centre) ** 2, -1), 0.0))
                       / jnp.sum(m))
     extent = jnp.where(extent > 0, extent, 1.0)
-    params = _MVParams(shape, int(window))
     use = jnp.ones(pairs.shape[0], bool) if pair_use is None else jnp.asarray(pair_use, bool)
     if use.shape != pairs.shape[:1]:
         raise ValueError(f"pair_use must be ({pairs.shape[0]},), got {use.shape}")
-    return _mv_run(pts, jnp.asarray(normals, dtype), m, target, poses, pairs, use, centre,
-                   extent,
-                   jnp.asarray(max_distance, dtype), jnp.asarray(tolerance, dtype),
-                   jnp.asarray(step_tolerance, dtype), jnp.asarray(robust_scale, dtype),
-                   jnp.asarray(normal_cos, dtype), jnp.int32(LOSSES.index(robust_loss)),
-                   jnp.int32(fixed),
-                   jnp.int32(max_iterations), params=params)
-
+    sources = (pts, jnp.asarray(normals, dtype), m)
+    return _mv_run(sources, target, poses, pairs, use, centre, extent, num,
+                   params=_MVParams(shape, int(options.window)))

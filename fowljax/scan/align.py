@@ -31,14 +31,16 @@ import logging
 import os
 import pathlib
 import time
+from typing import NamedTuple
 
 import jax
 import numpy as np
 
 from ..core.results import RESULTS
-from ..core.icp import icp, point_blocks
-from ..core.multiview import multiview_refine
-from ..core.projective import multiview_projective, projective_icp
+from ..core.icp import ICPOptions, ICPSearch, icp, point_blocks
+from ..core.multiview import ClosestTargets, multiview_refine
+from ..core.projective import (PinholeGrids, ProjectiveOptions, multiview_projective,
+                               projective_icp)
 from ..units import Units, detect_units, extent_of
 from ..errors import FowljaxError
 from ..io.rangefile import read_conf, read_range_image, write_conf
@@ -142,13 +144,26 @@ def _stack(blocks):
     return jax.tree.map(lambda *x: jax.numpy.stack(x), *blocks)
 
 
-def _multiview(prep, poses, pairs, *, max_distance, source_step, target_step, fixed,
-               iterations, tolerance, loss, scale, block):
-    sources = _stack_sources(prep, source_step, block)
-    targets, pts, nrm, use = _stack_targets(prep, target_step, block)
-    return multiview_refine(sources, targets, pts, nrm, use, poses, pairs,
-                            max_distance=max_distance, fixed=fixed, max_iterations=iterations,
-                            tolerance=tolerance, robust_loss=loss, robust_scale=scale)
+class _Refinement(NamedTuple):
+    """How :func:`_multiview` moves the poses: ``iterations`` (0: only the residuals at
+    the given poses), ``tolerance``, the robust ``loss`` and its ``scale`` (data units)."""
+
+    iterations: int = 0
+    tolerance: float = 1.0
+    loss: str = "none"
+    scale: float = 1.0
+
+
+def _multiview(prep, poses, pairs, *, max_distance, steps, block, fixed=0,
+               refinement=_Refinement()):
+    """:func:`multiview_refine` of the views' points at ``steps`` = (source, target) grid
+    steps."""
+    sources = _stack_sources(prep, steps[0], block)
+    targets = ClosestTargets(*_stack_targets(prep, steps[1], block))
+    r = refinement
+    return multiview_refine(sources, targets, poses, pairs, max_distance=max_distance,
+                            fixed=fixed, max_iterations=r.iterations, tolerance=r.tolerance,
+                            robust_loss=r.loss, robust_scale=r.scale)
 
 
 def overlapping_pairs(views: list[RangeImage], poses, *, max_distance: float,
@@ -161,8 +176,7 @@ def overlapping_pairs(views: list[RangeImage], poses, *, max_distance: float,
     allp = np.array([(i, j) for i in range(k) for j in range(k) if i != j], dtype=np.int32)
     prep = _Prepared(views) if prep is None else prep
     sol = _multiview(prep, np.asarray(poses), allp, max_distance=max_distance,
-                     source_step=source_step, target_step=target_step, fixed=0, iterations=0,
-                     tolerance=1.0, loss="none", scale=1.0, block=block)
+                     steps=(source_step, target_step), block=block)
     n = np.array([len(prep.source(i, source_step)) for i in range(k)])
     frac = np.zeros((k, k))
     frac[allp[:, 0], allp[:, 1]] = np.asarray(sol.pair_inliers) / np.maximum(n[allp[:, 0]], 1)
@@ -177,9 +191,7 @@ def pair_residuals(views: list[RangeImage], poses, pairs, *, max_distance: float
     points of view j within ``max_distance``, ``|(T_i p - T_j q) . R_j n_q|``."""
     prep = _Prepared(views)
     sol = _multiview(prep, np.asarray(poses), np.asarray(pairs, np.int32),
-                     max_distance=max_distance, source_step=source_step,
-                     target_step=target_step, fixed=0, iterations=0, tolerance=1.0,
-                     loss="none", scale=1.0, block=block)
+                     max_distance=max_distance, steps=(source_step, target_step), block=block)
     return np.asarray(sol.pair_residual)
 
 
@@ -206,9 +218,9 @@ def _pairwise(prep: _Prepared, poses: np.ndarray, *, fixed, schedule, mm, method
             n_tgt = sum(len(prep.target(j, t_step)[0]) for j in range(k))
             sb = point_blocks(src, **_block_shape(n_src, block))
             tb = point_blocks(tp, **_block_shape(n_tgt, block))
-            sol = icp(src, tp, target_normals=tn, target_usable=tu, max_distance=dist * mm,
-                      method=method, max_iterations=max_iterations, tolerance=tolerance,
-                      source_blocks=sb, target_blocks=tb, pad_to=n_tgt)
+            sol = icp(src, tp, ICPOptions(dist * mm, method, max_iterations, tolerance),
+                      target_normals=tn, target_usable=tu,
+                      search=ICPSearch(source_blocks=sb, target_blocks=tb, pad_to=n_tgt))
             if int(sol.result) in (RESULTS.nonfinite, RESULTS.degenerate_input):
                 raise AlignError(f"{prep.views[i].name or f'view {i}'}: pairwise ICP failed "
                                  f"at {dist:g} mm: {RESULTS(int(sol.result)).message}")
@@ -279,12 +291,11 @@ class _Grids:
         self.normals = nrm
         dtype = jax.numpy.float64 if jax.config.jax_enable_x64 else jax.numpy.float32
         # on the device once (the kernels would copy host arrays on every call)
-        self.grids = jax.numpy.asarray(np.stack([v.points.reshape(h * w, 3) for v in views]),
-                                       dtype)
-        self.grid_normals = jax.numpy.asarray(np.stack([n.reshape(h * w, 3) for n, _ in nrm]),
-                                              dtype)
-        self.usable = jax.numpy.asarray(np.stack([ok.reshape(h * w) for _, ok in nrm]))
-        self.intrinsics = np.asarray(intrinsics, dtype=np.float64)
+        usable = jax.numpy.asarray(np.stack([ok.reshape(h * w) for _, ok in nrm]))
+        self.targets = PinholeGrids(
+            jax.numpy.asarray(np.stack([v.points.reshape(h * w, 3) for v in views]), dtype),
+            jax.numpy.asarray(np.stack([n.reshape(h * w, 3) for n, _ in nrm]), dtype),
+            usable, np.asarray(intrinsics, dtype=np.float64), self.shape)
         self._cache = {}
 
     def sources(self, n: int):
@@ -306,26 +317,19 @@ class _Grids:
         k = len(self.views)
         return np.array([(i, j) for i in range(k) for j in range(k) if i != j], np.int32)
 
-    def multiview(self, poses, pair_use=None, *, max_distance, n, fixed=0, iterations=0,
-                  tolerance=1.0, loss="none", scale=1.0, normal_cos=0.5, window=1,
-                  step_tolerance=0.0):
-        """:func:`multiview_projective` over every ordered pair (``pair_use`` the ones
-        used)."""
+    def multiview(self, poses, options: ProjectiveOptions, pair_use=None, *, n, fixed=0):
+        """:func:`multiview_projective` of ``n`` source points a view over every ordered
+        pair (``pair_use`` the ones used)."""
         pts, nrm, mask = self.sources(n)
-        return multiview_projective(pts, nrm, mask, self.grids, self.grid_normals, self.usable,
-                                    self.intrinsics, poses, self.all_pairs(), self.shape,
-                                    max_distance=max_distance, fixed=fixed,
-                                    max_iterations=iterations, tolerance=tolerance,
-                                    robust_loss=loss, robust_scale=scale,
-                                    normal_cos=normal_cos, window=window, pair_use=pair_use,
-                                    step_tolerance=step_tolerance)
+        return multiview_projective(pts, nrm, mask, self.targets, poses, self.all_pairs(),
+                                    options, fixed=fixed, pair_use=pair_use)
 
-    def overlaps(self, poses, *, max_distance, n, normal_cos=0.5, window=1):
-        """(k, k) fraction of view i's source points with a projective partner in view j."""
+    def overlaps(self, poses, options: ProjectiveOptions, *, n):
+        """(k, k) fraction of view i's source points with a projective partner in view j
+        (pairs as ``options`` keeps them)."""
         k = len(self.views)
         allp = self.all_pairs()
-        sol = self.multiview(poses, max_distance=max_distance, n=n, normal_cos=normal_cos,
-                             window=window)
+        sol = self.multiview(poses, _evaluation(options, options.max_distance), n=n)
         count = self.sources(n)[2].sum(axis=1)
         frac = np.zeros((k, k))
         frac[allp[:, 0], allp[:, 1]] = np.asarray(sol.pair_inliers) / np.maximum(
@@ -333,17 +337,22 @@ class _Grids:
         return frac
 
 
-def _pairwise_projective(g: _Grids, poses, *, fixed, schedule, unit, max_iterations, tolerance,
-                         min_overlap, loss, scale, normal_cos, window, overlap_points,
-                         step_tolerance):
+def _evaluation(options: ProjectiveOptions, max_distance: float) -> ProjectiveOptions:
+    """``options`` that only evaluate the pairs within ``max_distance``: no step, no
+    robust weights."""
+    return options._replace(max_distance=max_distance, max_iterations=0, tolerance=1.0,
+                            step_tolerance=0.0, robust_loss="none", robust_scale=1.0)
+
+
+def _pairwise_projective(g: _Grids, poses, options: ProjectiveOptions, *, fixed, schedule,
+                         unit, min_overlap, overlap_points):
     k = len(g.views)
     poses = poses.copy()
     placed = [fixed]
     iters = np.zeros(k, np.int64)
     codes = np.zeros(k, np.int64)
     d0 = schedule[0][0]
-    frac = g.overlaps(poses, max_distance=d0 * unit, n=overlap_points, normal_cos=normal_cos,
-                      window=window)
+    frac = g.overlaps(poses, options._replace(max_distance=d0 * unit), n=overlap_points)
     while len(placed) < k:
         i = _next_view(frac, placed, min_overlap, g.views, d0)
         active = np.zeros(k, bool)
@@ -352,12 +361,8 @@ def _pairwise_projective(g: _Grids, poses, *, fixed, schedule, unit, max_iterati
             pts, nrm, mask = g.sources(n)
             world = _world(poses[i], pts[i])
             wn = nrm[i] @ poses[i][:3, :3].T
-            sol = projective_icp(world, wn, mask[i], g.grids, g.grid_normals, g.usable,
-                                 g.intrinsics, poses, g.shape, max_distance=dist * unit,
-                                 active=active, max_iterations=max_iterations,
-                                 tolerance=tolerance, step_tolerance=step_tolerance,
-                                 robust_loss=loss, robust_scale=scale,
-                                 normal_cos=normal_cos, window=window)
+            sol = projective_icp(world, wn, mask[i], g.targets, poses,
+                                 options._replace(max_distance=dist * unit), active=active)
             if int(sol.result) in (RESULTS.nonfinite, RESULTS.degenerate_input):
                 raise AlignError(f"{g.views[i].name or f'view {i}'}: pairwise ICP failed "
                                  f"at {dist:g} mm: {RESULTS(int(sol.result)).message}")
@@ -386,21 +391,21 @@ def _scan_diagonal(views, poses) -> float:
     return float(np.linalg.norm(np.ptp(pts, axis=0))) if len(pts) else 1.0
 
 
-def _align_projective(views, poses, settings, intrinsics, *, fixed, mm, schedule,
-                      multiview_schedule, min_overlap, residual_distance_mm, normal_cos,
-                      window, step_tolerance_mm):
+def _align_projective(views, poses, settings, intrinsics, *, fixed, mm):
     g = _Grids(views, intrinsics)
-    scale = settings.robust_scale_mm * mm
+    schedule, multiview_schedule = settings.projective_schedule, settings.projective_multiview
+    min_overlap = settings.min_overlap
     unit = _scan_diagonal(views, poses)  # the schedules' distances are fractions of it
+    options = ProjectiveOptions(
+        max_distance=schedule[0][0] * unit, max_iterations=settings.icp_max_iterations,
+        tolerance=settings.icp_tolerance, step_tolerance=settings.step_tolerance_mm * mm,
+        robust_loss=settings.robust_loss, robust_scale=settings.robust_scale_mm * mm,
+        normal_cos=settings.normal_cos, window=settings.window)
     pw, iters, codes, order = _pairwise_projective(
-        g, poses, fixed=fixed, schedule=schedule, unit=unit,
-        max_iterations=settings.icp_max_iterations, tolerance=settings.icp_tolerance,
-        min_overlap=min_overlap, loss=settings.robust_loss, scale=scale, normal_cos=normal_cos,
-        window=window, overlap_points=multiview_schedule[0][1],
-        step_tolerance=step_tolerance_mm * mm)
+        g, poses, options, fixed=fixed, schedule=schedule, unit=unit, min_overlap=min_overlap,
+        overlap_points=multiview_schedule[0][1])
     d_mv, n_mv = multiview_schedule[0]
-    frac = g.overlaps(pw, max_distance=d_mv * unit, n=n_mv, normal_cos=normal_cos,
-                      window=window)
+    frac = g.overlaps(pw, options._replace(max_distance=d_mv * unit), n=n_mv)
     allp = g.all_pairs()
     use = frac[allp[:, 0], allp[:, 1]] >= min_overlap
     pairs = allp[use]
@@ -409,11 +414,9 @@ def _align_projective(views, poses, settings, intrinsics, *, fixed, mm, schedule
         raise AlignError(f"views {[views[i].name or i for i in lonely]} overlap no other view")
     refined, it_total, result = pw, 0, RESULTS.successful
     for dist, n in multiview_schedule:
-        sol = g.multiview(refined, use, max_distance=dist * unit, n=n, fixed=fixed,
-                          iterations=settings.multiview_iterations,
-                          tolerance=settings.icp_tolerance, loss=settings.robust_loss,
-                          scale=scale, normal_cos=normal_cos, window=window,
-                          step_tolerance=step_tolerance_mm * mm)
+        sol = g.multiview(refined, options._replace(
+            max_distance=dist * unit, max_iterations=settings.multiview_iterations), use, n=n,
+            fixed=fixed)
         if int(sol.result) in (RESULTS.nonfinite, RESULTS.degenerate_input):
             raise AlignError(f"multi-view refinement failed: "
                              f"{RESULTS(int(sol.result)).message}")
@@ -422,8 +425,8 @@ def _align_projective(views, poses, settings, intrinsics, *, fixed, mm, schedule
         result = int(sol.result)
 
     def view_rms(p):
-        s = g.multiview(p, use, max_distance=residual_distance_mm * mm,
-                        n=multiview_schedule[-1][1], normal_cos=normal_cos, window=window)
+        s = g.multiview(p, _evaluation(options, settings.residual_distance_mm * mm), use,
+                        n=multiview_schedule[-1][1])
         return np.asarray(s.residual)
 
     refined, pw = _rigid(refined), _rigid(pw)
@@ -478,13 +481,7 @@ def align_views(views: list[RangeImage], poses, settings, *, fixed: int = 0,
             raise AlignError("projective association needs pinhole grids of one shape; some "
                              "view is not one (use association='closest')")
         if intrinsics is not None:
-            result = _align_projective(views, poses, settings, intrinsics, fixed=fixed, mm=mm,
-                                       schedule=settings.projective_schedule,
-                                       multiview_schedule=settings.projective_multiview,
-                                       min_overlap=settings.min_overlap,
-                                       residual_distance_mm=settings.residual_distance_mm,
-                                       normal_cos=settings.normal_cos, window=settings.window,
-                                       step_tolerance_mm=settings.step_tolerance_mm)
+            result = _align_projective(views, poses, settings, intrinsics, fixed=fixed, mm=mm)
             return dataclasses.replace(result, units=units)
     prep = _Prepared(views)
     block, min_overlap = settings.block, settings.min_overlap
@@ -498,12 +495,11 @@ def align_views(views: list[RangeImage], poses, settings, *, fixed: int = 0,
     lonely = sorted(set(range(k)) - set(pairs.ravel().tolist()))
     if lonely:
         raise AlignError(f"views {[views[i].name or i for i in lonely]} overlap no other view")
+    refinement = _Refinement(settings.multiview_iterations, settings.icp_tolerance,
+                             settings.robust_loss, settings.robust_scale_mm * mm)
     sol = _multiview(prep, pw, pairs, max_distance=distance,
-                     source_step=settings.multiview_source_step,
-                     target_step=settings.multiview_target_step,
-                     fixed=fixed, iterations=settings.multiview_iterations,
-                     tolerance=settings.icp_tolerance, loss=settings.robust_loss,
-                     scale=settings.robust_scale_mm * mm, block=block)
+                     steps=(settings.multiview_source_step, settings.multiview_target_step),
+                     block=block, fixed=fixed, refinement=refinement)
     refined = np.asarray(sol.poses)
     _log.debug("multiview: %d pairs, %d iterations, result %d", len(pairs),
                int(sol.iterations), int(sol.result))
@@ -512,8 +508,7 @@ def align_views(views: list[RangeImage], poses, settings, *, fixed: int = 0,
 
     def view_rms(p):
         s = _multiview(prep, p, pairs, max_distance=settings.residual_distance_mm * mm,
-                       source_step=2, target_step=1, fixed=fixed, iterations=0, tolerance=1.0,
-                       loss="none", scale=1.0, block=block)
+                       steps=(2, 1), block=block, fixed=fixed)
         return np.asarray(s.residual)
 
     refined, pw = _rigid(refined), _rigid(pw)
