@@ -10,7 +10,8 @@ from helpers import numpy_reference, random_rotation, surface_distances
 from fowljax.config import load_settings
 from fowljax.core.results import RESULTS
 from fowljax.core.closest import BOUNDED_CHUNK, spatial_order
-from fowljax.core.deform import DeformParams, deform, surface_model
+from fowljax.core.deform import (External, Internal, Reverse, Search, Shape, Stop, deform,
+                                 fit_forces, surface_model)
 from fowljax.core.dome import simplex_mesh
 from fowljax.core.frame import canonical_frame, canonical_order, to_frame
 from fowljax.io import load_mesh
@@ -19,15 +20,19 @@ SAI = load_settings().sai
 DOME = simplex_mesh(4)
 
 
-def _fit(vertices, triangles, *, spring=True, max_steps=1000, **kw):
+STATIC = ("forces", "damping", "stop", "search")
+
+
+def _fit(vertices, triangles, *, spring=True, max_steps=1000, search="fast",
+         closest_point="vertex"):
     """A fit of ``max_steps`` steps by the thesis's stop rule alone (no stall rule)."""
     model, overflow = surface_model(vertices, triangles, rings=SAI.near_rings)
     assert not overflow
-    params = DeformParams.from_settings(SAI, spring=spring)._replace(stall_tolerance=0.0)
-    run = jax.jit(deform, static_argnames=("max_steps", "search", "full_search_every",
-                                           "closest_point"))
-    return run(model, jnp.asarray(DOME.sphere), jnp.asarray(DOME.neighbours), params,
-               max_steps=max_steps, **kw)
+    run = jax.jit(deform, static_argnames=STATIC)
+    return run(model, jnp.asarray(DOME.sphere), jnp.asarray(DOME.neighbours),
+               fit_forces(SAI, spring=spring), damping=SAI.damping,
+               stop=Stop(max_steps, SAI.stop_error),
+               search=Search(search, SAI.full_search_every, closest_point))
 
 
 @pytest.fixture(scope="module")
@@ -146,11 +151,14 @@ def test_regularisation_phase_makes_the_fit_locally_regular_on_the_surface(max_h
 
     dome = simplex_mesh(3)
     model, _ = surface_model(max_head.vertices, max_head.triangles, rings=SAI.near_rings)
-    params = DeformParams.from_settings(SAI)
-    fit = jax.jit(deform, static_argnames=("max_steps",))(
-        model, jnp.asarray(dome.sphere), jnp.asarray(dome.neighbours), params, max_steps=400)
-    reg = jax.jit(regularise, static_argnames=("steps",))(
-        model, fit.canonical, jnp.asarray(dome.neighbours), params, steps=300)
+    stop = Stop(400, SAI.stop_error, SAI.stall_tolerance)
+    fit = jax.jit(deform, static_argnames=STATIC)(
+        model, jnp.asarray(dome.sphere), jnp.asarray(dome.neighbours), fit_forces(SAI),
+        damping=SAI.damping, stop=stop)
+    reg = jax.jit(regularise, static_argnames=("forces", "damping", "steps"))(
+        model, fit.canonical, jnp.asarray(dome.neighbours),
+        (External(SAI.alpha, SAI.distance_threshold), Internal(0.5)), damping=SAI.damping,
+        steps=300)
     assert int(reg.steps) == 300 and int(reg.result) == RESULTS.max_steps_reached
     before = numpy_metric_deviation(np.asarray(fit.positions), dome.neighbours)
     after = numpy_metric_deviation(np.asarray(reg.positions), dome.neighbours)
@@ -210,13 +218,15 @@ def test_shape_constraint_leaves_no_needle_node():
     skull = phantom_skull(shape, spec.voxel_size_mm)
     dome = simplex_mesh(3)
     model, _ = surface_model(skull.vertices, skull.triangles, rings=SAI.near_rings)
-    params = DeformParams.from_settings(SAI)
     nb = jnp.asarray(dome.neighbours)
-    fit = jax.jit(deform, static_argnames=("max_steps",))(
-        model, jnp.asarray(dome.sphere), nb, params, max_steps=1000)
-    run = jax.jit(regularise, static_argnames=("steps", "shape_weight"))
-    plain = run(model, fit.canonical, nb, params, steps=600)
-    shaped = run(model, fit.canonical, nb, params, steps=600, shape_weight=0.3)
+    fit = jax.jit(deform, static_argnames=STATIC)(
+        model, jnp.asarray(dome.sphere), nb, fit_forces(SAI), damping=SAI.damping,
+        stop=Stop(1000, SAI.stop_error, SAI.stall_tolerance))
+    run = jax.jit(regularise, static_argnames=("forces", "damping", "steps"))
+    metric = (External(SAI.alpha, SAI.distance_threshold), Internal(0.5))
+    plain = run(model, fit.canonical, nb, metric, damping=SAI.damping, steps=600)
+    shaped = run(model, fit.canonical, nb, (*metric, Shape(0.3)), damping=SAI.damping,
+                 steps=600)
 
     def needles(sol):
         node = simplex_angles(sol.positions, nb)
@@ -273,12 +283,13 @@ def test_reverse_force_has_finite_derivatives():
     dome = simplex_mesh(2)
     v, f = _sphere_with_spike()
     model, _ = surface_model(v, f, rings=1)
-    params = DeformParams.from_settings(SAI)._replace(reverse_weight=1.0)
+    forces = (*fit_forces(SAI), Reverse(SAI.alpha, 256))
 
     def positions(points):
         return deform(model._replace(points=points), jnp.asarray(dome.sphere),
-                      jnp.asarray(dome.neighbours), params, max_steps=20, full_search_every=10,
-                      reverse_samples=256).positions
+                      jnp.asarray(dome.neighbours), forces, damping=SAI.damping,
+                      stop=Stop(20, SAI.stop_error, SAI.stall_tolerance),
+                      search=Search(full_search_every=10)).positions
 
     points = jnp.asarray(model.points)
     value, tangent = jax.jit(lambda x, t: jax.jvp(positions, (x,), (t,)))(
@@ -307,10 +318,11 @@ def test_reverse_force_reaches_the_bunny_s_ears(bunny):
 
     plain = _fit(bunny.vertices, bunny.triangles)
     model, _ = surface_model(bunny.vertices, bunny.triangles, rings=SAI.near_rings)
-    params = DeformParams.from_settings(SAI)._replace(reverse_weight=1.0, stall_tolerance=0.0)
-    run = jax.jit(deform, static_argnames=("max_steps", "reverse_samples"))
-    rev = run(model, jnp.asarray(DOME.sphere), jnp.asarray(DOME.neighbours), params,
-              max_steps=1000, reverse_samples=8192)
+    external, internal, *spring = fit_forces(SAI)
+    forces = (external, internal, Reverse(SAI.alpha, 8192), *spring)
+    run = jax.jit(deform, static_argnames=STATIC)
+    rev = run(model, jnp.asarray(DOME.sphere), jnp.asarray(DOME.neighbours), forces,
+              damping=SAI.damping, stop=Stop(1000, SAI.stop_error))
     tri = cell_triangles(DOME.cells)
     c0, c1 = (fit_coverage(np.asarray(s.positions), tri, bunny.vertices, bunny.triangles,
                            n_samples=20000) for s in (plain, rev))

@@ -15,7 +15,7 @@ from helpers import surface_distances
 from fowljax.cli import main
 from fowljax.config import load_settings
 from fowljax.core.results import RESULTS
-from fowljax.core.deform import DeformParams, deform, stack_models
+from fowljax.core.deform import Stop, deform, fit_forces, stack_models
 from fowljax.core.dome import simplex_mesh
 from fowljax.io import load_mesh
 from fowljax.io.saifile import SaiFileError, load_sai
@@ -97,9 +97,10 @@ def test_a_nan_in_one_specimen_of_a_batch_stays_in_that_specimen(finches):
     points[1] = np.nan  # poison the second model after the host checks
     batch = batch._replace(points=points)
     dome = simplex_mesh(2)
-    params = DeformParams.from_settings(FAST)
+    forces = fit_forces(FAST)
     run = jax.jit(jax.vmap(lambda m: deform(
-        m, jnp.asarray(dome.sphere), jnp.asarray(dome.neighbours), params, max_steps=50)))
+        m, jnp.asarray(dome.sphere), jnp.asarray(dome.neighbours), forces,
+        damping=FAST.damping, stop=Stop(50, FAST.stop_error, FAST.stall_tolerance))))
     sol = run(batch)
     assert [RESULTS(int(r)) for r in sol.result] == [
         RESULTS.max_steps_reached, RESULTS.nonfinite, RESULTS.max_steps_reached]

@@ -6,15 +6,17 @@ Every node moves by the damped Euler scheme of eq. 4.7,
 
 from a sphere that shares the model's barycentre and encloses it, until the mean distance of
 the nodes to their closest model points (eq. 4.8, divided by the node count) falls below
-``stop_error`` or ``max_steps`` is reached. Closest points come from an exact search or from
-the thesis's fast neighbourhood search (4.7.2) with an exact search every
-``full_search_every`` steps; beyond the thesis they can be the closest points on the
-model's triangles rather than its vertices.
+the :class:`Stop` rule's ``error`` or its ``max_steps`` is reached. The weighted forces are
+terms that :func:`deform` sums (:class:`External`, :class:`Internal`, :class:`Spring`, and
+beyond the thesis :class:`Shape` and :class:`Reverse`). Closest points come from an exact
+search or from the thesis's fast neighbourhood search (4.7.2) with an exact search every
+``full_search_every`` steps (:class:`Search`); beyond the thesis they can be the closest
+points on the model's triangles rather than its vertices.
 
 Beyond the thesis, F_ext can also have a reverse, model -> mesh part (:func:`reverse_force`):
 F_ext pulls each node to its closest model point, so a thin protrusion that no node is
-closest to (a beak tip) is never reached; with ``reverse_samples`` model vertices each pulling
-its nearest node, it is.
+closest to (a beak tip) is never reached; with a :class:`Reverse` term's model samples each
+pulling its nearest node, it is.
 
 Everything runs in the model's canonical frame (:mod:`fowljax.core.frame`: centred on its
 surface's centroid, turned to its principal axes, in units of its bounding-box diagonal in
@@ -45,43 +47,147 @@ from .forces import (external_magnitude, internal_force, reverse_pull, shape_mag
                      spring_force)
 from .simplex import simplex_node_vec
 
-__all__ = ["DeformParams", "SurfaceModel", "DeformSolution", "surface_model", "stack_models",
-           "deform", "regularise", "reverse_force", "reverse_samples_of", "node_near_sets"]
+__all__ = ["Geometry", "External", "Internal", "Spring", "Shape", "Reverse", "Stop", "Search",
+           "fit_forces", "regularise_forces", "SurfaceModel", "DeformSolution", "surface_model",
+           "stack_models", "deform", "regularise", "reverse_force", "reverse_samples_of",
+           "node_near_sets"]
 
 
-class DeformParams(NamedTuple):
-    """Coefficients of eq. 4.7 / 4.13 (lengths in units of the model's diagonal).
-    ``spring_normal``: 1 applies eq. 4.12 as it stands; 0 keeps only the spring force's
-    component tangent to the surface (beyond the thesis). ``reverse_weight``: weight of the
-    reverse external force (beyond the thesis; :func:`deform`'s ``reverse_samples``), 0
-    off; ``reverse_outward``: 1 lets only model points outside the mesh pull, 0 all;
-    ``reverse_threshold``: its D in G (1: no decay within the unit diagonal).
-    ``stall_tolerance`` (beyond the thesis; 0 off): the fit has also converged when the mean
-    error of eq. 4.8 fell by less than this fraction over the last epoch (the
-    ``full_search_every`` steps between two exact searches)."""
+class Geometry(NamedTuple):
+    """What a force term reads at a step, every node at once (coordinate rows): ``p`` (3, n)
+    positions, ``pos`` the same as :class:`Vec3`, ``neighbours`` the three neighbours'
+    positions, ``lengths`` (3, n) the edge lengths to them, ``node`` the
+    :class:`~fowljax.core.simplex.SimplexNode` geometry, ``closest`` the closest model
+    points, ``phi`` (n,) the simplex angles (filled when a term asks, ``angles``),
+    ``neighbour_index`` the three neighbour index arrays, ``owner`` and ``samples`` the
+    reverse force's model samples and their nearest nodes."""
 
-    alpha: float
-    beta: float
-    gamma: float
-    damping: float
-    spring_constant: float
-    distance_threshold: float
-    stop_error: float
-    spring_normal: float
-    reverse_weight: float = 0.0
-    reverse_outward: float = 1.0
-    reverse_threshold: float = 1.0
+    p: Array
+    pos: Vec3
+    neighbours: list
+    lengths: Array
+    node: object
+    closest: Vec3
+    phi: Array
+    neighbour_index: list
+    owner: Array
+    samples: Array | None
+
+
+class External(NamedTuple):
+    """Eq. 4.3-4.4: alpha F_ext along the normal, D = ``threshold`` (diagonal units)."""
+
+    weight: float
+    threshold: float
+
+    def __call__(self, g: Geometry):
+        return self.weight * external_magnitude(g.pos, g.closest, g.node.normal,
+                                                self.threshold), None
+
+
+class Internal(NamedTuple):
+    """Eq. 4.5: beta F_int = beta (G - Q), in the plane of the neighbours."""
+
+    weight: float
+
+    def __call__(self, g: Geometry):
+        return None, internal_force(g.node.foot, g.node.barycentre) * self.weight
+
+
+class Spring(NamedTuple):
+    """Eq. 4.13's gamma F_spring (eq. 4.12, k_s = ``stiffness``, L the mesh's mean edge).
+    ``normal`` 1 applies it as printed; 0 keeps only its part tangent to the surface
+    (beyond the thesis), so it evens the edges out without pulling against F_ext."""
+
+    weight: float
+    stiffness: float
+    normal: float = 1.0
+
+    def __call__(self, g: Geometry):
+        f = spring_force(g.pos, *g.neighbours, jnp.mean(g.lengths), self.stiffness)
+        along = None
+        if self.normal != 1:
+            normal_part = dot3(f, g.node.normal)
+            along = self.weight * self.normal * normal_part
+            f = f - g.node.normal * normal_part
+        return along, f * self.weight
+
+
+class Shape(NamedTuple):
+    """Beyond the thesis: Delingette's shape constraint at ``weight``
+    (:func:`~fowljax.core.forces.shape_force` toward the mean of the neighbours' simplex
+    angles; the regularisation phase)."""
+
+    weight: float
+    angles = True  # reads Geometry.phi
+
+    def __call__(self, g: Geometry):
+        mean_phi = sum(jnp.take(g.phi, j, mode="clip") for j in g.neighbour_index) / 3.0
+        return self.weight * shape_magnitude(g.node, mean_phi), None
+
+
+class Reverse(NamedTuple):
+    """Beyond the thesis: the reverse external force (:func:`reverse_force`) from
+    ``samples`` model vertices (:func:`reverse_samples_of`), at ``weight``; their nearest
+    nodes come from an exact search at every full search and, between, from a search of
+    each previous nearest node's near set (:func:`node_near_sets`)."""
+
+    weight: float
+    samples: int
+    threshold: float = 1.0
+    outward: float = 1.0
+
+    def __call__(self, g: Geometry):
+        return None, Vec3.of(self.weight * reverse_force(
+            g.p, g.node.normal.stack(), g.samples, g.owner, self.threshold, self.outward))
+
+
+class Stop(NamedTuple):
+    """When :func:`deform` stops: after ``max_steps``; when the mean node-to-model distance
+    (eq. 4.8 over the node count) is below ``error``; beyond the thesis (0 off), when an
+    epoch (the ``full_search_every`` steps between two exact searches) lowered that mean by
+    less than the fraction ``stall_tolerance``."""
+
+    max_steps: int = 1000
+    error: float = 0.0
     stall_tolerance: float = 0.0
 
-    @classmethod
-    def from_settings(cls, sai, *, spring: bool = True) -> "DeformParams":
-        """From :class:`fowljax.config.SaiSettings`; ``spring=False`` sets gamma to 0 (the
-        conventional method)."""
-        return cls(alpha=sai.alpha, beta=sai.beta, gamma=sai.gamma if spring else 0.0,
-                   damping=sai.damping, spring_constant=sai.spring_constant,
-                   distance_threshold=sai.distance_threshold, stop_error=sai.stop_error,
-                   spring_normal=0.0 if sai.spring_tangential else 1.0,
-                   reverse_weight=sai.reverse_weight, stall_tolerance=sai.stall_tolerance)
+
+class Search(NamedTuple):
+    """How closest model points are found: ``search`` ``"exact"`` (every step, the
+    thesis's conventional method) or ``"fast"`` (4.7.2, with an exact search every
+    ``full_search_every`` steps); ``closest_point`` ``"vertex"`` (the thesis) or
+    ``"triangle"``."""
+
+    search: str = "fast"
+    full_search_every: int = 100
+    closest_point: str = "vertex"
+
+
+def fit_forces(sai, *, spring: bool = True) -> tuple:
+    """The fit's force terms (eq. 4.6 / 4.13) from :class:`fowljax.config.SaiSettings`:
+    External, Internal, the Reverse force where ``reverse_samples`` and ``reverse_weight``
+    are positive, and Spring unless ``spring`` is False or gamma is 0 (the conventional
+    method)."""
+    terms = [External(sai.alpha, sai.distance_threshold), Internal(sai.beta)]
+    if sai.reverse_samples > 0 and sai.reverse_weight > 0:
+        terms.append(Reverse(sai.alpha * sai.reverse_weight, int(sai.reverse_samples)))
+    if spring and sai.gamma > 0:
+        terms.append(Spring(sai.gamma, sai.spring_constant,
+                            0.0 if sai.spring_tangential else 1.0))
+    return tuple(terms)
+
+
+def regularise_forces(sai, *, beta: float | None = None) -> tuple:
+    """The regularisation phase's terms (:func:`regularise`): the fit's External (and
+    Reverse) force, Internal at ``beta`` (default ``regularise_beta``), no Spring, and the
+    Shape constraint at ``regularise_shape`` where positive."""
+    beta = sai.regularise_beta if beta is None else beta
+    terms = [Internal(beta) if isinstance(t, Internal) else t
+             for t in fit_forces(sai, spring=False)]
+    if sai.regularise_shape > 0:
+        terms.append(Shape(sai.regularise_shape))
+    return tuple(terms)
 
 
 class SurfaceModel(NamedTuple):
@@ -280,11 +386,6 @@ def reverse_force(p: Float[Array, "3 n"], normal: Float[Array, "3 n"],
     return total[:3] / jnp.maximum(total[3], 1.0)
 
 
-def _is_constant(x, value) -> bool:
-    """Whether the coefficient ``x`` is the compile-time constant ``value`` (not traced)."""
-    return isinstance(x, (int, float)) and x == value
-
-
 def _where_active(active, fn, *args):
     """``fn(*args)`` if ``active``, else zeros of its shapes (``lax.cond``): a finished
     specimen's steps cost nothing, and on XLA's CPU backend a cond's result is stored before
@@ -297,29 +398,25 @@ def _where_active(active, fn, *args):
 
 
 def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Array, "n 3"],
-           params: DeformParams, *, max_steps: int = 1000, search: str = "fast",
-           full_search_every: int = 100, closest_point: str = "vertex",
-           initial: Float[Array, "n 3"] | None = None,
-           reverse_samples: int = 0, shape_weight: float = 0.0) -> DeformSolution:
+           forces: tuple, *, damping: float, stop: Stop = Stop(), search: Search = Search(),
+           initial: Float[Array, "n 3"] | None = None) -> DeformSolution:
     """Fit the 2-simplex mesh (unit ``sphere`` positions, ``neighbours``) onto one ``model``
-    by eq. 4.7 (see the module docstring). ``search`` is ``"exact"`` (a full nearest-vertex
-    search every step, the thesis's conventional method) or ``"fast"`` (4.7.2);
-    ``closest_point`` is ``"vertex"`` (the thesis) or ``"triangle"``. ``initial`` (n, 3,
-    the model's canonical frame, as :attr:`DeformSolution.canonical`): start from these
-    positions (at rest) instead of the enclosing sphere.
-    ``reverse_samples`` > 0 adds ``params.reverse_weight`` times :func:`reverse_force`
-    from that many model vertices (:func:`reverse_samples_of`) to F_ext; their nearest
-    nodes come from an exact search at every full search and, between, from a search of
-    each previous nearest node's near set (:func:`node_near_sets`); ``search="exact"``
-    searches exactly every step. ``shape_weight`` > 0 adds that times
-    :func:`~fowljax.core.forces.shape_force` toward the mean of the neighbours' simplex
-    angles (beyond the thesis; used by :func:`regularise`).
+    by eq. 4.7 (see the module docstring), k = ``damping``, the force the sum of the terms
+    ``forces`` (:class:`External`, :class:`Internal`, :class:`Spring`, :class:`Shape`,
+    :class:`Reverse`, or any callable of a :class:`Geometry` returning its parts along the
+    normal and across; :func:`fit_forces` gives the fit's), until ``stop`` (:class:`Stop`),
+    closest points as ``search`` says (:class:`Search`; ``"exact"`` also searches the
+    Reverse force's nodes exactly every step). ``initial`` (n, 3, the model's canonical
+    frame, as :attr:`DeformSolution.canonical`): start from these positions (at rest)
+    instead of the enclosing sphere. The terms are compile-time constants (hashable).
 
     Inside the loop positions are (3, n), coordinates first, and the per-node kernels run on
     their coordinate rows (:class:`~fowljax.core._vec.Vec3`), so every update is one
     elementwise pass over the nodes. The edge statistics come from the node-to-neighbour
     distances: each edge appears twice among them, so their mean and variance are the
     edges'."""
+    max_steps = int(stop.max_steps)
+    search, full_search_every, closest_point = search
     if search not in ("exact", "fast") or closest_point not in ("vertex", "triangle"):
         raise ValueError(f"unknown search {search!r} or closest_point {closest_point!r}")
     points, mask = model.points, model.mask
@@ -332,6 +429,9 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
     n_nodes = sphere.shape[0]
     nb = [neighbours[:, j] for j in range(3)]
     zeros = jnp.zeros(max_steps, points.dtype)
+    reverse = [t for t in forces if isinstance(t, Reverse)]
+    reverse_samples = reverse[0].samples if reverse else 0
+    angles = any(getattr(t, "angles", False) for t in forces)
     n_rev = max(int(reverse_samples), 1)
     samples = reverse_samples_of(model, n_rev) if reverse_samples else None
     node_near = node_near_sets(neighbours) if reverse_samples else None
@@ -348,7 +448,7 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
                   jnp.asarray(0), jnp.asarray(False),
                   jnp.asarray(int(RESULTS.max_steps_reached)), jnp.asarray(jnp.inf, points.dtype),
                   zeros, zeros, zeros, zeros)
-    a, b, c, k = params.alpha, params.beta, params.gamma, params.damping
+    k = damping
 
     def neighbours_of(pos: Vec3) -> list[Vec3]:
         return [Vec3(*(jnp.take(x, j, mode="clip") for x in pos)) for j in nb]
@@ -359,29 +459,22 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
 
     def node_terms(p, m, owner, phi):
         """Each node's force as seven rows (its part along the normal N, N, and the rest of
-        it) and its three edge lengths: (7, n), (3, n)."""
+        it) and its three edge lengths: (7, n), (3, n). The terms' parts are summed in
+        their order."""
         pos = Vec3.of(p)
         q = neighbours_of(pos)
         lengths = jnp.stack([norm3(x - pos) for x in q])
         node = simplex_node_vec(pos, *q)
-        along = a * external_magnitude(pos, Vec3.of(m), node.normal, params.distance_threshold)
-        across = b * internal_force(node.foot, node.barycentre)
-        if reverse_samples:
-            across = across + Vec3.of(a * params.reverse_weight * reverse_force(
-                p, node.normal.stack(), samples, owner, params.reverse_threshold,
-                params.reverse_outward))
-        if not _is_constant(c, 0):  # the regularisation phase
-            f_spring = spring_force(pos, *q, jnp.mean(lengths), params.spring_constant)
-            # Beyond the thesis: keep only the tangential part (spring_normal = 0), so the
-            # spring force evens the edges out along the surface without pulling against F_ext.
-            if not _is_constant(params.spring_normal, 1):
-                normal_part = dot3(f_spring, node.normal)
-                along = along + c * params.spring_normal * normal_part
-                f_spring = f_spring - node.normal * normal_part
-            across = across + f_spring * c
-        if shape_weight:
-            mean_phi = sum(jnp.take(phi, j, mode="clip") for j in nb) / 3.0
-            along = along + shape_weight * shape_magnitude(node, mean_phi)
+        g = Geometry(p, pos, q, lengths, node, Vec3.of(m), phi, nb, owner, samples)
+        along, across = None, None
+        for term in forces:
+            a, c = term(g)
+            if a is not None:
+                along = a if along is None else along + a
+            if c is not None:
+                across = c if across is None else across + c
+        along = jnp.zeros_like(node.t) if along is None else along
+        across = Vec3(*(jnp.zeros_like(node.t),) * 3) if across is None else across
         return jnp.stack([along, *node.normal, *across]), lengths
 
     def step(s: _State, nearest, owner) -> _State:
@@ -390,14 +483,14 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
         d = s.p - m
         dist = jnp.sqrt(jnp.sum(d * d, axis=0))  # NaN stays NaN (norm3 would hide it)
         err_sum, err_mean = jnp.sum(dist), jnp.mean(dist)
-        phi = (_where_active(active, node_angles, s.p) if shape_weight
+        phi = (_where_active(active, node_angles, s.p) if angles
                else jnp.zeros(n_nodes, s.p.dtype))
         rows, lengths = _where_active(active, node_terms, s.p, m, owner, phi)
         rest = jnp.mean(lengths)
         force = rows[1:4] * rows[0] + rows[4:]
         p_new = s.p + (1.0 - k) * (s.p - s.p_prev) + force
         finite = jnp.all(jnp.isfinite(p_new)) & jnp.isfinite(err_mean)
-        converged = finite & (err_mean < params.stop_error)
+        converged = finite & (err_mean < stop.error)
         i = jnp.minimum(s.step, max_steps - 1)
         moved = ~converged & finite
         new = _State(
@@ -437,8 +530,8 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
         # The stall rule: converged when the epoch lowered the error by less than the
         # tolerance (relative); no test in the first epoch (its start error is inf).
         last = s.error_mean[jnp.maximum(s.step - 1, 0)]
-        stalled = (~s.done & (params.stall_tolerance > 0) & jnp.isfinite(s.epoch_error)
-                   & (s.epoch_error - last <= params.stall_tolerance * s.epoch_error))
+        stalled = (~s.done & (stop.stall_tolerance > 0) & jnp.isfinite(s.epoch_error)
+                   & (s.epoch_error - last <= stop.stall_tolerance * s.epoch_error))
         s = s._replace(done=s.done | stalled, epoch_error=last,
                        result=jnp.where(stalled, int(RESULTS.successful), s.result))
         # The full search that opens the next epoch (and gives the final closest points):
@@ -458,13 +551,12 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
 
 
 def regularise(model: SurfaceModel, positions: Float[Array, "n 3"],
-               neighbours: Int[Array, "n 3"], params: DeformParams, *, steps: int = 500,
-               beta: float = 0.5, search: str = "fast", full_search_every: int = 100,
-               closest_point: str = "vertex", reverse_samples: int = 0,
-               shape_weight: float = 0.0) -> DeformSolution:
+               neighbours: Int[Array, "n 3"], forces: tuple, *, damping: float, steps: int,
+               search: Search = Search()) -> DeformSolution:
     """A final regularisation phase after a fit (beyond the thesis): ``steps`` steps of eq.
     4.7 from the fitted ``positions`` (the canonical frame, :attr:`DeformSolution.canonical`)
-    with the spring force off (gamma = 0), the internal force at ``beta`` and no stop rule.
+    with the terms ``forces`` (:func:`regularise_forces`: the spring force off, the
+    internal force at ``regularise_beta``, the shape constraint) and no stop rule.
 
     F_int = G - Q (eq. 4.5) lies in the plane of a node's neighbours and F_ext (eq. 4.3) along
     its normal, so the nodes slide along the surface toward local regularity (metric
@@ -472,15 +564,10 @@ def regularise(model: SurfaceModel, positions: Float[Array, "n 3"],
     (SPEC 3.5): only then do the simplex angles alone determine the shape. The spring force
     evens the edge lengths instead, a different regularity that the angles do not encode.
     The result is ``max_steps_reached`` (or ``nonfinite``) by construction; the histories are
-    those of the phase. ``reverse_samples``: as in :func:`deform` (the reverse force keeps
-    the nodes on protrusions while the internal force evens them out). ``shape_weight``:
-    Delingette's shape constraint (:func:`~fowljax.core.forces.shape_force` toward the mean
-    of the neighbours' simplex angles) at that weight: without it a few nodes stay as
-    needles far off their neighbours' plane (|t| / r up to 2.8 on the cohort skulls), which
-    no inverse mapping rebuilds; with 0.3 over 1000 steps at beta 1.0 (or 2000 at 0.5),
-    level-4 reconstructions within 0.5 % of the diagonal (experiments/README.md)."""
-    reg = params._replace(beta=beta, gamma=0.0, stop_error=0.0, stall_tolerance=0.0)
-    return deform(model, jnp.zeros_like(positions), neighbours, reg, max_steps=steps,
-                  search=search, full_search_every=full_search_every,
-                  closest_point=closest_point, initial=positions,
-                  reverse_samples=reverse_samples, shape_weight=shape_weight)
+    those of the phase. A Reverse term keeps the nodes on protrusions while the internal
+    force evens them out. Without the Shape constraint a few nodes stay as needles far off
+    their neighbours' plane (|t| / r up to 2.8 on the cohort skulls), which no inverse
+    mapping rebuilds; with 0.3 over 1000 steps at beta 1.0 (or 2000 at 0.5), level-4
+    reconstructions within 0.5 % of the diagonal (experiments/README.md)."""
+    return deform(model, jnp.zeros_like(positions), neighbours, forces, damping=damping,
+                  stop=Stop(max_steps=steps), search=search, initial=positions)

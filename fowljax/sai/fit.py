@@ -33,7 +33,8 @@ import numpy as np
 from .. import executables
 from ..config import SaiSettings
 from ..core.results import RESULTS
-from ..core.deform import DeformParams, deform, regularise, stack_models
+from ..core.deform import (Reverse, Search, Stop, deform, fit_forces, regularise,
+                           regularise_forces, stack_models)
 from ..core.dome import cell_triangles, simplex_mesh
 from ..core.frame import Frame, canonical_frame, from_frame, mirror_nodes, proper_frame
 from ..core.simplex import simplex_angles
@@ -143,22 +144,18 @@ def _specimen_map(fn, chunk: int, n_devices: int = 1):
 # they change): XLA folds them, e.g. eq. 4.12's normal part at spring_normal = 1, which as
 # a traced value cost a third of a step (docs/BENCHMARKS.md).
 @functools.lru_cache(maxsize=16)
-def _batched_regularise(params, steps, beta, search, full_search_every, closest_point,
-                        reverse_samples=0, chunk=0, n_devices=1, shape_weight=0.0):
+def _batched_regularise(forces, damping, steps, search, chunk=0, n_devices=1):
     return _specimen_map(lambda model, positions, nb: regularise(
-        model, positions, nb, params, steps=steps, beta=beta, search=search,
-        full_search_every=full_search_every, closest_point=closest_point,
-        reverse_samples=reverse_samples, shape_weight=shape_weight), chunk, n_devices)
+        model, positions, nb, forces, damping=damping, steps=steps, search=search),
+        chunk, n_devices)
 
 
 @functools.lru_cache(maxsize=16)
-def _batched_deform(params, max_steps, search, full_search_every, closest_point,
-                    reverse_samples=0, chunk=0, n_devices=1):
+def _batched_deform(forces, damping, stop, search, chunk=0, n_devices=1):
     """The batched fit; the sphere is passed per specimen (broadcast by the caller)."""
     return _specimen_map(lambda model, sphere, nb: deform(
-        model, sphere, nb, params, max_steps=max_steps, search=search,
-        full_search_every=full_search_every, closest_point=closest_point,
-        reverse_samples=reverse_samples), chunk, n_devices)
+        model, sphere, nb, forces, damping=damping, stop=stop, search=search), chunk,
+        n_devices)
 
 
 def _device_mesh(n_devices: int) -> jax.sharding.Mesh:
@@ -219,17 +216,11 @@ def _not_run(name: str, level: int, record: dict) -> SaiFit:
                   edge_cv=empty, seconds=0.0, params=record)
 
 
-def _reverse_samples(settings: SaiSettings, params: DeformParams) -> int:
-    """Model vertices the reverse external force samples (0: off, also at zero weight)."""
-    n = settings.reverse_samples
-    if n < 0:
-        raise ValueError(f"reverse_samples must be >= 0, got {n}")
-    return n if params.reverse_weight > 0 else 0
-
-
 def _fit_batch(specimens, settings: SaiSettings, dome, search: str, spring: bool,
                record: dict, reg: tuple[int, float]) -> list[SaiFit]:
-    params = DeformParams.from_settings(settings, spring=spring)
+    if settings.reverse_samples < 0:
+        raise ValueError(f"reverse_samples must be >= 0, got {settings.reverse_samples}")
+    forces = fit_forces(settings, spring=spring)
     meshes = [(m.vertices, m.triangles) for _, m in specimens]
     with ThreadPoolExecutor(os.cpu_count() or 1) as pool:  # NumPy releases the GIL
         frames = list(pool.map(canonical_frame, *zip(*meshes)))
@@ -245,10 +236,11 @@ def _fit_batch(specimens, settings: SaiSettings, dome, search: str, spring: bool
                              batch)
         batch = _shard(batch, n_devices)
     # Beyond the thesis: the reverse (model -> mesh) external force, off with 0 samples.
-    reverse = _reverse_samples(settings, params)
+    reverse = next((t.samples for t in forces if isinstance(t, Reverse)), 0)
     chunk = settings.batch_chunk
-    statics = (params, settings.max_steps, search, settings.full_search_every,
-               settings.closest_point, reverse, chunk, n_devices)
+    how = Search(search, settings.full_search_every, settings.closest_point)
+    stop = Stop(settings.max_steps, settings.stop_error, settings.stall_tolerance)
+    statics = (forces, settings.damping, stop, how, chunk, n_devices)
     run = _batched_deform(*statics)
     dtype = jnp.dtype(settings.precision) if jax.config.jax_enable_x64 else jnp.float32
     fit_batch = batch._replace(points=jnp.asarray(batch.points, dtype))
@@ -262,9 +254,8 @@ def _fit_batch(specimens, settings: SaiSettings, dome, search: str, spring: bool
     steps_reg, beta_reg = reg
     reg_compile = 0.0
     if steps_reg > 0:
-        reg_statics = (params, steps_reg, beta_reg, search, settings.full_search_every,
-                       settings.closest_point, reverse, chunk, n_devices,
-                       settings.regularise_shape)
+        reg_statics = (regularise_forces(settings, beta=beta_reg), settings.damping,
+                       steps_reg, how, chunk, n_devices)
         run_reg = _batched_regularise(*reg_statics)
         reg_args = (fit_batch, sol.canonical, args[2])
         t2 = time.perf_counter()
@@ -281,8 +272,8 @@ def _fit_batch(specimens, settings: SaiSettings, dome, search: str, spring: bool
     record = {**record, "compile_seconds": t1 - t0 + reg_compile, "batch_size": n,
               "devices": n_devices, "batch_chunk": chunk, "regularise_steps": steps_reg,
               "regularise_beta": beta_reg, "reverse_samples": reverse,
-              "reverse_weight": params.reverse_weight,
-              "reverse_outward": bool(params.reverse_outward)}
+              "reverse_weight": settings.reverse_weight,
+              "reverse_outward": True}
     # Fits made in a reflected frame are turned into the proper frame (one axis reversed,
     # nodes renumbered), so every SAI is read in a rotation frame of its model.
     sol = jax.device_get(sol)  # one transfer, not an eager slice per specimen and field
