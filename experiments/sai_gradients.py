@@ -32,7 +32,8 @@ import numpy as np  # noqa: E402
 
 from fowljax.config import data_dir, load_settings  # noqa: E402
 from fowljax.core.dome import cell_triangles, simplex_mesh  # noqa: E402
-from fowljax.core.inverse import inverse_least_squares, multilevel_basis  # noqa: E402
+from fowljax.core.inverse import (LeastSquaresOptions, inverse_least_squares,  # noqa: E402
+                                  multilevel_basis)
 from fowljax.core.match import rotation_from_vector  # noqa: E402
 from fowljax.core.simplex import simplex_angles  # noqa: E402
 from fowljax.io import load_mesh, write_csv  # noqa: E402
@@ -78,8 +79,8 @@ def main():
     fitted = normalised(jnp.asarray(fit.positions))
 
     def reconstruct(phi):
-        return inverse_least_squares(phi, nb, sphere, basis, cg_steps=200, max_steps=60,
-                                     tolerance=1e-10).positions
+        return inverse_least_squares(phi, nb, sphere, basis, options=LeastSquaresOptions(
+            cg_steps=200, max_steps=60, tolerance=1e-10)).positions
 
     def loss(params):
         phi, w = params

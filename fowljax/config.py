@@ -202,6 +202,10 @@ class InverseSettings:
     stall_steps: int = setting(lo=1, hi=1_000_000)
     residual_tolerance: float = setting(lo=0.0, hi=1.0)
     start: str = setting(choices=("dome", "thesis"))
+    alpha: float = setting(lo=0.0, lo_open=True, hi=1.0)
+    beta: float = setting(lo=0.0, lo_open=True, hi=1.0)
+    damping: float = setting(lo=0.0, hi=1.0)
+    max_height: float = setting(lo=0.0, lo_open=True)
 
 
 @dataclasses.dataclass(frozen=True)

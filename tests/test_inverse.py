@@ -11,8 +11,9 @@ import pytest
 from fowljax.config import load_settings
 from fowljax.core.results import RESULTS, result_of_optimistix
 from fowljax.core.dome import simplex_mesh
-from fowljax.core.inverse import (dome_edge_length, inverse_least_squares, inverse_map,
-                                  inverse_thesis, multilevel_basis)
+from fowljax.core.inverse import (LeastSquaresOptions, ThesisOptions, dome_edge_length,
+                                  inverse_least_squares, inverse_map, inverse_thesis,
+                                  multilevel_basis)
 from fowljax.core.simplex import height_from_angle, simplex_angles
 
 
@@ -121,9 +122,9 @@ def test_least_squares_gradient_matches_finite_differences():
 
     @jax.jit
     def loss(phi):
+        options = LeastSquaresOptions(cg_steps=300, tolerance=1e-12, adjoint_cg_steps=600)
         sol = inverse_least_squares(phi, jnp.asarray(d.neighbours), jnp.asarray(d.sphere),
-                                    basis, metric, cg_steps=300, tolerance=1e-12,
-                                    adjoint_cg_steps=600)
+                                    basis, metric, options=options)
         p = sol.positions - jnp.mean(sol.positions, axis=0)
         return jnp.sum(w * jnp.sum(p * p, axis=1))  # invariant to the free rotation
 
@@ -165,9 +166,10 @@ def test_thesis_iteration_vmaps_over_specimens():
     nb, sphere = jnp.asarray(d.neighbours), jnp.asarray(d.sphere)
     _, phi, metric = ellipsoid(2)
     flat = jnp.zeros_like(phi) + float(jnp.mean(phi))
-    both = jax.jit(jax.vmap(lambda p, m: inverse_thesis(p, nb, sphere, m, max_steps=500)))(
+    options = ThesisOptions(max_steps=500)
+    both = jax.jit(jax.vmap(lambda p, m: inverse_thesis(p, nb, sphere, m, options=options)))(
         jnp.stack([phi, flat]), jnp.stack([metric, jnp.full_like(metric, 1 / 3)]))
-    one = jax.jit(lambda p, m: inverse_thesis(p, nb, sphere, m, max_steps=500))(phi, metric)
+    one = jax.jit(lambda p, m: inverse_thesis(p, nb, sphere, m, options=options))(phi, metric)
     np.testing.assert_allclose(both.positions[0], one.positions, atol=1e-10)
     assert int(both.steps[0]) == int(one.steps)
 

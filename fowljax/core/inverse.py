@@ -47,9 +47,9 @@ from .results import RESULTS, result_of_optimistix
 from .dome import simplex_mesh
 from .simplex import height_from_angle, simplex_angles
 
-__all__ = ["InverseSolution", "MultilevelBasis", "dome_edge_length",
-           "multilevel_basis", "inverse_thesis", "inverse_least_squares", "inverse_map",
-           "METHODS", "STARTS"]
+__all__ = ["InverseSolution", "MultilevelBasis", "ThesisOptions", "LeastSquaresOptions",
+           "dome_edge_length", "multilevel_basis", "inverse_thesis", "inverse_least_squares",
+           "inverse_map", "METHODS", "STARTS"]
 
 METHODS = ("thesis", "least_squares")
 STARTS = ("dome", "thesis")  # where the least-squares solve starts (inverse_map)
@@ -103,14 +103,39 @@ class _ThesisState(NamedTuple):
     residual: Array
 
 
+class ThesisOptions(NamedTuple):
+    """Settings of :func:`inverse_thesis` (see there); :func:`inverse_map` fills them from
+    its keywords, the reconstruct stage from ``[inverse]`` (``configs/thesis.toml``)."""
+
+    max_steps: int = 2000
+    tolerance: float = 1e-6
+    alpha: float = 0.4
+    beta: float = 0.5
+    damping: float = 0.5
+    max_height: float = 1.0
+    ramp_steps: int = 0
+    stall_tolerance: float = 0.0
+    stall_steps: int = 200
+    residual_tolerance: float = 0.0
+
+
+class LeastSquaresOptions(NamedTuple):
+    """Settings of :func:`inverse_least_squares` (see there); :func:`inverse_map` fills
+    them from its keywords."""
+
+    max_steps: int = 100
+    tolerance: float = 1e-8
+    cg_steps: int = 100
+    metric_weight: float = 1.0
+    continuation: int = 1
+    adjoint_cg_steps: int = 2000
+
+
 def inverse_thesis(phi: Float[Array, " n"], neighbours: Int[Array, "n 3"],
                    sphere: Float[Array, "n 3"], metric: Float[Array, "n 3"] | None = None, *,
-                   max_steps: int = 2000, tolerance: float = 1e-6, alpha: float = 0.4,
-                   beta: float = 0.5, damping: float = 0.5,
-                   max_height: float = 1.0, ramp_steps: int = 0,
-                   stall_tolerance: float = 0.0, stall_steps: int = 200,
-                   residual_tolerance: float = 0.0) -> InverseSolution:
-    """The thesis's iteration (module docstring), from the dome ``sphere``.
+                   options: ThesisOptions = ThesisOptions()) -> InverseSolution:
+    """The thesis's iteration (module docstring), from the dome ``sphere``, with
+    ``options`` (:class:`ThesisOptions`, whose fields are named below).
 
     P(t) = P(t-1) + (1 - k)(P(t-1) - P(t-2)) + beta (Q* - Q) + alpha (t* - t) N, with Q*
     the target foot (barycentre for ``metric`` None), t* = :func:`height_from_angle`
@@ -130,6 +155,8 @@ def inverse_thesis(phi: Float[Array, " n"], neighbours: Int[Array, "n 3"],
     steps (a homotopy; measured on a level-4 skull fit 5.2 % instead of 7.0 %, no gain on the
     bunny, so off by default). Defaults alpha = 0.4, beta = 0.5 reach in 4000 steps what
     0.2, 0.3 reach in 8000 (regularised Max Planck fit, level 4: 0.62 % of the diagonal)."""
+    (max_steps, tolerance, alpha, beta, damping, max_height, ramp_steps, stall_tolerance,
+     stall_steps, residual_tolerance) = options
     n = sphere.shape[0]
     metric = jnp.full((n, 3), 1.0 / 3.0) if metric is None else metric
     bad = _nonfinite(phi, metric)
@@ -324,12 +351,11 @@ def _residuals(z, args):
 
 def inverse_least_squares(phi: Float[Array, " n"], neighbours: Int[Array, "n 3"],
                           sphere: Float[Array, "n 3"], basis: MultilevelBasis,
-                          metric: Float[Array, "n 3"] | None = None, *, max_steps: int = 100,
-                          tolerance: float = 1e-8, cg_steps: int = 100,
-                          metric_weight: float = 1.0, continuation: int = 1,
-                          initial: Float[Array, "n 3"] | None = None,
-                          adjoint_cg_steps: int = 2000) -> InverseSolution:
-    """The least-squares inverse mapping (module docstring), from the dome ``sphere``.
+                          metric: Float[Array, "n 3"] | None = None, *,
+                          options: LeastSquaresOptions = LeastSquaresOptions(),
+                          initial: Float[Array, "n 3"] | None = None) -> InverseSolution:
+    """The least-squares inverse mapping (module docstring), from the dome ``sphere``,
+    with ``options`` (:class:`LeastSquaresOptions`, whose fields are named below).
 
     Residuals: phi_i(P) - phi_i (n), ``metric_weight`` (e_i - e_i*) for e1, e2 (2n), and
     sqrt(n) times the gauge (centroid / edge, mean edge / edge - 1: 4; no rotation term).
@@ -341,6 +367,7 @@ def inverse_least_squares(phi: Float[Array, " n"], neighbours: Int[Array, "n 3"]
     (``max_steps`` per stage); ``steps`` counts them all. Differentiable in ``phi`` and
     ``metric`` by the implicit function theorem at the final stage. Non-finite targets give
     ``degenerate_input`` and the dome."""
+    max_steps, tolerance, cg_steps, metric_weight, continuation, adjoint_cg_steps = options
     n = sphere.shape[0]
     metric = jnp.full((n, 3), 1.0 / 3.0) if metric is None else metric
     bad = _nonfinite(phi, metric)
@@ -413,24 +440,29 @@ def inverse_map(phi, level: int, metric=None, *, method: str = "least_squares",
                          f"got {phi.shape}")
     nb, sphere = jnp.asarray(dome.neighbours), jnp.asarray(dome.sphere)
     if method == "thesis":
-        opts = dict(max_steps=max_steps or 2000, tolerance=tolerance or 1e-6, **kwargs)
-        return _jit_thesis(phi, nb, sphere, metric, **opts)
+        options = ThesisOptions(max_steps=max_steps or 2000, tolerance=tolerance or 1e-6,
+                                **kwargs)
+        return _jit_thesis(phi, nb, sphere, metric, options=options)
+    initial = kwargs.pop("initial", None)
     if start == "thesis":
-        stall = {k: kwargs.pop(k) for k in ("stall_tolerance", "stall_steps",
-                                             "residual_tolerance") if k in kwargs}
-        first = _jit_thesis(phi, nb, sphere, metric, max_steps=start_steps, tolerance=1e-6,
-                            **stall)
-        opts = dict(max_steps=max_steps or 10, tolerance=tolerance or 1e-8,
-                    initial=jax.lax.stop_gradient(first.positions), **kwargs)
-        sol = _jit_least_squares(phi, nb, sphere, multilevel_basis(level), metric, **opts)
+        thesis = {k: kwargs.pop(k) for k in ThesisOptions._fields[2:] if k in kwargs}
+        first = _jit_thesis(phi, nb, sphere, metric, options=ThesisOptions(
+            max_steps=start_steps, tolerance=1e-6, **thesis))
+        options = LeastSquaresOptions(max_steps=max_steps or 10, tolerance=tolerance or 1e-8,
+                                      **kwargs)
+        sol = _jit_least_squares(phi, nb, sphere, multilevel_basis(level), metric,
+                                 options=options,
+                                 initial=jax.lax.stop_gradient(first.positions))
         # A polish of a fixed few steps that ends at its step limit has done what it was
         # asked: the result is the first stage's unless the polish failed.
         result = jnp.where(sol.result == int(RESULTS.max_steps_reached), first.result,
                            sol.result)
         return eqx.tree_at(lambda s: (s.steps, s.result), sol,
                            (sol.steps + first.steps, result))
-    opts = dict(max_steps=max_steps or 100, tolerance=tolerance or 1e-8, **kwargs)
-    return _jit_least_squares(phi, nb, sphere, multilevel_basis(level), metric, **opts)
+    options = LeastSquaresOptions(max_steps=max_steps or 100, tolerance=tolerance or 1e-8,
+                                  **kwargs)
+    return _jit_least_squares(phi, nb, sphere, multilevel_basis(level), metric,
+                              options=options, initial=initial)
 
 
 _jit_thesis = eqx.filter_jit(inverse_thesis)

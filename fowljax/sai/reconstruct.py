@@ -119,6 +119,8 @@ def reconstruct(phi: np.ndarray, level: int, *, settings: InverseSettings | None
     else:
         steps = kwargs.pop("max_steps", s.max_steps)
     if method == "thesis" or kwargs["start"] == "thesis":
+        for key in ("alpha", "beta", "damping", "max_height"):
+            kwargs.setdefault(key, getattr(s, key))
         kwargs.setdefault("stall_tolerance", s.stall_tolerance)
         kwargs.setdefault("stall_steps", s.stall_steps)
         kwargs.setdefault("residual_tolerance", s.residual_tolerance)
