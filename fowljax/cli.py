@@ -415,15 +415,15 @@ def _cmd_compare(args) -> int:
 
 def _cmd_run(args) -> int:
     from .config import load_settings
-    from .run.pipeline import STAGES, run
+    from .run.pipeline import STAGES, CohortInput, run
 
     settings = load_settings(args.config)
     stages = STAGES if args.stages is None else tuple(args.stages.split(","))
     redo = () if args.redo is None else tuple(args.redo.split(","))
-    summary = run(settings, args.output, specimens=args.specimens, groups_csv=args.groups,
-                  group_by=args.group_by, seed=args.seed, cohort_spec=args.cohort_spec,
-                  scan=args.scan, stages=stages, redo=redo,
-                  progress=args.progress, units_per_mm=args.units_per_mm)
+    cohort = CohortInput(args.specimens, args.groups, args.group_by, args.seed,
+                         args.cohort_spec)
+    summary = run(settings, args.output, cohort=cohort, scan=args.scan, stages=stages,
+                  redo=redo, progress=args.progress, units_per_mm=args.units_per_mm)
     return _exit_code(len(summary.failures), [f"{f.path}: {f.reason}" for f in summary.flagged])
 
 

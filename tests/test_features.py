@@ -9,6 +9,7 @@ import scipy.spatial
 
 from fowljax.core.results import RESULTS
 from fowljax.core.features import (
+    FeatureCounts,
     curve_features,
     polyline_heights,
     procrustes_align,
@@ -37,7 +38,8 @@ def test_circular_arc_nurbs_has_the_closed_form_turning_angle_and_heights():
     arcs = [arc_nurbs(7.0, 1.2), arc_nurbs(20.0, 0.6)]
     control, weights, knots, lengths = (np.stack(x) for x in zip(*arcs))
     f = profile_features_batch(jnp.asarray(control), jnp.asarray(weights), jnp.asarray(knots),
-                               jnp.asarray(lengths), degree=2, n_semilandmarks=30, **THESIS)
+                               jnp.asarray(lengths), degree=2,
+                               counts=FeatureCounts(n_semilandmarks=30, **THESIS))
     for k, (radius, a) in enumerate([(7.0, 1.2), (20.0, 0.6)]):
         # 110 points at equal arc length: each chord of 5 steps subtends 5 * 2a / 109, and
         # the turning angle between consecutive chords equals that central angle; the arc

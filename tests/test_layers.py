@@ -85,3 +85,15 @@ def test_imports_point_down_the_layers(path):
             sideways = _layer(there) == _layer(here) and (here, there) not in SIDEWAYS
             assert _layer(there) <= _layer(here) and not (
                 sideways and _layer(here) == 3), f"{path.name} ({here}) imports {target}"
+
+
+@pytest.mark.parametrize("path", sorted(CORE.parent.rglob("*.py")),
+                         ids=lambda p: str(p.relative_to(CORE.parent)))
+def test_no_function_takes_more_than_ten_parameters(path):
+    # Settings travel as one object (a settings dataclass or a NamedTuple of options).
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            a = node.args
+            count = (len(a.posonlyargs) + len(a.args) + len(a.kwonlyargs)
+                     + (a.vararg is not None) + (a.kwarg is not None))
+            assert count <= 10, f"{path.name}:{node.lineno} {node.name} takes {count}"

@@ -164,12 +164,13 @@ def float32():
 
 @pytest.mark.slow
 def test_killed_run_resumes_without_redoing_finished_specimens(tmp_path, float32):
-    from fowljax.run.pipeline import run
+    from fowljax.run.pipeline import CohortInput, run
 
     spec, config = _mini_configs(tmp_path, count=1)  # 5 specimens, fitted 2 at a time
     settings = load_settings(config)
-    reference = run(settings, tmp_path / "whole", cohort_spec=spec, scan=False,
-                    stages=("sai",), progress="quiet", log=lambda *a: None)
+    cohort = CohortInput(cohort_spec=spec)
+    reference = run(settings, tmp_path / "whole", cohort=cohort, scan=False, stages=("sai",),
+                    progress="quiet", log=lambda *a: None)
     assert not reference.failures
 
     out = tmp_path / "killed"
@@ -190,8 +191,8 @@ def test_killed_run_resumes_without_redoing_finished_specimens(tmp_path, float32
 
     logged = []
     t0 = time.perf_counter()
-    resumed = run(settings, out, cohort_spec=spec, scan=False, stages=("sai",),
-                  progress="quiet", log=logged.append)
+    resumed = run(settings, out, cohort=cohort, scan=False, stages=("sai",), progress="quiet",
+                  log=logged.append)
     seconds = time.perf_counter() - t0
     assert not resumed.failures
     line = next(s for s in logged if s.startswith("sai:"))
@@ -250,7 +251,7 @@ def test_main_job_end_to_end_writes_every_stage_and_a_report_that_loads(tmp_path
 def test_a_later_run_of_some_stages_keeps_the_record_of_the_others(data_dir, tmp_path):
     import shutil
 
-    from fowljax.run.pipeline import run
+    from fowljax.run.pipeline import CohortInput, run
 
     folder = tmp_path / "meshes"
     folder.mkdir()
@@ -261,8 +262,8 @@ def test_a_later_run_of_some_stages_keeps_the_record_of_the_others(data_dir, tmp
     earlier = {"timings_s": {"sai": 12.5, "report": 0.1}, "stages": {"sai": {"done": 3}},
                "specimens": {"G.FortisA": {"sai": {"steps": 7}, "report": {}}}}
     (out / "run.json").write_text(json.dumps(earlier))
-    run(load_settings(), out, specimens=folder, group_by="species", stages=("report",),
-        progress="quiet", log=lambda *a: None)
+    run(load_settings(), out, cohort=CohortInput(folder, group_by="species"),
+        stages=("report",), progress="quiet", log=lambda *a: None)
     record = json.loads((out / "run.json").read_text())
     assert record["timings_s"]["sai"] == 12.5 and record["timings_s"]["report"] != 0.1
     assert record["stages"]["sai"] == {"done": 3}

@@ -16,7 +16,7 @@ from fowljax.errors import FowljaxError
 from fowljax.io.rangefile import read_conf, read_conf_views, read_range_ply
 from fowljax.data.mesh import mesh_from_arrays
 from fowljax.scan.capture import ScanDirectoryError, read_scan, scan_mesh, view_file_name
-from fowljax.scan.rig.client import ScannerClient, read_frame
+from fowljax.scan.rig.client import ScannerClient, SerialOptions, read_frame
 from fowljax.scan.rig.protocol import (
     ErrorCode,
     FrameType,
@@ -226,7 +226,7 @@ def test_disconnect_mid_scan_keeps_the_views_and_a_rerun_resumes(tmp_path):
     faults = Faults(disconnect=(FrameType.CHUNK, sum(chunks[:4]) + 1))
     with VirtualScanner(MESH, SCAN, chunk_size=2000, faults=faults) as dev:
         with pytest.raises(ScannerDisconnected, match="4 of 11 views on disk"):
-            scan_mesh(None, out, SCAN, port=dev.port, **FAST)
+            scan_mesh(None, out, SCAN, port=dev.port, serial=SerialOptions(**FAST))
     on_disk = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in out.glob("view*.ply")}
     assert sorted(on_disk) == [view_file_name(k) for k in range(4)]
     assert [n for n in read_conf(out / "scan.conf").names] == sorted(on_disk)
@@ -244,17 +244,17 @@ def test_disconnect_mid_scan_keeps_the_views_and_a_rerun_resumes(tmp_path):
 def test_failures_mid_scan_keep_the_finished_views(tmp_path):
     with VirtualScanner(MESH, SCAN, faults=Faults(drop=range(20, 40))) as dev:
         with pytest.raises(ScannerTimeout, match="views on disk"):
-            scan_mesh(None, tmp_path / "t", SCAN, port=dev.port, **FAST)
+            scan_mesh(None, tmp_path / "t", SCAN, port=dev.port, serial=SerialOptions(**FAST))
     kept = sorted(p.name for p in (tmp_path / "t").glob("view*.ply"))
     assert 1 <= len(kept) < 11
     with VirtualScanner(MESH, SCAN, faults=Faults(unknown=[(FrameType.SCAN_INFO, 2)])) as dev:
         with pytest.raises(UnknownFrameError) as e:
-            scan_mesh(None, tmp_path / "u", SCAN, port=dev.port, **FAST)
+            scan_mesh(None, tmp_path / "u", SCAN, port=dev.port, serial=SerialOptions(**FAST))
     assert "2 of 11 views are on disk" in "".join(e.value.__notes__)
     flaky = Faults(drop_probability=0.05, corrupt_probability=0.1, seed=2)
     with VirtualScanner(MESH, SCAN, faults=flaky, chunk_size=3000) as dev:
-        res = scan_mesh(None, tmp_path / "t", SCAN, port=dev.port, timeout=0.25,
-                        scan_timeout=1.0, retries=8)
+        res = scan_mesh(None, tmp_path / "t", SCAN, port=dev.port,
+                        serial=SerialOptions(timeout=0.25, scan_timeout=1.0, retries=8))
     assert res.stats.retries > 0 and len(res.kept) == len(kept)
     clean = scan_mesh(MESH, tmp_path / "clean", SCAN)
     for a, b in zip(clean.files, res.files):

@@ -30,6 +30,7 @@ Everything here is for one curve, ``jit``/``vmap``-able; :func:`profile_features
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -41,7 +42,8 @@ from .nurbs import nurbs_points
 from ._safe import safe_div, safe_norm
 
 __all__ = ["ProfileFeatures", "ProcrustesSolution", "polyline_heights", "arc_length_params",
-           "turning_angles", "curve_features", "profile_features_batch", "standardize_shape",
+           "turning_angles", "curve_features", "FeatureCounts", "profile_features_batch",
+           "standardize_shape",
            "procrustes_align", "procrustes_superimpose"]
 
 
@@ -119,22 +121,28 @@ def curve_features(curve, line_length: Float[Array, ""], *, n_heights: int,
                            arc_length=length)
 
 
-@functools.partial(jax.jit, static_argnames=(
-    "degree", "n_heights", "curvature_samples", "n_curvatures", "curvature_offset",
-    "n_semilandmarks", "dense"))
+class FeatureCounts(NamedTuple):
+    """How many features :func:`curve_features` reads (its keywords, ``[section]`` of
+    ``configs/thesis.toml``)."""
+
+    n_heights: int
+    curvature_samples: int
+    n_curvatures: int
+    curvature_offset: int
+    n_semilandmarks: int
+    dense: int = 4096
+
+
+@functools.partial(jax.jit, static_argnames=("degree", "counts"))
 def profile_features_batch(control: Float[Array, "b n 2"], weights: Float[Array, "b n"],
                            knots: Float[Array, "b q"], line_length: Float[Array, " b"], *,
-                           degree: int, n_heights: int, curvature_samples: int,
-                           n_curvatures: int, curvature_offset: int, n_semilandmarks: int,
-                           dense: int = 4096) -> ProfileFeatures:
-    """:func:`curve_features` of a batch of fitted NURBS curves (``control`` (b, n, 2),
-    ``weights`` (b, n), ``knots`` (b, n + degree + 1), as
+                           degree: int, counts: FeatureCounts) -> ProfileFeatures:
+    """:func:`curve_features` (with ``counts``) of a batch of fitted NURBS curves
+    (``control`` (b, n, 2), ``weights`` (b, n), ``knots`` (b, n + degree + 1), as
     :func:`fowljax.core.nurbs.fit_nurbs_batch` returns them), vmapped, jitted."""
     def one(c, w, k, length):
         return curve_features(lambda u: nurbs_points(c, w, k, u, degree), length,
-                              n_heights=n_heights, curvature_samples=curvature_samples,
-                              n_curvatures=n_curvatures, curvature_offset=curvature_offset,
-                              n_semilandmarks=n_semilandmarks, dense=dense)
+                              **counts._asdict())
 
     return jax.vmap(one)(control, weights, knots, line_length)
 

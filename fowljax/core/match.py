@@ -50,7 +50,7 @@ from .dome import geodesic_dome, simplex_mesh
 
 __all__ = ["DomeLocator", "dome_locator", "locate", "vertex_values", "sample_sai",
            "smooth_sai", "rotation_from_vector", "candidate_transforms", "candidate_table",
-           "exhaustive_scores", "transform_scores", "MatchSolution", "match_sais",
+           "exhaustive_scores", "transform_scores", "MatchSolution", "MatchOptions", "match_sais",
            "resample_sai", "coarse_samples", "MeanAlignment", "align_to_mean", "MIRROR"]
 
 MIRROR = np.diag([-1.0, 1.0, 1.0])
@@ -304,17 +304,31 @@ def _bary_diff(q, face, level):
                                                        face)
 
 
+class MatchOptions(NamedTuple):
+    """How :func:`match_sais` searches (module docstring): all candidates scored on the
+    coarse samples of ``coarse_level`` with both SAIs smoothed by ``coarse_smoothing``
+    rounds, the best ``top_k`` rescored exactly (all nodes, raw SAIs), the best refined
+    (``refine_smoothing`` stages of at most ``refine_steps`` Levenberg-Marquardt steps,
+    residuals on the samples of ``refine_level``); ``distance_smoothing`` rounds for the
+    smoothed distance; ``chunk`` candidates scored at a time (memory, not results). Not
+    stated in the thesis, which scores every candidate exactly."""
+
+    coarse_level: int = 2
+    coarse_smoothing: int = 4
+    top_k: int = 8
+    refine_smoothing: tuple = (8, 0)
+    refine_steps: int = 10
+    refine_level: int = 3
+    distance_smoothing: int = 4
+    chunk: int = 1024
+
+
 def match_sais(phi_a: Float[Array, "... n"], phi_b: Float[Array, "... n"], level: int, *,
-               mirror: bool = False, coarse_level: int = 2, coarse_smoothing: int = 4,
-               top_k: int = 8, refine_smoothing: tuple = (8, 0), refine_steps: int = 10,
-               refine_level: int = 3, distance_smoothing: int = 4,
-               chunk: int = 1024) -> MatchSolution:
+               mirror: bool = False, options: MatchOptions = MatchOptions()) -> MatchSolution:
     """Match SAI ``phi_b`` to ``phi_a`` (same dome ``level``), module docstring: all 3n
-    candidates (6n with ``mirror``) scored on the coarse samples of ``coarse_level`` with
-    both SAIs smoothed by ``coarse_smoothing`` rounds, the best ``top_k`` rescored exactly
-    (all nodes, raw SAIs), the best refined (``refine_smoothing`` stages of at most
-    ``refine_steps`` Levenberg-Marquardt steps, residuals on the samples of
-    ``refine_level``); the refinement is kept only if it lowers the exact distance.
+    candidates (6n with ``mirror``) ranked coarsely, the best rescored exactly and refined
+    (``options``, :class:`MatchOptions`); the refinement is kept only if it lowers the
+    exact distance.
 
     Batched: leading axes of ``phi_a`` and ``phi_b`` (equal) are pairs, matched in one call;
     the coarse stage gathers rows of all pairs' SAIs at once (``chunk`` candidates at a
@@ -326,13 +340,11 @@ def match_sais(phi_a: Float[Array, "... n"], phi_b: Float[Array, "... n"], level
     if phi_a.shape[-1] != n:
         raise ValueError(f"SAIs of dome level {level} have {n} nodes, got {phi_a.shape[-1]}")
     batch = phi_a.shape[:-1]
-    faces_c, lams_c, transforms, samples = _device_tables(level, bool(mirror), coarse_level)
-    refine_nodes = jnp.asarray(coarse_samples(level, refine_level))
-    sol = _match(phi_a.reshape(-1, n), phi_b.reshape(-1, n), faces_c, lams_c, transforms,
-                 samples, refine_nodes, level=level, coarse_smoothing=coarse_smoothing,
-                 top_k=top_k, refine_smoothing=tuple(refine_smoothing),
-                 refine_steps=refine_steps, distance_smoothing=distance_smoothing,
-                 chunk=chunk)
+    options = options._replace(refine_smoothing=tuple(options.refine_smoothing))
+    tables = _device_tables(level, bool(mirror), options.coarse_level)
+    refine_nodes = jnp.asarray(coarse_samples(level, options.refine_level))
+    sol = _match(phi_a.reshape(-1, n), phi_b.reshape(-1, n), tables, refine_nodes, level=level,
+                 options=options)
     return jax.tree.map(lambda x: x.reshape(batch + x.shape[1:]), sol)
 
 
@@ -372,12 +384,12 @@ def _coarse_scores(a_s, b_s, faces, cells, faces_c, lams_c, chunk):
     return out.reshape(-1, a_s.shape[0])[:n_cand].T
 
 
-@functools.partial(jax.jit, static_argnames=("level", "coarse_smoothing", "top_k",
-                                             "refine_smoothing", "refine_steps",
-                                             "distance_smoothing", "chunk"))
-def _match(phi_a, phi_b, faces_c, lams_c, transforms, samples, refine_nodes, *, level,
-           coarse_smoothing, top_k, refine_smoothing, refine_steps, distance_smoothing,
-           chunk):
+@functools.partial(jax.jit, static_argnames=("level", "options"))
+def _match(phi_a, phi_b, tables, refine_nodes, *, level, options: MatchOptions):
+    faces_c, lams_c, transforms, samples = tables
+    coarse_smoothing, top_k, chunk = options.coarse_smoothing, options.top_k, options.chunk
+    refine_smoothing, refine_steps = options.refine_smoothing, options.refine_steps
+    distance_smoothing = options.distance_smoothing
     dome = simplex_mesh(level)
     neighbours = jnp.asarray(dome.neighbours)
     loc = dome_locator(level)

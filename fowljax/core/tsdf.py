@@ -158,14 +158,15 @@ def _lateral(x: Vec3, to_sight, centre, focal):
     return y0 * scale, y1 * scale, ~persp | (y2 < 0)
 
 
-def _plane_image(points, normals, valid, pose, to_sight, centre, focal, origin, cell, *,
-                 dims, sigma_cells, layer_cells):
+def _plane_image(points, normals, valid, pose, sight, origin, cell, *, dims, sigma_cells,
+                 layer_cells):
     """The plane image of one view (see the module docstring), (Gu*Gv, 5), by splatting:
     every point reaches the 2 x 2 nodes nearest to it (so a node sees the points within one
     cell of it along each lateral axis). Pass 1 finds each node's laterally
     nearest point (scatter-min), pass 2 adds the Gaussian-weighted points on its layer.
     By components (:class:`Vec3`): sums over a length-2 or 3 minor axis become slow
     reductions on the CPU (YNNPACK calls, 4 ms each here)."""
+    to_sight, centre, focal = sight
     n = points.shape[0]
     gu, gv = dims
     g = gu * gv
@@ -228,8 +229,8 @@ def plane_images(views: FusionViews, dims: tuple[int, int], *, sigma_cells: floa
                             layer_cells=layer_cells)
 
     planes = jax.lax.map(one, (views.points, views.normals, views.valid, views.pose,
-                               views.to_sight,
-                               views.centre, views.focal, views.lateral_origin, views.cell))
+                               (views.to_sight, views.centre, views.focal),
+                               views.lateral_origin, views.cell))
     return PlaneImages(planes)
 
 

@@ -5,8 +5,8 @@ report (:mod:`~fowljax.run.report`). The names below are imported on first use."
 
 from .._lazy import lazy_exports
 
-_EXPORTS = {"run": ".pipeline", "RunSummary": ".pipeline", "STAGES": ".pipeline",
-            "StageError": ".pipeline", "Store": ".store", "Progress": ".progress",
-            "write_report": ".report"}
+_EXPORTS = {"run": ".pipeline", "CohortInput": ".pipeline", "RunSummary": ".pipeline",
+            "STAGES": ".pipeline", "StageError": ".pipeline", "Store": ".store",
+            "Progress": ".progress", "write_report": ".report"}
 __all__ = list(_EXPORTS)
 __getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

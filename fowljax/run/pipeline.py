@@ -28,6 +28,7 @@ import time
 import zlib
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -45,7 +46,7 @@ from .store import Store, content_key
 from ..versions import code_fingerprint, package_versions
 from ..units import Units, median_units
 
-__all__ = ["STAGES", "RunSummary", "StageError", "run", "cohort_table"]
+__all__ = ["STAGES", "CohortInput", "RunSummary", "StageError", "run", "cohort_table"]
 
 STAGES = ("scan", "align", "merge", "section", "sai", "compare", "report")
 SCAN_STAGES = ("scan", "align", "merge")
@@ -131,17 +132,28 @@ class _Context:
         return Progress(stage, total, mode=self.progress)
 
 
+class CohortInput(NamedTuple):
+    """The specimens of a run: the folder ``specimens`` of meshes, grouped by the table
+    ``groups_csv`` or by the name pattern ``group_by``
+    (:func:`~fowljax.data.cohort.load_cohort`); or, with ``specimens`` None, the built-in
+    cohort of ``cohort_spec`` (default ``configs/cohort.toml``) drawn with ``seed`` (default
+    the spec's)."""
+
+    specimens: str | os.PathLike | None = None
+    groups_csv: str | os.PathLike | None = None
+    group_by: str | None = None
+    seed: int | None = None
+    cohort_spec: str | os.PathLike | None = None
+
+
 @in_float64  # Jacobi, NURBS, ICP in float64; the SAI fits keep float32
 def run(settings: Settings, out_dir: str | os.PathLike = "results", *,
-        specimens: str | os.PathLike | None = None, groups_csv: str | os.PathLike | None = None,
-        group_by: str | None = None, seed: int | None = None,
-        cohort_spec: str | os.PathLike | None = None, scan: bool | None = None,
-        stages: tuple[str, ...] = STAGES,
-        redo: tuple[str, ...] = (), progress: str = "auto", units_per_mm: float | None = None,
-        log=print) -> RunSummary:
-    """Run ``stages`` (default all) on the built-in cohort or on the folder ``specimens``.
+        cohort: CohortInput = CohortInput(), scan: bool | None = None,
+        stages: tuple[str, ...] = STAGES, redo: tuple[str, ...] = (), progress: str = "auto",
+        units_per_mm: float | None = None, log=print) -> RunSummary:
+    """Run ``stages`` (default all) on ``cohort`` (:class:`CohortInput`: the built-in
+    cohort or a folder of meshes).
 
-    ``cohort_spec``: the built-in cohort's spec (default ``configs/cohort.toml``).
     ``scan``: run the scan, align and merge stages and analyse the merged meshes; None
     (default): on the built-in cohort (the thesis's whole pipeline), not on a folder of
     meshes (they are already models). Stages not selected are not run; the stages a
@@ -157,7 +169,7 @@ def run(settings: Settings, out_dir: str | os.PathLike = "results", *,
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if scan is None:
-        scan = specimens is None
+        scan = cohort.specimens is None
     if not scan:
         stages = tuple(s for s in stages if s not in SCAN_STAGES)
     ctx = _Context(settings, out, log, progress, frozenset(redo), scan, units_per_mm)
@@ -167,7 +179,7 @@ def run(settings: Settings, out_dir: str | os.PathLike = "results", *,
                   "platform": platform.platform()}
     _keep_earlier_record(ctx, stages)
     t0 = time.perf_counter()
-    _stage_cohort(ctx, specimens, groups_csv, group_by, seed, cohort_spec)
+    _stage_cohort(ctx, cohort)
     ctx.timings["cohort"] = time.perf_counter() - t0
     for stage in STAGES:
         if stage not in stages:
@@ -227,9 +239,10 @@ def _json_default(value):
 
 # --- cohort ------------------------------------------------------------------------------
 
-def _stage_cohort(ctx: _Context, specimens, groups_csv, group_by, seed, spec_path) -> None:
+def _stage_cohort(ctx: _Context, given: CohortInput) -> None:
     """Built-in cohort (written once to ``out/cohort`` and read back, so a resumed run sees
     exactly the same meshes) or the user's folder."""
+    specimens, groups_csv, group_by, seed, spec_path = given
     log = ctx.log
     if specimens is None:
         spec = load_cohort_spec(spec_path)

@@ -39,7 +39,7 @@ from ..io.rangefile import (
 )
 from ..data.mesh import Mesh
 from ..data.rangeimage import RangeImage
-from .rig.client import ClientStats, ScannerClient
+from .rig.client import ClientStats, ScannerClient, SerialOptions
 from .rig.protocol import (
     Calibration,
     DeviceInfo,
@@ -162,8 +162,7 @@ def _check_manifest(path: pathlib.Path, new: dict) -> dict:
 def scan_mesh(mesh: Mesh | None, out_dir: str | os.PathLike, settings, *,
               port: str | None = None, views: int | Sequence[int] | None = None,
               turntable_error_deg: float = 0.0, seed: int | None = None,
-              units_mm: float | None = None, timeout: float = 2.0,
-              scan_timeout: float = 120.0, retries: int = 3,
+              units_mm: float | None = None, serial: SerialOptions = SerialOptions(),
               progress: Callable[[int, int, str], None] | None = None) -> ScanResult:
     """Capture the views of ``mesh`` into ``out_dir`` (see the module docstring).
 
@@ -171,8 +170,9 @@ def scan_mesh(mesh: Mesh | None, out_dir: str | os.PathLike, settings, *,
     ``port``: a serial URL of a scanner; None starts the virtual scanner on ``mesh``
     (``turntable_error_deg``, ``seed`` and ``units_mm`` are passed to it; they do not apply
     to a real device, and ``mesh`` may then be None). ``views``: the first ``n`` configured
-    viewpoints, or a list of view indices; None for all. ``timeout``, ``scan_timeout``,
-    ``retries``: of the serial client. ``progress(done, total, file_name)`` after each view.
+    viewpoints, or a list of view indices; None for all. ``serial``: how the client waits
+    (:class:`~fowljax.scan.rig.client.SerialOptions`). ``progress(done, total,
+    file_name)`` after each view.
 
     Raises :class:`ScanDirectoryError` for a folder of another scan, and the client's
     :class:`ScannerError` (``ScannerDisconnected``, ``ScannerTimeout`` ...) naming how many
@@ -198,8 +198,8 @@ def scan_mesh(mesh: Mesh | None, out_dir: str | os.PathLike, settings, *,
     done: dict[int, pathlib.Path] = {}
     captured, kept = [], []
     try:
-        with ScannerClient(port, timeout=timeout, scan_timeout=scan_timeout,
-                           retries=retries) as client:
+        with ScannerClient(port, timeout=serial.timeout, scan_timeout=serial.scan_timeout,
+                           retries=serial.retries) as client:
             try:
                 info = client.identify()
                 cal = client.calibration()

@@ -502,7 +502,7 @@ def profile_specimens(specimens: list[tuple[str, Mesh]], settings: SectionSettin
     refine_plane = settings.refine_plane if refine_plane is None else refine_plane
     dense = settings.feature_dense_samples if dense is None else dense
 
-    from ..core.features import procrustes_superimpose, profile_features_batch
+    from ..core.features import FeatureCounts, procrustes_superimpose, profile_features_batch
     from ..core.nurbs import fit_nurbs_batch
 
     for key, d in (("beak_direction", beak_direction), ("dorsal_direction", dorsal_direction)):
@@ -532,10 +532,9 @@ def profile_specimens(specimens: list[tuple[str, Mesh]], settings: SectionSettin
     lengths = np.array([results[i].profile.line_length for i in usable])
     feats = profile_features_batch(
         fit.control, fit.weights, fit.knots, jnp.asarray(lengths),
-        degree=settings.nurbs_degree, n_heights=settings.n_heights,
-        curvature_samples=settings.curvature_samples, n_curvatures=settings.n_curvatures,
-        curvature_offset=settings.curvature_offset, n_semilandmarks=n_semilandmarks,
-        dense=dense)
+        degree=settings.nurbs_degree, counts=FeatureCounts(
+            settings.n_heights, settings.curvature_samples, settings.n_curvatures,
+            settings.curvature_offset, n_semilandmarks, dense))
     fit_ok = np.asarray(fit.result) == RESULTS.successful
     finite = np.isfinite(np.asarray(feats.curvatures)).all(axis=1) & np.isfinite(
         np.asarray(feats.heights)).all(axis=1)

@@ -14,6 +14,7 @@ import dataclasses
 import os
 import time
 import zlib
+from typing import NamedTuple
 
 import numpy as np
 import serial
@@ -49,7 +50,18 @@ from .protocol import (
 )
 from .render import Camera, turntable_pose
 
-__all__ = ["ScannerClient", "ClientStats", "CapturedView", "open_port", "read_frame"]
+__all__ = ["ScannerClient", "SerialOptions", "ClientStats", "CapturedView", "open_port",
+           "read_frame"]
+
+
+class SerialOptions(NamedTuple):
+    """How a :class:`ScannerClient` waits on the line: ``timeout`` (s) for a reply,
+    ``scan_timeout`` (s) for a capture's reply, ``retries`` of a timed-out or corrupted
+    request."""
+
+    timeout: float = 2.0
+    scan_timeout: float = 120.0
+    retries: int = 3
 
 
 def open_port(url: str, *, timeout: float, baudrate: int = 115200):
