@@ -367,13 +367,14 @@ def _cmd_match(args) -> int:
 
 def _cmd_interpolate(args) -> int:
     from .config import load_settings
-    from .sai.reconstruct import interpolate_files
+    from .sai.reconstruct import interpolate_files, match_options
 
     _enable_x64()
+    settings = load_settings(args.config)
     with _outputs(args, folder=False) as out, _progress(args, "interpolate", 1) as bar:
         rec, match = interpolate_files(args.a, args.b, args.s, out, mirror=args.mirror,
-                                       settings=load_settings(args.config).inverse,
-                                       picture=args.picture)
+                                       settings=settings.inverse, picture=args.picture,
+                                       options=match_options(settings.compare))
         bar.update()
     print(f"s = {args.s:g}: match distance {match['distance']:.4g}; {rec.method} "
           f"reconstruction {rec.result.message}; wrote {args.output}")

@@ -217,6 +217,13 @@ class CompareSettings:
     node_size: bool = setting()
     vector_reference: str = setting(choices=("medoid", "mean"))
     vector_smoothing: int = setting(lo=0, hi=256)
+    match_coarse_level: int = setting(lo=0, hi=6)
+    match_coarse_smoothing: int = setting(lo=0, hi=256)
+    match_top_k: int = setting(lo=1, hi=100_000)
+    match_refine_smoothing: tuple[int, ...] = setting(lo=0, hi=256)
+    match_refine_steps: int = setting(lo=0, hi=10_000)
+    match_refine_level: int = setting(lo=0, hi=6)
+    match_distance_smoothing: int = setting(lo=0, hi=256)
 
 
 @dataclasses.dataclass(frozen=True)

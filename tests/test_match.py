@@ -269,3 +269,12 @@ def test_host_stages_on_sai_files(synthetic, tmp_path):
         match_files(pa, tmp_path / "bad.sai.npz")
     with pytest.raises(ValueError, match="s must be"):
         interpolate_files(pa, pb, 1.5, tmp_path / "d.ply")
+
+
+def test_the_matchers_defaults_are_the_shipped_settings():
+    # The [compare] match_* keys set how every command matches; the core's defaults agree.
+    from fowljax.sai.reconstruct import match_options
+
+    assert match_options() == M.MatchOptions()
+    wider = dataclasses.replace(load_settings().compare, match_top_k=16)
+    assert match_options(wider).top_k == 16

@@ -138,7 +138,7 @@ def compare_sais(sais: Sequence[tuple[str, Mapping]], groups: Sequence[str],
     the mirror image. ``typical``: rebuild each group's typical shape (the slow part).
     ``progress(label, n=1)`` (e.g. :meth:`fowljax.run.progress.Progress.update`) is called after
     the all-pairs matching (``n`` = number of SAIs) and after each typical shape."""
-    from .reconstruct import match_all, reconstruct, save_reconstruction
+    from .reconstruct import match_all, match_options, reconstruct, save_reconstruction
 
     names = [str(n) for n, _ in sais]
     groups = [str(g) for g in groups]
@@ -159,7 +159,7 @@ def compare_sais(sais: Sequence[tuple[str, Mapping]], groups: Sequence[str],
     level = levels.pop()
     phis = np.stack([np.asarray(s["phi"], dtype=np.float64) for _, s in sais])
 
-    dist, trans = match_all(phis, level, mirror=mirror)
+    dist, trans = match_all(phis, level, mirror=mirror, options=match_options(compare))
     update("all pairs", n=len(names))
     files = [_write_matrix(out / "distances.csv", names, dist)]
     options = cluster_options(section, n_components=min(section.n_components, len(names) - 1))

@@ -21,19 +21,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..config import InverseSettings, load_settings
+from ..config import CompareSettings, InverseSettings, load_settings
 from ..core.results import RESULTS
 from ..core.dome import simplex_mesh
 from ..core.interpolate import interpolate_sais
 from ..core.inverse import inverse_map
-from ..core.match import MIRROR, match_sais
+from ..core.match import MIRROR, MatchOptions, match_sais
 from ..io import save_mesh
 from ..errors import NonFiniteResultError
 from ..io.saifile import SaiFileError, load_sai
 from ..data.mesh import Mesh
 from .fit import angle_colors, node_mesh
 
-__all__ = ["Reconstruction", "read_sai", "reconstruct", "reconstruct_file", "match_files",
+__all__ = ["Reconstruction", "read_sai", "reconstruct", "reconstruct_file", "match_options",
+           "match_files",
            "match_result", "match_fits", "match_all", "interpolate", "interpolate_files",
            "FRAMES", "save_reconstruction"]
 
@@ -214,28 +215,40 @@ def match_result(sol, axes_a=None, axes_b=None, scale_a: float = 1.0,
             "refinement": RESULTS(int(sol.result)).name}
 
 
+def match_options(compare: CompareSettings | None = None) -> MatchOptions:
+    """The matcher's :class:`~fowljax.core.match.MatchOptions` from the ``match_*`` keys of
+    ``[compare]`` (default the shipped config's)."""
+    c = load_settings().compare if compare is None else compare
+    return MatchOptions(c.match_coarse_level, c.match_coarse_smoothing, c.match_top_k,
+                        tuple(c.match_refine_smoothing), c.match_refine_steps,
+                        c.match_refine_level, c.match_distance_smoothing)
+
+
 def match_files(a: str | os.PathLike, b: str | os.PathLike, *, mirror: bool = False,
-                **kwargs) -> dict:
+                options: MatchOptions | None = None) -> dict:
     """``fowljax match A.sai.npz B.sai.npz [--mirror] [--json]``: :func:`match_result` of
-    :func:`~fowljax.core.match.match_sais` (``kwargs`` go there), with the models' map
+    :func:`~fowljax.core.match.match_sais` (``options``, default :func:`match_options`),
+    with the models' map
     read through the files' frames, and ``unconverged``: the inputs whose fit did not
     converge."""
     sa, sb = read_sai(a), read_sai(b)
     if int(sa["level"]) != int(sb["level"]):
         raise SaiFileError(f"{a} (level {int(sa['level'])}) and {b} (level "
                            f"{int(sb['level'])}) are on different domes")
-    sol = match_sais(sa["phi"], sb["phi"], int(sa["level"]), mirror=mirror, **kwargs)
+    sol = match_sais(sa["phi"], sb["phi"], int(sa["level"]), mirror=mirror,
+                     options=options or match_options())
     return {**match_result(sol, sa["frame_axes"], sb["frame_axes"], float(sa["scale"]),
                            float(sb["scale"])), "unconverged": _unconverged((a, sa), (b, sb))}
 
 
-def match_fits(fits, pairs, *, mirror: bool = False, **kwargs) -> list[dict]:
+def match_fits(fits, pairs, *, mirror: bool = False,
+               options: MatchOptions | None = None) -> list[dict]:
     """:func:`match_result` of every pair ``(i, j)`` of :class:`~fowljax.sai.SaiFit`
     ``fits`` (one batched :func:`~fowljax.core.match.match_sais` call), read through the
     fits' frames."""
     a = np.stack([fits[i].phi for i, _ in pairs])
     b = np.stack([fits[j].phi for _, j in pairs])
-    sol = match_sais(a, b, fits[0].level, mirror=mirror, **kwargs)
+    sol = match_sais(a, b, fits[0].level, mirror=mirror, options=options or match_options())
     return [match_result(jax.tree.map(lambda x: x[k], sol), fits[i].frame.axes,
                          fits[j].frame.axes, fits[i].scale, fits[j].scale)
             for k, (i, j) in enumerate(pairs)]
@@ -247,11 +260,14 @@ def _unconverged(*files) -> list[str]:
 
 
 def match_all(phis, level: int, *, mirror: bool = False, batch: int = 24,
-              smoothed: bool = False, **kwargs) -> tuple[np.ndarray, np.ndarray]:
+              smoothed: bool = False,
+              options: MatchOptions | None = None) -> tuple[np.ndarray, np.ndarray]:
     """All-pairs matching: (N, N) symmetric distance matrix (0 diagonal) and (N, N, 3, 3)
     transforms (T[i, j] maps i's sphere to j's: phi_i(s) ~ phi_j(T s); T[j, i] = T[i, j]^T).
     Each unordered pair is matched once (i < j), ``batch`` pairs per call. ``smoothed``:
-    the matrix holds the smoothed relative distances instead of the thesis's."""
+    the matrix holds the smoothed relative distances instead of the thesis's. ``options``:
+    the matcher's (default :func:`match_options`)."""
+    options = options or match_options()
     phis = np.asarray(phis, dtype=np.float64)
     n = len(phis)
     pairs = list(itertools.combinations(range(n), 2))
@@ -261,7 +277,7 @@ def match_all(phis, level: int, *, mirror: bool = False, batch: int = 24,
         chunk = pairs[k:k + batch]
         padded = chunk + [chunk[-1]] * (batch - len(chunk))  # one compiled size
         i, j = np.array(padded).T
-        sol = match_sais(phis[i], phis[j], level, mirror=mirror, **kwargs)
+        sol = match_sais(phis[i], phis[j], level, mirror=mirror, options=options)
         d = np.asarray(sol.smoothed_distance if smoothed else sol.distance)
         t = np.asarray(sol.transform)
         for m, (p, q) in enumerate(chunk):
@@ -275,7 +291,7 @@ FRAMES = ("nearer", "a")  # the node order an interpolated SAI is blended in
 
 def interpolate(phi_a: np.ndarray, phi_b: np.ndarray, level: int, s, *, mirror: bool = False,
                 match: dict | None = None, frame: str = "nearer",
-                **kwargs) -> tuple[np.ndarray, dict]:
+                options: MatchOptions | None = None) -> tuple[np.ndarray, dict]:
     """Eq. 4.11: B matched to A (or ``match``, a :func:`match_result` dict) and blended;
     returns phi_C ((n,) or (k, n) for k values of ``s``) and the match.
 
@@ -285,11 +301,13 @@ def interpolate(phi_a: np.ndarray, phi_b: np.ndarray, level: int, s, *, mirror: 
     resampling smooths the SAI). ``"nearer"`` (beyond the thesis, the default) blends in
     the node order of the nearer end: A's for s <= 1/2; beyond it, B's,
     (1 - s) phi_A(T^T s_m) + s phi_B (T is orthogonal). So both ends are the inputs
-    themselves, and each rebuilds its specimen as well as the inverse mapping does."""
+    themselves, and each rebuilds its specimen as well as the inverse mapping does.
+    ``options``: the matcher's (default :func:`match_options`)."""
     if frame not in FRAMES:
         raise ValueError(f"frame must be one of {FRAMES}, got {frame!r}")
     if match is None:
-        match = match_result(match_sais(phi_a, phi_b, level, mirror=mirror))
+        match = match_result(match_sais(phi_a, phi_b, level, mirror=mirror,
+                                        options=options or match_options()))
     t = jnp.asarray(match["sphere_transform"])
     a, b = jnp.asarray(phi_a), jnp.asarray(phi_b)
     s = np.asarray(s, dtype=float)
@@ -303,16 +321,18 @@ def interpolate(phi_a: np.ndarray, phi_b: np.ndarray, level: int, s, *, mirror: 
 def interpolate_files(a: str | os.PathLike, b: str | os.PathLike, s: float,
                       out: str | os.PathLike, *, mirror: bool = False,
                       method: str | None = None, settings: InverseSettings | None = None,
-                      picture: bool = False, **kwargs) -> tuple[Reconstruction, dict]:
-    """``fowljax interpolate A.sai.npz B.sai.npz --s 0.5 -o C.ply``: match, blend (eq. 4.11),
-    reconstruct at the scale (1 - s) scale_A + s scale_B, write ``out``."""
+                      picture: bool = False, options: MatchOptions | None = None,
+                      **kwargs) -> tuple[Reconstruction, dict]:
+    """``fowljax interpolate A.sai.npz B.sai.npz --s 0.5 -o C.ply``: match (``options``,
+    default :func:`match_options`), blend (eq. 4.11), reconstruct at the scale
+    (1 - s) scale_A + s scale_B, write ``out``."""
     if not 0.0 <= s <= 1.0:
         raise ValueError(f"s must be in [0, 1], got {s}")
     sa, sb = read_sai(a), read_sai(b)
     level = int(sa["level"])
     if int(sb["level"]) != level:
         raise SaiFileError(f"{a} and {b} are on different domes")
-    phi_c, match = interpolate(sa["phi"], sb["phi"], level, s, mirror=mirror)
+    phi_c, match = interpolate(sa["phi"], sb["phi"], level, s, mirror=mirror, options=options)
     match = {**match, "unconverged": _unconverged((a, sa), (b, sb))}
     scale = (1.0 - s) * float(sa["scale"]) + s * float(sb["scale"])
     rec = reconstruct(phi_c, level, settings=settings, method=method, scale=scale, **kwargs)
