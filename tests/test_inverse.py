@@ -141,6 +141,9 @@ def test_bad_input_and_nonfinite_angles():
         inverse_map(jnp.zeros(320), 2, method="newton")
     with pytest.raises(ValueError, match="shape"):
         inverse_map(jnp.zeros(321), 2)
+    with pytest.raises(ValueError, match="start='dome'"):
+        inverse_map(jnp.zeros(320), 2, method="least_squares", start="thesis",
+                    initial=jnp.zeros((320, 3)))
     phi = jnp.zeros(320).at[5].set(jnp.nan)
     for opts in (dict(method="thesis"), LS):
         sol = inverse_map(phi, 2, jnp.full((320, 3), 1 / 3), **opts)

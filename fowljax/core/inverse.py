@@ -445,6 +445,9 @@ def inverse_map(phi, level: int, metric=None, *, method: str = "least_squares",
         return _jit_thesis(phi, nb, sphere, metric, options=options)
     initial = kwargs.pop("initial", None)
     if start == "thesis":
+        if initial is not None:
+            raise ValueError("initial positions apply to start='dome'; start='thesis' begins "
+                             "at the thesis iteration's result")
         thesis = {k: kwargs.pop(k) for k in ThesisOptions._fields[2:] if k in kwargs}
         first = _jit_thesis(phi, nb, sphere, metric, options=ThesisOptions(
             max_steps=start_steps, tolerance=1e-6, **thesis))

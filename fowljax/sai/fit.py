@@ -272,8 +272,7 @@ def _fit_batch(specimens, settings: SaiSettings, dome, search: str, spring: bool
     record = {**record, "compile_seconds": t1 - t0 + reg_compile, "batch_size": n,
               "devices": n_devices, "batch_chunk": chunk, "regularise_steps": steps_reg,
               "regularise_beta": beta_reg, "reverse_samples": reverse,
-              "reverse_weight": settings.reverse_weight,
-              "reverse_outward": True}
+              "reverse_weight": settings.reverse_weight}
     # Fits made in a reflected frame are turned into the proper frame (one axis reversed,
     # nodes renumbered), so every SAI is read in a rotation frame of its model.
     sol = jax.device_get(sol)  # one transfer, not an eager slice per specimen and field
