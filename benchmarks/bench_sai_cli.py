@@ -1,13 +1,14 @@
 """`fowljax sai` end to end, as a user runs it, against a plain NumPy + cKDTree loop.
 
     JAX_PLATFORMS=cpu python benchmarks/bench_sai_cli.py [--specimens 24] [--level 4]
-        [--baseline-specimens 3]
+        [--baseline-specimens 3] [--repeats 3]
 
 fowljax: the built-in cohort's first ``--specimens`` skulls written as PLY files, then the
 command ``fowljax sai DIR/*.ply -o OUT --level L`` timed as a subprocess (start-up, loading,
 host preparation, compilation, the fits, every output file) three times: with an empty
 compilation cache (a first run), again with the cache it filled (every later run), and with
-the cache and ``--no-pictures``. Where the time goes: the compile time recorded in the SAI
+the cache and ``--no-pictures``; the later runs ``--repeats`` times each, alternating, the
+fastest counted. Where the time goes: the compile time recorded in the SAI
 files, and the differences of the runs (compilation, pictures).
 
 The peer: ``benchmarks/numpy_deform.py``, the same update one specimen at a time with a k-d
@@ -25,6 +26,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
@@ -56,6 +59,7 @@ def main():
     parser.add_argument("--specimens", type=int, default=24)
     parser.add_argument("--level", type=int, default=4)
     parser.add_argument("--baseline-specimens", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
     cohort = builtin_cohort()
     with tempfile.TemporaryDirectory() as tmp:
@@ -65,8 +69,14 @@ def main():
         cache = Path(tmp) / "cache"
         first, code = _command(meshes, Path(tmp) / "a", args.level, True, cache)
         cold_compile = _compile_seconds(Path(tmp) / "a")
-        with_pictures, _ = _command(meshes, Path(tmp) / "b", args.level, True, cache)
-        without, _ = _command(meshes, Path(tmp) / "c", args.level, False, cache)
+        # Later runs alternate with and without pictures; the fastest of the repeats
+        # (the machine's speed drifts).
+        with_pictures, without = np.inf, np.inf
+        for _ in range(args.repeats):
+            with_pictures = min(with_pictures, _command(meshes, Path(tmp) / "b", args.level,
+                                                        True, cache)[0])
+            without = min(without, _command(meshes, Path(tmp) / "c", args.level, False,
+                                            cache)[0])
         compile_s = _compile_seconds(Path(tmp) / "c")
     n = len(meshes)
     print(f"fowljax sai, {n} skulls, level {args.level} (exit code {code}): first run "

@@ -12,7 +12,7 @@ import numpy as np
 
 from .data.mesh import Mesh
 
-__all__ = ["VIEWS", "draw_mesh", "render_mesh", "view_axes"]
+__all__ = ["VIEWS", "draw_mesh", "face_map", "render_mesh", "view_axes"]
 
 # (elevation, azimuth) in degrees, as matplotlib's view_init, canonical skull frame
 # (x toward the beak, z dorsal).
@@ -31,17 +31,36 @@ def view_axes(view: str | tuple[float, float]) -> np.ndarray:
     return np.array([[-sa, ca, 0.0], [-se * ca, -se * sa, ce], [ce * ca, ce * sa, se]])
 
 
+def face_map(mesh: Mesh, view: str | tuple[float, float] = "lateral", *, size: int = 320,
+             zoom: float = 0.95, supersample: int = 1) -> np.ndarray:
+    """(n * n,) index of the face :func:`render_mesh` shows at each pixel (-1: none), n =
+    ``size`` x ``supersample``, rows from the top; depends on the geometry alone, so a
+    caller drawing one mesh in many colourings computes it once."""
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    f = np.asarray(mesh.triangles, dtype=np.int64)
+    n = size * supersample
+    screen = v @ view_axes(view).T                        # right, up, toward the viewer
+    lo, hi = screen[:, :2].min(axis=0), screen[:, :2].max(axis=0)
+    screen[:, :2] -= (lo + hi) / 2.0
+    half = max(float((hi - lo).max()) / 2.0, 1e-300) / zoom
+    px = (screen[:, 0] / half + 1.0) * n / 2.0            # pixel coordinates, y downward
+    py = (1.0 - screen[:, 1] / half) * n / 2.0
+    return _visible_faces(px[f], py[f], screen[f, 2], n)
+
+
 def render_mesh(mesh: Mesh, view: str | tuple[float, float] = "lateral", *, size: int = 320,
                 color=(0.85, 0.80, 0.70), face_colors: np.ndarray | None = None,
-                light=(0.3, -0.6, 0.75), zoom: float = 0.95, supersample: int = 1) -> np.ndarray:
+                light=(0.3, -0.6, 0.75), zoom: float = 0.95, supersample: int = 1,
+                faces_seen: np.ndarray | None = None) -> np.ndarray:
     """(size, size, 4) uint8 RGBA picture of ``mesh`` seen from ``view``: orthographic, the
     outline's larger side filling ``zoom`` of the picture, each pixel the nearest face's
     colour (``color``, or ``face_colors`` (F, 3) RGB in [0, 1]) times a Lambert shade
     0.35 + 0.65 max(0, n . light) (light in the mesh frame); transparent where no face is.
-    Rendered at ``supersample`` times the size and averaged down (anti-aliasing)."""
+    Rendered at ``supersample`` times the size and averaged down (anti-aliasing).
+    ``faces_seen``: the mesh's :func:`face_map` for this view, size, zoom and supersample
+    where the caller has it."""
     v = np.asarray(mesh.vertices, dtype=np.float64)
     f = np.asarray(mesh.triangles, dtype=np.int64)
-    axes = view_axes(view)
     tri = v[f]
     normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
@@ -50,15 +69,9 @@ def render_mesh(mesh: Mesh, view: str | tuple[float, float] = "lateral", *, size
     base = np.asarray(color)[None, :] if face_colors is None else np.asarray(face_colors)
     rgb = np.clip((0.35 + 0.65 * shade[:, None]) * base, 0.0, 1.0)
 
-    n = size * supersample
-    screen = v @ axes.T                                   # right, up, toward the viewer
-    lo, hi = screen[:, :2].min(axis=0), screen[:, :2].max(axis=0)
-    screen[:, :2] -= (lo + hi) / 2.0
-    half = max(float((hi - lo).max()) / 2.0, 1e-300) / zoom
-    px = (screen[:, 0] / half + 1.0) * n / 2.0            # pixel coordinates, y downward
-    py = (1.0 - screen[:, 1] / half) * n / 2.0
-    face = _visible_faces(px[f], py[f], screen[f, 2], n)
-    colors = np.zeros((n * n, 4))
+    face = (face_map(mesh, view, size=size, zoom=zoom, supersample=supersample)
+            if faces_seen is None else faces_seen)
+    colors = np.zeros((len(face), 4))
     hit = face >= 0
     colors[hit, :3] = rgb[face[hit]]
     colors[hit, 3] = 1.0

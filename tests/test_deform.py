@@ -155,11 +155,21 @@ def test_regularisation_phase_makes_the_fit_locally_regular_on_the_surface(max_h
     fit = jax.jit(deform, static_argnames=STATIC)(
         model, jnp.asarray(dome.sphere), jnp.asarray(dome.neighbours), fit_forces(SAI),
         damping=SAI.damping, stop=stop)
-    reg = jax.jit(regularise, static_argnames=("forces", "damping", "steps"))(
-        model, fit.canonical, jnp.asarray(dome.neighbours),
-        (External(SAI.alpha, SAI.distance_threshold), Internal(0.5)), damping=SAI.damping,
-        steps=300)
+    run = jax.jit(regularise, static_argnames=("forces", "damping", "steps"))
+    forces = (External(SAI.alpha, SAI.distance_threshold), Internal(0.5))
+    reg = run(model, fit.canonical, jnp.asarray(dome.neighbours), forces,
+              damping=SAI.damping, steps=300)
     assert int(reg.steps) == 300 and int(reg.result) == RESULTS.max_steps_reached
+    # The fit reports its nodes' exact nearest model vertices (numpy brute force), and the
+    # phase started from them skips its first search and ends the same.
+    pts, q = np.asarray(model.points)[np.asarray(model.mask)], np.asarray(fit.canonical)
+    for rows in np.array_split(np.arange(len(q)), 16):
+        d2 = ((q[rows, None, :] - pts[None, :, :]) ** 2).sum(-1)
+        np.testing.assert_allclose(d2[np.arange(len(rows)), np.asarray(fit.nearest)[rows]],
+                                   d2.min(1), rtol=1e-12)
+    hinted = run(model, fit.canonical, jnp.asarray(dome.neighbours), forces,
+                 damping=SAI.damping, steps=300, nearest=fit.nearest)
+    np.testing.assert_array_equal(np.asarray(hinted.positions), np.asarray(reg.positions))
     before = numpy_metric_deviation(np.asarray(fit.positions), dome.neighbours)
     after = numpy_metric_deviation(np.asarray(reg.positions), dome.neighbours)
     assert after < 0.2 * before, (before, after)

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from fowljax.core.dome import simplex_mesh
-from fowljax.core.simplex import simplex_angles, simplex_node
+from fowljax.core._vec import Vec3
+from fowljax.core.simplex import simplex_angle_vec, simplex_angles, simplex_node
 
 
 def _reference(p, p1, p2, p3):
@@ -46,6 +47,16 @@ def test_agrees_with_circumsphere_definition_on_random_tetrahedra():
         phi, bary = _reference(*x[i])
         assert float(node.phi[i]) == pytest.approx(phi, abs=1e-10)
         np.testing.assert_allclose(node.metric[i], bary, atol=1e-10)
+
+
+@pytest.mark.parametrize("dtype, tol", [(np.float64, 1e-10), (np.float32, 2e-4)])
+def test_angle_alone_agrees_with_circumsphere_definition(dtype, tol):
+    x = _random_tetrahedra(np.random.default_rng(2), 500)
+    cols = [Vec3.of(jnp.asarray(x[:, i].T, dtype)) for i in range(4)]
+    phi = np.asarray(jax.jit(simplex_angle_vec)(*cols))
+    ref = np.array([_reference(*x[i])[0] for i in range(len(x))])
+    assert phi.dtype == dtype
+    np.testing.assert_allclose(phi, ref, atol=tol)
 
 
 def test_invariant_to_rotation_translation_and_scale():

@@ -45,7 +45,7 @@ from ._vec import Vec3, dot3, norm3
 from .frame import Frame, canonical_frame, canonical_order, to_frame
 from .forces import (external_magnitude, internal_force, reverse_pull, shape_magnitude,
                      spring_force)
-from .simplex import simplex_node_vec
+from .simplex import simplex_angle_vec, simplex_node_vec
 
 __all__ = ["Geometry", "External", "Internal", "Spring", "Shape", "Reverse", "Stop", "Search",
            "fit_forces", "regularise_forces", "SurfaceModel", "DeformSolution", "surface_model",
@@ -219,7 +219,8 @@ class DeformSolution(NamedTuple):
     :class:`RESULTS` code; per step (first ``steps`` entries valid, in diagonal units):
     ``error_mean`` and ``error_sum`` of the node-to-closest-point distances (eq. 4.8),
     ``edge_variance`` and ``edge_cv`` (coefficient of variation) of the
-    mesh's edge lengths."""
+    mesh's edge lengths; ``nearest`` (n,) each node's exact closest model vertex (an index
+    into :attr:`SurfaceModel.points`), which :func:`regularise` starts from."""
 
     positions: Array
     closest: Array
@@ -230,6 +231,7 @@ class DeformSolution(NamedTuple):
     error_sum: Array
     edge_variance: Array
     edge_cv: Array
+    nearest: Array
 
 
 def surface_model(vertices: np.ndarray, triangles: np.ndarray, *, n_points: int | None = None,
@@ -399,7 +401,8 @@ def _where_active(active, fn, *args):
 
 def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Array, "n 3"],
            forces: tuple, *, damping: float, stop: Stop = Stop(), search: Search = Search(),
-           initial: Float[Array, "n 3"] | None = None) -> DeformSolution:
+           initial: Float[Array, "n 3"] | None = None, histories: bool = True,
+           nearest: Int[Array, " n"] | None = None) -> DeformSolution:
     """Fit the 2-simplex mesh (unit ``sphere`` positions, ``neighbours``) onto one ``model``
     by eq. 4.7 (see the module docstring), k = ``damping``, the force the sum of the terms
     ``forces`` (:class:`External`, :class:`Internal`, :class:`Spring`, :class:`Shape`,
@@ -408,7 +411,11 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
     closest points as ``search`` says (:class:`Search`; ``"exact"`` also searches the
     Reverse force's nodes exactly every step). ``initial`` (n, 3, the model's canonical
     frame, as :attr:`DeformSolution.canonical`): start from these positions (at rest)
-    instead of the enclosing sphere. The terms are compile-time constants (hashable).
+    instead of the enclosing sphere, and ``nearest`` (:attr:`DeformSolution.nearest`) their
+    exact closest model vertices, so the first exact search is skipped. The terms are
+    compile-time constants (hashable).
+    ``histories=False`` (a run with no stop rule but ``max_steps``) leaves the per-step
+    histories zero and skips their reductions (about a sixth of a step's time on a CPU).
 
     Inside the loop positions are (3, n), coordinates first, and the per-node kernels run on
     their coordinate rows (:class:`~fowljax.core._vec.Vec3`), so every update is one
@@ -419,6 +426,9 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
     search, full_search_every, closest_point = search
     if search not in ("exact", "fast") or closest_point not in ("vertex", "triangle"):
         raise ValueError(f"unknown search {search!r} or closest_point {closest_point!r}")
+    if not histories and (stop.error > 0 or stop.stall_tolerance > 0):
+        raise ValueError("a stop rule reads the error history: histories=False needs "
+                         "Stop(error=0, stall_tolerance=0)")
     points, mask = model.points, model.mask
     m_pad = points.shape[0]
     points_t = with_sentinel(points)
@@ -444,7 +454,8 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
             return nearest_vertex(p.T, points, mask)[0]
         return nearest_vertex_bounded(p.T, points, mask, hint, query_order=node_order)[0]
 
-    init = _State(p0, p0, full_search(p0), jnp.zeros(n_rev, jnp.int32),
+    first = full_search(p0) if nearest is None else nearest.astype(jnp.int32)
+    init = _State(p0, p0, first, jnp.zeros(n_rev, jnp.int32),
                   jnp.asarray(0), jnp.asarray(False),
                   jnp.asarray(int(RESULTS.max_steps_reached)), jnp.asarray(jnp.inf, points.dtype),
                   zeros, zeros, zeros, zeros)
@@ -453,16 +464,15 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
     def neighbours_of(pos: Vec3) -> list[Vec3]:
         return [Vec3(*(jnp.take(x, j, mode="clip") for x in pos)) for j in nb]
 
-    def node_angles(p):
-        pos = Vec3.of(p)
-        return simplex_node_vec(pos, *neighbours_of(pos)).phi
+    def node_angles(p, q):
+        return simplex_angle_vec(Vec3.of(p), *q)
 
-    def node_terms(p, m, owner, phi):
+    def node_terms(p, q, m, owner, phi):
         """Each node's force as seven rows (its part along the normal N, N, and the rest of
         it) and its three edge lengths: (7, n), (3, n). The terms' parts are summed in
-        their order."""
+        their order. ``q``: the neighbours' positions, or None to gather them here."""
         pos = Vec3.of(p)
-        q = neighbours_of(pos)
+        q = neighbours_of(pos) if q is None else q
         lengths = jnp.stack([norm3(x - pos) for x in q])
         node = simplex_node_vec(pos, *q)
         g = Geometry(p, pos, q, lengths, node, Vec3.of(m), phi, nb, owner, samples)
@@ -480,29 +490,36 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
     def step(s: _State, nearest, owner) -> _State:
         active = ~s.done & (s.step < max_steps)
         m = _closest_points(model, s.p, nearest, closest_point)
-        d = s.p - m
-        dist = jnp.sqrt(jnp.sum(d * d, axis=0))  # NaN stays NaN (norm3 would hide it)
-        err_sum, err_mean = jnp.sum(dist), jnp.mean(dist)
-        phi = (_where_active(active, node_angles, s.p) if angles
+        # With angles, the neighbours' positions are gathered once for both passes.
+        q = neighbours_of(Vec3.of(s.p)) if angles else None
+        phi = (_where_active(active, node_angles, s.p, q) if angles
                else jnp.zeros(n_nodes, s.p.dtype))
-        rows, lengths = _where_active(active, node_terms, s.p, m, owner, phi)
-        rest = jnp.mean(lengths)
+        rows, lengths = _where_active(active, node_terms, s.p, q, m, owner, phi)
         force = rows[1:4] * rows[0] + rows[4:]
         p_new = s.p + (1.0 - k) * (s.p - s.p_prev) + force
-        finite = jnp.all(jnp.isfinite(p_new)) & jnp.isfinite(err_mean)
-        converged = finite & (err_mean < stop.error)
-        i = jnp.minimum(s.step, max_steps - 1)
+        finite = jnp.all(jnp.isfinite(p_new))
+        record = {}
+        converged = jnp.asarray(False)
+        if histories:
+            d = s.p - m
+            dist = jnp.sqrt(jnp.sum(d * d, axis=0))  # NaN stays NaN (norm3 would hide it)
+            err_sum, err_mean = jnp.sum(dist), jnp.mean(dist)
+            finite = finite & jnp.isfinite(err_mean)
+            converged = finite & (err_mean < stop.error)
+            i = jnp.minimum(s.step, max_steps - 1)
+            record = dict(
+                error_mean=s.error_mean.at[i].set(err_mean),
+                error_sum=s.error_sum.at[i].set(err_sum),
+                edge_variance=s.edge_variance.at[i].set(jnp.var(lengths)),
+                edge_cv=s.edge_cv.at[i].set(safe_div(jnp.std(lengths), jnp.mean(lengths))))
         moved = ~converged & finite
-        new = _State(
+        new = s._replace(
             p=jnp.where(moved, p_new, s.p), p_prev=jnp.where(moved, s.p, s.p_prev),
             nearest=nearest, owner=owner, step=s.step + moved.astype(s.step.dtype),
             done=converged | ~finite,
             result=jnp.where(converged, int(RESULTS.successful),
                              jnp.where(finite, s.result, int(RESULTS.nonfinite))),
-            epoch_error=s.epoch_error,
-            error_mean=s.error_mean.at[i].set(err_mean), error_sum=s.error_sum.at[i].set(err_sum),
-            edge_variance=s.edge_variance.at[i].set(jnp.var(lengths)),
-            edge_cv=s.edge_cv.at[i].set(safe_div(jnp.std(lengths), rest)))
+            **record)
         return jax.tree.map(lambda x, y: jnp.where(active, x, y), new, s)
 
     def full_reverse_search(p):
@@ -547,27 +564,31 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
     return DeformSolution(
         positions=to_model(final.p), closest=to_model(m), canonical=final.p.T, steps=final.step,
         result=final.result, error_mean=final.error_mean, error_sum=final.error_sum,
-        edge_variance=final.edge_variance, edge_cv=final.edge_cv)
+        edge_variance=final.edge_variance, edge_cv=final.edge_cv, nearest=final.nearest)
 
 
 def regularise(model: SurfaceModel, positions: Float[Array, "n 3"],
                neighbours: Int[Array, "n 3"], forces: tuple, *, damping: float, steps: int,
-               search: Search = Search()) -> DeformSolution:
+               search: Search = Search(), nearest: Int[Array, " n"] | None = None
+               ) -> DeformSolution:
     """A final regularisation phase after a fit (beyond the thesis): ``steps`` steps of eq.
-    4.7 from the fitted ``positions`` (the canonical frame, :attr:`DeformSolution.canonical`)
-    with the terms ``forces`` (:func:`regularise_forces`: the spring force off, the
-    internal force at ``regularise_beta``, the shape constraint) and no stop rule.
+    4.7 from the fitted ``positions`` (the canonical frame, :attr:`DeformSolution.canonical`;
+    ``nearest``: the fit's :attr:`DeformSolution.nearest`, or None to search) with the terms
+    ``forces`` (:func:`regularise_forces`: the spring force off, the internal force at
+    ``regularise_beta``, the shape constraint) and no stop rule.
 
     F_int = G - Q (eq. 4.5) lies in the plane of a node's neighbours and F_ext (eq. 4.3) along
     its normal, so the nodes slide along the surface toward local regularity (metric
     parameters 1/3) while F_ext keeps them on it. The SAI presumes a locally regular mesh
     (SPEC 3.5): only then do the simplex angles alone determine the shape. The spring force
     evens the edge lengths instead, a different regularity that the angles do not encode.
-    The result is ``max_steps_reached`` (or ``nonfinite``) by construction; the histories are
-    those of the phase. A Reverse term keeps the nodes on protrusions while the internal
-    force evens them out. Without the Shape constraint a few nodes stay as needles far off
-    their neighbours' plane (|t| / r up to 2.8 on the cohort skulls), which no inverse
-    mapping rebuilds; with 0.3 over 1000 steps at beta 1.0 (or 2000 at 0.5), level-4
-    reconstructions within 0.5 % of the diagonal (experiments/README.md)."""
+    The result is ``max_steps_reached`` (or ``nonfinite``) by construction; the phase keeps
+    no per-step histories (``histories=False`` of :func:`deform`: zeros). A Reverse term
+    keeps the nodes on protrusions while the internal force evens them out. Without the
+    Shape constraint a few nodes stay as needles far off their neighbours' plane (|t| / r up
+    to 2.8 on the cohort skulls), which no inverse mapping rebuilds; with 0.3 over 1000
+    steps at beta 1.0 (or 2000 at 0.5), level-4 reconstructions within 0.5 % of the diagonal
+    (experiments/README.md)."""
     return deform(model, jnp.zeros_like(positions), neighbours, forces, damping=damping,
-                  stop=Stop(max_steps=steps), search=search, initial=positions)
+                  stop=Stop(max_steps=steps), search=search, initial=positions,
+                  histories=False, nearest=nearest)

@@ -87,14 +87,13 @@ def canonical_frame(vertices: np.ndarray, triangles: np.ndarray) -> Frame:
     centre_local = (w[:, None] * (a + b + c)).sum(axis=0) / 3.0
     a, b, c = a - centre_local, b - centre_local, c - centre_local
     s = a + b + c
-    second = sum(np.einsum("t,ti,tj->ij", w, x, x) for x in (s, a, b, c)) / 12.0
+    second = sum((x * w[:, None]).T @ x for x in (s, a, b, c)) / 12.0
     second = 0.5 * (second + second.T)
     values, vectors = np.linalg.eigh(second)
     order = np.argsort(values)[::-1]
     values, axes = np.maximum(values[order], 0.0), vectors[:, order].T
     ua, ub, uc = a @ axes.T, b @ axes.T, c @ axes.T
-    h3 = (ua**3 + ub**3 + uc**3 + ua**2 * (ub + uc) + ub**2 * (ua + uc) + uc**2 * (ua + ub)
-          + ua * ub * uc)
+    h3 = (ua * ua + ub * ub + uc * uc) * (ua + ub + uc) + ua * ub * uc  # (no pow: slow)
     third = (w[:, None] * h3).sum(axis=0) / 10.0
     sign = np.where(third < 0, -1.0, 1.0)
     axes = axes * sign[:, None]
@@ -158,7 +157,16 @@ def _mirror_nodes(level: int, axis: int) -> np.ndarray:
     sphere = simplex_mesh(level).sphere
     mirrored = sphere.copy()
     mirrored[:, axis] *= -1.0
-    return np.argmax(mirrored @ sphere.T, axis=1)
+    # The dome maps onto itself: match the points by sorting their coordinates on a grid
+    # far coarser than round-off and far finer than the node spacing; checked, with the
+    # dense nearest-point match where a coordinate fell on a grid boundary.
+    keys = [np.round(x * 2.0**20).astype(np.int64) for x in (sphere, mirrored)]
+    order, mirror_order = (np.lexsort(k.T[::-1]) for k in keys)
+    match = np.empty(len(sphere), np.int64)
+    match[mirror_order] = order
+    if np.abs(sphere[match] - mirrored).max() > 1e-9:
+        return np.argmax(mirrored @ sphere.T, axis=1)
+    return match
 
 
 def mirror_nodes(level: int, axis: int = 0) -> np.ndarray:

@@ -23,10 +23,11 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
 from ._safe import safe_div
+from ._trig import atan2, sin_cos
 from ._vec import Vec3, cross3, dot3, norm3
 
-__all__ = ["SimplexNode", "simplex_node", "simplex_node_vec", "simplex_angles",
-           "height_from_angle"]
+__all__ = ["SimplexNode", "simplex_node", "simplex_node_vec", "simplex_angle_vec",
+           "simplex_angles", "height_from_angle"]
 
 
 class SimplexNode(NamedTuple):
@@ -69,11 +70,28 @@ def simplex_node_vec(p: Vec3, p1: Vec3, p2: Vec3, p3: Vec3) -> SimplexNode:
     l = norm3(foot - circumcentre)  # noqa: E741
     y, x = 2.0 * r * t, r * r - l * l - t * t
     flat = (x * x + y * y) > 0.0
-    phi = jnp.where(flat, jnp.arctan2(jnp.where(flat, y, 0.0), jnp.where(flat, x, 1.0)), 0.0)
+    phi = jnp.where(flat, atan2(jnp.where(flat, y, 0.0), jnp.where(flat, x, 1.0)), 0.0)
     e1 = safe_div(dot3(cross3(p2 - foot, p3 - foot), normal), area2)
     e2 = safe_div(dot3(cross3(p3 - foot, p1 - foot), normal), area2)
     metric = Vec3(e1, e2, 1.0 - e1 - e2)
     return SimplexNode(phi, metric, t, r, l, normal, foot, circumcentre, barycentre)
+
+
+def simplex_angle_vec(p: Vec3, p1: Vec3, p2: Vec3, p3: Vec3) -> Array:
+    """The simplex angle of :func:`simplex_node_vec` alone, by fewer operations: with
+    d = P - P1 and c = C - P1, r^2 - l^2 - t^2 = r^2 - |d - c|^2 = 2 d . c - |d|^2 and
+    2 r t = 2 |c| (d . w) / |w| (w the neighbours' normal before normalising). 0 where the
+    neighbours are collinear."""
+    u, v, d = p2 - p1, p3 - p1, p - p1
+    w = cross3(u, v)
+    w2 = dot3(w, w)
+    ok = w2 > 1e-30
+    safe_w2 = jnp.where(ok, w2, 1.0)
+    c = (cross3(v, w) * dot3(u, u) + cross3(w, u) * dot3(v, v)) * (0.5 / safe_w2)
+    x = 2.0 * dot3(d, c) - dot3(d, d)
+    y = 2.0 * norm3(c) * dot3(d, w) * jax.lax.rsqrt(safe_w2)
+    flat = ok & ((x * x + y * y) > 0.0)
+    return jnp.where(flat, atan2(jnp.where(flat, y, 0.0), jnp.where(flat, x, 1.0)), 0.0)
 
 
 def _stacked(node: SimplexNode, axis: int) -> SimplexNode:
@@ -104,7 +122,7 @@ def height_from_angle(phi: Array, r: Array, l: Array) -> Array:  # noqa: E741
     t = (r^2 - l^2) sin phi / (r cos phi + sqrt D) for cos phi >= 0 and
     t = (sqrt D - r cos phi) / sin phi otherwise (the same root, rationalised, so neither
     form cancels); t = 0 at phi = 0, +/- sqrt(r^2 - l^2) at phi = +/- pi/2."""
-    s, c = jnp.sin(phi), jnp.cos(phi)
+    s, c = sin_cos(phi)
     k = r * r - l * l
     d = r * r * c * c + k * s * s  # < 0 only for an angle no height reaches (l > r)
     root = jnp.sqrt(jnp.where(d > 0.0, d, 1.0)) * (d > 0.0)

@@ -145,9 +145,10 @@ def _specimen_map(fn, chunk: int, n_devices: int = 1):
 # a traced value cost a third of a step (docs/BENCHMARKS.md).
 @functools.lru_cache(maxsize=16)
 def _batched_regularise(forces, damping, steps, search, chunk=0, n_devices=1):
-    return _specimen_map(lambda model, positions, nb: regularise(
-        model, positions, nb, forces, damping=damping, steps=steps, search=search),
-        chunk, n_devices)
+    """The batched phase; the second argument is each fit's (canonical, nearest)."""
+    return _specimen_map(lambda model, start, nb: regularise(
+        model, start[0], nb, forces, damping=damping, steps=steps, search=search,
+        nearest=start[1]), chunk, n_devices)
 
 
 @functools.lru_cache(maxsize=16)
@@ -257,7 +258,7 @@ def _fit_batch(specimens, settings: SaiSettings, dome, search: str, spring: bool
         reg_statics = (regularise_forces(settings, beta=beta_reg), settings.damping,
                        steps_reg, how, chunk, n_devices)
         run_reg = _batched_regularise(*reg_statics)
-        reg_args = (fit_batch, sol.canonical, args[2])
+        reg_args = (fit_batch, (sol.canonical, sol.nearest), args[2])
         t2 = time.perf_counter()
         reg_compiled = executables.compiled(run_reg, reg_args,
                                             f"sai.regularise{reg_statics!r}")
@@ -266,7 +267,7 @@ def _fit_batch(specimens, settings: SaiSettings, dome, search: str, spring: bool
         # The fit's result and histories are kept; a phase that fails leaves its NaN code.
         bad = after.result == int(RESULTS.nonfinite)
         sol = sol._replace(positions=after.positions, closest=after.closest,
-                           canonical=after.canonical,
+                           canonical=after.canonical, nearest=after.nearest,
                            result=jnp.where(bad, after.result, sol.result))
     seconds = (time.perf_counter() - t1 - reg_compile) / n
     record = {**record, "compile_seconds": t1 - t0 + reg_compile, "batch_size": n,
@@ -282,7 +283,9 @@ def _fit_batch(specimens, settings: SaiSettings, dome, search: str, spring: bool
         if axis is not None:
             canonical[i, :, axis] *= -1.0
             canonical[i] = canonical[i][mirror_nodes(settings.dome_level, axis)]
-    phi, metric = jax.device_get(_angles(jnp.asarray(canonical), jnp.asarray(dome.neighbours)))
+    angle_args = (jnp.asarray(canonical), jnp.asarray(dome.neighbours))
+    phi, metric = jax.device_get(executables.compiled(_angles, angle_args, "sai.angles")(
+        *angle_args))
     fits = []
     for i, (name, _) in enumerate(specimens):
         steps = int(sol.steps[i])
@@ -402,14 +405,29 @@ def _picture(fit: SaiFit, dome, faces, colors, path: Path) -> Path:
 
     face_colors = colors[faces].mean(axis=1) / 255.0
     fig = Figure(figsize=(8, 4), dpi=80)
-    for k, (mesh, title) in enumerate(((Mesh(fit.positions, faces), "fitted mesh"),
-                                       (Mesh(dome.sphere, faces), "SAI"))):
-        fig.figimage(render_mesh(mesh, "oblique", size=294, face_colors=face_colors),
-                     xo=13 + 320 * k, yo=0)
+    for k, (mesh, title, seen) in enumerate((
+            (Mesh(fit.positions, faces), "fitted mesh", None),
+            (Mesh(dome.sphere, faces), "SAI", _sphere_faces_seen(fit.level)))):
+        fig.figimage(render_mesh(mesh, "oblique", size=_PICTURE_SIZE, face_colors=face_colors,
+                                 faces_seen=seen), xo=13 + 320 * k, yo=0)
         fig.text(0.25 + 0.5 * k, 0.96, f"{fit.name}: {title}", ha="center", va="center",
                  fontsize=9)
-    fig.savefig(path, dpi=80)
+    # zlib level 1: a fifth of the default's encoding time, the same pixels.
+    fig.savefig(path, dpi=80, pil_kwargs={"compress_level": 1})
     return path
+
+
+_PICTURE_SIZE = 294
+
+
+@functools.lru_cache(maxsize=4)
+def _sphere_faces_seen(level: int) -> np.ndarray:
+    """The SAI sphere's face map (the same geometry in every picture)."""
+    from ..plot import face_map
+
+    dome = simplex_mesh(level)
+    return face_map(Mesh(dome.sphere, cell_triangles(dome.cells)), "oblique",
+                    size=_PICTURE_SIZE)
 
 
 def convergence_picture(sai_dir: str | Path, names: list[str], groups: list[str],
