@@ -12,6 +12,7 @@ did not converge, or a result built on one (each named on stderr and in the stat
 from __future__ import annotations
 
 import argparse
+import atexit
 import contextlib
 import os
 import sys
@@ -717,10 +718,16 @@ def _show_warning(message, category, filename, lineno, file=None, line=None):
 def console() -> int:
     """The ``fowljax`` command: :func:`main` in a process of its own, with every core a JAX
     device (24 skulls fit 1.4x faster on two cores; docs/BENCHMARKS.md) and JAX's
-    persistent compilation cache on (:func:`_use_compilation_cache`)."""
+    persistent compilation cache on (:func:`_use_compilation_cache`). Once every output is
+    closed and the exit handlers have run, the process ends without the interpreter's
+    teardown of JAX's modules and backends (0.2-0.6 s a command)."""
     _use_every_core()
     _use_compilation_cache()
-    return main()
+    code = main()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    atexit._run_exitfuncs()
+    os._exit(code)
 
 
 def main(argv: list[str] | None = None) -> int:

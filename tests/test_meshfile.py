@@ -360,6 +360,37 @@ def test_ply_round_trip_is_exact(real, tmp_path):
         assert np.array_equal(ref.faces, mesh.triangles)
 
 
+def test_binary_stl_and_ply_read_with_numpy_as_trimesh_reads_them(data_dir, tmp_path):
+    # The numpy readers of binary STL and plain binary PLY against trimesh's parse of the
+    # same files: five real finch skulls, and PLY copies with and without vertex colours.
+    for stl in sorted((data_dir / "finch-skulls").glob("*.stl"))[::12]:
+        mesh = load_mesh(stl)
+        ref = trimesh.load(stl, process=False)
+        corners = np.asarray(ref.vertices)[np.asarray(ref.faces)]
+        assert np.array_equal(mesh.vertices[mesh.triangles], corners)
+        colours = np.random.default_rng(0).integers(0, 256, (mesh.n_vertices, 3))
+        for kw in ({}, {"vertex_colors": colours}):
+            ply = tmp_path / "copy.ply"
+            save_mesh(mesh, ply, **kw)
+            back, ref = load_mesh(ply), trimesh.load(ply, process=False)
+            assert np.array_equal(back.vertices, ref.vertices)
+            assert np.array_equal(back.triangles, ref.faces)
+
+
+def test_binary_mesh_files_load_without_importing_trimesh(real, tmp_path):
+    import subprocess
+    import sys
+
+    save_mesh(real.mesh, tmp_path / "a.ply")
+    (tmp_path / "b.stl").write_bytes(real.stl_bytes)
+    code = ("import sys; from fowljax.io import load_mesh; "
+            f"load_mesh({str(tmp_path / 'a.ply')!r}); load_mesh({str(tmp_path / 'b.stl')!r}); "
+            "print('trimesh' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.strip() == "False"
+
+
 def test_stl_round_trip_keeps_geometry(real, tmp_path):
     path = tmp_path / "out.stl"
     save_mesh(real.mesh, path)

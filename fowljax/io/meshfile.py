@@ -1,11 +1,13 @@
 """Read and write triangle mesh files (PLY, STL, OBJ, OFF) as validated :class:`Mesh` objects.
 
 Host side only; every problem is raised as a typed :mod:`fowljax.errors` error naming the
-file. PLY and STL are parsed by trimesh with ``process=False`` (so nothing is repaired
-silently), after a structural check of the raw data trimesh lacks (a truncated PLY or STL
-reads as fewer elements). Parsed here: a binary PLY with lists of several lengths
-(polygons of mixed sizes), which trimesh cannot read, and OBJ and OFF, whose variants
-trimesh reads loosely or not at all. Polygon faces are triangulated (:mod:`fowljax.data.polygons`)
+file. Binary STL, and binary PLY of one vertex and one face element whose sizes match the
+file's length exactly, are read here with numpy (trimesh's import alone takes half a
+second); other PLY and STL files are parsed by trimesh with ``process=False`` (so nothing
+is repaired silently), after a structural check of the raw data trimesh lacks (a truncated
+PLY or STL reads as fewer elements). Parsed here too: a binary PLY with lists of several
+lengths (polygons of mixed sizes), which trimesh cannot read, and OBJ and OFF, whose
+variants trimesh reads loosely or not at all. Polygon faces are triangulated (:mod:`fowljax.data.polygons`)
 with a warning that counts them, PLY triangle strips decoded; the arrays then go through
 :func:`fowljax.data.mesh.mesh_from_arrays`, which checks coordinates, index range, and degenerate
 and duplicate faces.
@@ -21,7 +23,6 @@ import stat
 import warnings
 
 import numpy as np
-import trimesh
 
 from ..errors import (
     EmptyMeshFileError,
@@ -128,7 +129,14 @@ def save_mesh(mesh: Mesh, path: str | os.PathLike, *,
 
 def _read_stl(data: bytes, path) -> tuple[np.ndarray, np.ndarray]:
     _check_stl(data, path)
-    vertices, faces = _to_arrays(_trimesh_load(data, "stl", path), path)
+    n = int.from_bytes(data[80:84], "little")
+    if n and len(data) == _STL_HEADER + _STL_RECORD * n:  # binary: 50-byte records
+        record = np.dtype([("normal", "<f4", 3), ("corners", "<f4", (3, 3)), ("attr", "<u2")])
+        corners = np.frombuffer(data, record, n, _STL_HEADER)["corners"]
+        vertices = corners.reshape(-1, 3).astype(np.float64)
+        faces = np.arange(3 * n, dtype=np.int64).reshape(n, 3)
+    else:
+        vertices, faces = _to_arrays(_trimesh_load(data, "stl", path), path)
     return _merge_identical(vertices, faces)
 
 
@@ -159,6 +167,9 @@ def _check_stl(data: bytes, path) -> None:
 
 
 def _read_ply(data: bytes, path) -> tuple[np.ndarray, np.ndarray]:
+    plain = _read_plain_binary_ply(data)
+    if plain is not None:
+        return plain
     try:
         loaded = _trimesh_load(data, "ply", path)
     except MeshParseError:
@@ -185,6 +196,55 @@ def _read_ply(data: bytes, path) -> tuple[np.ndarray, np.ndarray]:
     if len(strips):
         faces = np.concatenate([faces, _strips(strips, path)])
     return vertices, faces
+
+
+def _read_plain_binary_ply(data: bytes) -> tuple[np.ndarray, np.ndarray] | None:
+    """Vertices and triangles of a binary PLY that holds exactly a ``vertex`` element of
+    scalar properties (x, y, z among them) and a ``face`` element of one index list, every
+    list of three entries, the body exactly the size the header gives; None for any other
+    file (the general readers then parse it, and report what is wrong)."""
+    end = data.find(b"end_header")
+    if end < 0 or not data.startswith(b"ply"):
+        return None
+    body = end + len(b"end_header") + (2 if data[end + 10:end + 12] == b"\r\n" else 1)
+    lines = [line.split() for line in data[:end].decode("ascii", "replace").splitlines()]
+    lines = [w for w in lines[1:] if w and w[0] not in ("comment", "obj_info")]
+    formats = {"binary_little_endian": "<", "binary_big_endian": ">"}
+    if not lines or lines[0][:1] != ["format"] or len(lines[0]) < 2:
+        return None
+    order = formats.get(lines[0][1])
+    elements = []
+    for words in lines[1:]:
+        if words[0] == "element" and len(words) == 3 and words[2].isdigit():
+            elements.append((words[1], int(words[2]), []))
+        elif words[0] == "property" and elements:
+            elements[-1][2].append(words[1:])
+        else:
+            return None
+    if order is None or [e[0] for e in elements] != ["vertex", "face"]:
+        return None
+    (_, n_v, v_props), (_, n_f, f_props) = elements
+    if any(len(p) != 2 or p[0] not in _PLY_TYPES for p in v_props):
+        return None
+    names = [p[1] for p in v_props]
+    if len(f_props) != 1 or len(f_props[0]) != 4 or f_props[0][0] != "list":
+        return None
+    _, count_type, index_type, list_name = f_props[0]
+    if not (list_name in ("vertex_indices", "vertex_index") and {"x", "y", "z"} <= set(names) and count_type in _PLY_TYPES
+            and index_type in _PLY_TYPES and _PLY_TYPES[index_type][0] in "iu"
+            and _PLY_TYPES[count_type][0] in "iu" and len(set(names)) == len(names)):
+        return None
+    vertex = np.dtype([(nm, order + _PLY_TYPES[t]) for t, nm in v_props])
+    face = np.dtype([("count", order + _PLY_TYPES[count_type]),
+                     ("index", order + _PLY_TYPES[index_type], 3)])
+    if len(data) != body + n_v * vertex.itemsize + n_f * face.itemsize:
+        return None
+    v = np.frombuffer(data, vertex, n_v, body)
+    f = np.frombuffer(data, face, n_f, body + n_v * vertex.itemsize)
+    if not n_f or np.any(f["count"] != 3):
+        return None
+    vertices = np.stack([v["x"], v["y"], v["z"]], axis=1).astype(np.float64)
+    return vertices, f["index"].astype(np.int64)
 
 
 def _ply_lists(elements, name: str, path) -> list:
@@ -409,6 +469,8 @@ def _decode(data: bytes, fmt: str, path) -> str:
 
 
 def _trimesh_load(data: bytes, file_type: str, path, **kwargs):
+    import trimesh
+
     try:
         return trimesh.load(io.BytesIO(data), file_type=file_type, process=False, **kwargs)
     except Exception as e:  # trimesh and numpy raise many types on malformed input
@@ -418,6 +480,8 @@ def _trimesh_load(data: bytes, file_type: str, path, **kwargs):
 
 def _to_arrays(loaded, path) -> tuple[np.ndarray, np.ndarray]:
     """Vertices and faces of a trimesh result; the meshes of a Scene are concatenated."""
+    import trimesh
+
     if isinstance(loaded, trimesh.Scene):
         parts = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh)]
     else:

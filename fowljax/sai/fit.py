@@ -398,22 +398,26 @@ def write_sai_outputs(fit: SaiFit, out_dir: str | Path, *, picture: bool = True)
 
 def _picture(fit: SaiFit, dome, faces, colors, path: Path) -> Path:
     """640 x 320 pixels: the fitted mesh and the SAI sphere, 294-pixel renders placed as
-    they are (no axes, no resampling) under their titles."""
-    from matplotlib.figure import Figure
+    they are (no axes, no resampling) under their titles; drawn with Pillow (matplotlib's
+    import and canvas cost more than the renders)."""
+    from PIL import Image, ImageDraw, ImageFont
 
     from ..plot import render_mesh
 
     face_colors = colors[faces].mean(axis=1) / 255.0
-    fig = Figure(figsize=(8, 4), dpi=80)
+    canvas = Image.new("RGBA", (640, 320), "white")
+    draw = ImageDraw.Draw(canvas)
+    font = ImageFont.load_default(size=12)
     for k, (mesh, title, seen) in enumerate((
             (Mesh(fit.positions, faces), "fitted mesh", None),
             (Mesh(dome.sphere, faces), "SAI", _sphere_faces_seen(fit.level)))):
-        fig.figimage(render_mesh(mesh, "oblique", size=_PICTURE_SIZE, face_colors=face_colors,
-                                 faces_seen=seen), xo=13 + 320 * k, yo=0)
-        fig.text(0.25 + 0.5 * k, 0.96, f"{fit.name}: {title}", ha="center", va="center",
-                 fontsize=9)
+        image = render_mesh(mesh, "oblique", size=_PICTURE_SIZE, face_colors=face_colors,
+                            faces_seen=seen)
+        canvas.alpha_composite(Image.fromarray(image, "RGBA"), (13 + 320 * k, 320 - 294))
+        draw.text((160 + 320 * k, 13), f"{fit.name}: {title}", fill="black", font=font,
+                  anchor="mm")
     # zlib level 1: a fifth of the default's encoding time, the same pixels.
-    fig.savefig(path, dpi=80, pil_kwargs={"compress_level": 1})
+    canvas.convert("RGB").save(path, format="PNG", compress_level=1)
     return path
 
 
