@@ -206,6 +206,10 @@ class InverseSettings:
     beta: float = setting(lo=0.0, lo_open=True, hi=1.0)
     damping: float = setting(lo=0.0, hi=1.0)
     max_height: float = setting(lo=0.0, lo_open=True)
+    cg_steps: int = setting(lo=1, hi=1_000_000)
+    metric_weight: float = setting(lo=0.0)
+    continuation: int = setting(lo=1, hi=10_000)
+    adjoint_cg_steps: int = setting(lo=1, hi=1_000_000)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -324,3 +324,28 @@ def test_sai_then_reconstruct_of_real_meshes_exits_0_within_one_percent(data_dir
         assert main(["reconstruct", str(out / f"{name}.sai.npz"), "-o", str(rec)]) == 0, name
         fitted = read_sai(out / f"{name}.sai.npz")["positions"]
         assert rms_percent(load_mesh(rec).vertices, fitted) <= 1.0, name
+
+
+def test_the_least_squares_defaults_are_the_shipped_settings(monkeypatch):
+    # The [inverse] keys of the least-squares solve equal the core's defaults, and a changed
+    # key reaches the solve through sai.reconstruct (the solve itself is not run here).
+    import importlib
+
+    rec = importlib.import_module("fowljax.sai.reconstruct")  # the module, not the function
+
+    keys = ("cg_steps", "metric_weight", "continuation", "adjoint_cg_steps")
+    shipped = load_settings().inverse
+    assert [getattr(shipped, k) for k in keys] == [getattr(LeastSquaresOptions(), k)
+                                                   for k in keys]
+    seen = {}
+
+    def record(phi, level, metric, **kwargs):
+        seen.update(kwargs)
+        raise RuntimeError("recorded")
+
+    monkeypatch.setattr(rec, "inverse_map", record)
+    changed = dataclasses.replace(shipped, method="least_squares", cg_steps=7, continuation=3)
+    with pytest.raises(RuntimeError, match="recorded"):
+        rec.reconstruct(np.zeros(320), 2, settings=changed)
+    assert seen["cg_steps"] == 7 and seen["continuation"] == 3
+    assert seen["metric_weight"] == shipped.metric_weight

@@ -106,7 +106,8 @@ def reconstruct(phi: np.ndarray, level: int, *, settings: InverseSettings | None
     """Inverse mapping of ``phi`` on the dome of ``level``. ``method`` (default the
     settings') ``"thesis"`` uses the settings' ``max_steps`` and ``tolerance``;
     ``"least_squares"`` their ``tolerance``, ``start`` (from the thesis iteration's result,
-    run for ``max_steps``, or from the dome) and ``kwargs.get("max_steps")`` Gauss-Newton
+    run for ``max_steps``, or from the dome), ``cg_steps``, ``metric_weight``,
+    ``continuation`` and ``adjoint_cg_steps``, and ``kwargs.get("max_steps")`` Gauss-Newton
     steps (default 10 from the thesis's result, 100 from the dome). ``scale``: rescale to
     that bounding-box diagonal. Other ``kwargs`` go to the core method
     (:func:`~fowljax.core.inverse.inverse_thesis` /
@@ -116,6 +117,8 @@ def reconstruct(phi: np.ndarray, level: int, *, settings: InverseSettings | None
     if method == "least_squares":
         kwargs.setdefault("start", s.start)
         kwargs.setdefault("start_steps", s.max_steps)
+        for key in ("cg_steps", "metric_weight", "continuation", "adjoint_cg_steps"):
+            kwargs.setdefault(key, getattr(s, key))
         steps = kwargs.pop("max_steps", 10 if kwargs["start"] == "thesis" else 100)
     else:
         steps = kwargs.pop("max_steps", s.max_steps)
