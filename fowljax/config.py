@@ -68,6 +68,7 @@ class AlignSettings:
     icp_method: str = setting(choices=("point_to_point", "point_to_plane"))
     icp_max_iterations: int = setting(lo=1, hi=10_000)
     icp_tolerance: float = setting(lo=0.0, lo_open=True)
+    icp_trim: float = setting(lo=0.0, lo_open=True, hi=1.0)
     multiview_iterations: int = setting(lo=0, hi=10_000)
     robust_loss: str = setting(choices=("none", "huber", "lorentzian", "tukey"))
     robust_scale_mm: float = setting(lo=0.0, lo_open=True)

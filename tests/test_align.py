@@ -187,3 +187,25 @@ def test_the_bunny_in_millimetres_gives_the_same_poses_scaled(bunny, tmp_path):
     assert ang.max() <= 1e-4 and tr.max() <= 1e-4, (ang.max(), tr.max())
     ang, tr = pose_differences(poses["metres"], conf.poses[pick])
     assert ang.max() <= 0.5 and tr.max() <= 0.5 * MM, (ang.max(), tr.max() / MM)
+
+
+def test_the_trim_key_reaches_the_pairwise_icp(bunny, monkeypatch):
+    # [align] icp_trim (1 = the thesis's every inlier, the ICP's own default) is what the
+    # closest-point pairwise ICP runs with, at the schedule's first distance (not run here).
+    import fowljax.scan.align as align
+    from fowljax.core.icp import ICPOptions
+
+    assert load_settings().align.icp_trim == ICPOptions(0.0).trim
+    seen = []
+
+    def record(source, target, options, **kwargs):
+        seen.append(options)
+        raise RuntimeError("recorded")
+
+    monkeypatch.setattr(align, "icp", record)
+    views, conf = bunny
+    trimmed = dataclasses.replace(SETTINGS, association="closest", icp_trim=0.8)
+    with pytest.raises(RuntimeError, match="recorded"):
+        align_views(views[:2], conf.poses[:2], trimmed, units_per_mm=MM)
+    assert seen[0].trim == 0.8 and seen[0].method == "point_to_point"
+    assert seen[0].max_distance == pytest.approx(trimmed.closest_distances_mm[0] * MM)

@@ -195,8 +195,10 @@ def pair_residuals(views: list[RangeImage], poses, pairs, *, max_distance: float
     return np.asarray(sol.pair_residual)
 
 
-def _pairwise(prep: _Prepared, poses: np.ndarray, *, fixed, schedule, mm, method,
-              max_iterations, tolerance, min_overlap, block):
+def _pairwise(prep: _Prepared, poses: np.ndarray, *, fixed, schedule, mm,
+              icp_options: ICPOptions, min_overlap, block):
+    """Each view in turn ICP-aligned to the union of those placed, through the
+    ``schedule``'s stages; ``icp_options``' ``max_distance`` is each stage's distance."""
     k = len(prep.views)
     poses = poses.copy()
     placed = [fixed]
@@ -218,7 +220,7 @@ def _pairwise(prep: _Prepared, poses: np.ndarray, *, fixed, schedule, mm, method
             n_tgt = sum(len(prep.target(j, t_step)[0]) for j in range(k))
             sb = point_blocks(src, **_block_shape(n_src, block))
             tb = point_blocks(tp, **_block_shape(n_tgt, block))
-            sol = icp(src, tp, ICPOptions(dist * mm, method, max_iterations, tolerance),
+            sol = icp(src, tp, icp_options._replace(max_distance=dist * mm),
                       target_normals=tn, target_usable=tu,
                       search=ICPSearch(source_blocks=sb, target_blocks=tb, pad_to=n_tgt))
             if int(sol.result) in (RESULTS.nonfinite, RESULTS.degenerate_input):
@@ -487,8 +489,9 @@ def align_views(views: list[RangeImage], poses, settings, *, fixed: int = 0,
     block, min_overlap = settings.block, settings.min_overlap
     pw, iters, codes, order = _pairwise(
         prep, poses, fixed=fixed, schedule=settings.closest_schedule, mm=mm,
-        method=settings.icp_method, max_iterations=settings.icp_max_iterations,
-        tolerance=settings.icp_tolerance, min_overlap=min_overlap, block=block)
+        icp_options=ICPOptions(0.0, settings.icp_method, settings.icp_max_iterations,
+                               settings.icp_tolerance, settings.icp_trim),
+        min_overlap=min_overlap, block=block)
     distance = settings.multiview_distance_mm * mm
     pairs, _ = overlapping_pairs(views, pw, max_distance=distance, min_overlap=min_overlap,
                                  block=block, prep=prep)
