@@ -340,3 +340,16 @@ def test_reverse_force_reaches_the_bunny_s_ears(bunny):
     assert c1.forward_mean <= 0.002, c1.forward_mean  # still on the surface: 0.2 %
     assert c1.coverage_p95 < 0.25 * c0.coverage_p95, (c0.coverage_p95, c1.coverage_p95)
     assert c1.coverage_max < 0.75 * c0.coverage_max, (c0.coverage_max, c1.coverage_max)
+
+
+def test_deform_starts_from_the_sphere_or_from_initial_positions_not_both():
+    from fowljax.core.dome import geodesic_dome
+
+    ball = geodesic_dome(2)
+    model, _ = surface_model(ball.vertices, ball.triangles, rings=1)
+    dome = simplex_mesh(1)
+    sphere, nb = jnp.asarray(dome.sphere), jnp.asarray(dome.neighbours)
+    for start in ({"sphere": sphere, "initial": sphere}, {"sphere": None, "initial": None}):
+        with pytest.raises(ValueError, match="exactly one"):
+            deform(model, start["sphere"], nb, fit_forces(SAI), damping=SAI.damping,
+                   initial=start["initial"])

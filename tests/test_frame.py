@@ -96,6 +96,17 @@ def test_permuted_meshes_come_out_in_the_same_order(data_dir):
     assert {tuple(t) for t in g1} == {tuple(t) for t in canonical_order(y1, f)[1]}
 
 
+@pytest.mark.parametrize("level", range(6))
+def test_mirror_nodes_are_the_nearest_reflected_nodes_at_every_level(level):
+    sphere = simplex_mesh(level).sphere
+    for axis in range(3):
+        flipped = sphere.copy()
+        flipped[:, axis] *= -1
+        nearest = np.concatenate([np.argmax(part @ sphere.T, axis=1)  # dense, by blocks
+                                  for part in np.array_split(flipped, 1 + len(sphere) // 1024)])
+        np.testing.assert_array_equal(mirror_nodes(level, axis), nearest)
+
+
 def test_mirror_nodes_reflect_the_dome_and_keep_simplex_angles():
     dome = simplex_mesh(3)
     rng = np.random.default_rng(5)

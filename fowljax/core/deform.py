@@ -399,7 +399,8 @@ def _where_active(active, fn, *args):
     return jax.lax.cond(active, fn, zeros, *args)
 
 
-def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Array, "n 3"],
+def deform(model: SurfaceModel, sphere: Float[Array, "n 3"] | None,
+           neighbours: Int[Array, "n 3"],
            forces: tuple, *, damping: float, stop: Stop = Stop(), search: Search = Search(),
            initial: Float[Array, "n 3"] | None = None, histories: bool = True,
            nearest: Int[Array, " n"] | None = None) -> DeformSolution:
@@ -411,7 +412,7 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
     closest points as ``search`` says (:class:`Search`; ``"exact"`` also searches the
     Reverse force's nodes exactly every step). ``initial`` (n, 3, the model's canonical
     frame, as :attr:`DeformSolution.canonical`): start from these positions (at rest)
-    instead of the enclosing sphere, and ``nearest`` (:attr:`DeformSolution.nearest`) their
+    instead of the enclosing sphere (``sphere`` may then be None), and ``nearest`` (:attr:`DeformSolution.nearest`) their
     exact closest model vertices, so the first exact search is skipped. The terms are
     compile-time constants (hashable).
     ``histories=False`` (a run with no stop rule but ``max_steps``) leaves the per-step
@@ -434,9 +435,12 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"], neighbours: Int[Arr
     points_t = with_sentinel(points)
     near = jnp.minimum(model.near, m_pad)
     radius = 1.02 * jnp.sqrt(jnp.max(jnp.where(mask, jnp.sum(points**2, axis=1), 0.0)))
+    if (sphere is None) == (initial is None):
+        raise ValueError("deform starts from the enclosing sphere or from initial positions: "
+                         "give exactly one")
     p0 = (sphere * radius).T if initial is None else initial.T
     p0 = p0.astype(points.dtype)
-    n_nodes = sphere.shape[0]
+    n_nodes = neighbours.shape[0]
     nb = [neighbours[:, j] for j in range(3)]
     zeros = jnp.zeros(max_steps, points.dtype)
     reverse = [t for t in forces if isinstance(t, Reverse)]
@@ -589,6 +593,6 @@ def regularise(model: SurfaceModel, positions: Float[Array, "n 3"],
     to 2.8 on the cohort skulls), which no inverse mapping rebuilds; with 0.3 over 1000
     steps at beta 1.0 (or 2000 at 0.5), level-4 reconstructions within 0.5 % of the diagonal
     (experiments/README.md)."""
-    return deform(model, jnp.zeros_like(positions), neighbours, forces, damping=damping,
+    return deform(model, None, neighbours, forces, damping=damping,
                   stop=Stop(max_steps=steps), search=search, initial=positions,
                   histories=False, nearest=nearest)

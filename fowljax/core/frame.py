@@ -158,14 +158,14 @@ def _mirror_nodes(level: int, axis: int) -> np.ndarray:
     mirrored = sphere.copy()
     mirrored[:, axis] *= -1.0
     # The dome maps onto itself: match the points by sorting their coordinates on a grid
-    # far coarser than round-off and far finer than the node spacing; checked, with the
-    # dense nearest-point match where a coordinate fell on a grid boundary.
+    # far coarser than round-off and far finer than the node spacing.
     keys = [np.round(x * 2.0**20).astype(np.int64) for x in (sphere, mirrored)]
     order, mirror_order = (np.lexsort(k.T[::-1]) for k in keys)
     match = np.empty(len(sphere), np.int64)
     match[mirror_order] = order
-    if np.abs(sphere[match] - mirrored).max() > 1e-9:
-        return np.argmax(mirrored @ sphere.T, axis=1)
+    if np.abs(sphere[match] - mirrored).max() > 1e-9:  # a coordinate on a grid boundary
+        raise AssertionError(f"the level-{level} dome's reflection along axis {axis} did not "
+                             f"match its nodes")
     return match
 
 

@@ -121,7 +121,7 @@ class ThesisOptions(NamedTuple):
 
 class LeastSquaresOptions(NamedTuple):
     """Settings of :func:`inverse_least_squares` (see there); :func:`inverse_map` fills
-    them from its keywords."""
+    them from its keywords, the reconstruct stage from ``[inverse]``."""
 
     max_steps: int = 100
     tolerance: float = 1e-8

@@ -167,7 +167,7 @@ def _check_stl(data: bytes, path) -> None:
 
 
 def _read_ply(data: bytes, path) -> tuple[np.ndarray, np.ndarray]:
-    plain = _read_plain_binary_ply(data)
+    plain = _read_plain_binary_ply(data, path)
     if plain is not None:
         return plain
     try:
@@ -198,50 +198,36 @@ def _read_ply(data: bytes, path) -> tuple[np.ndarray, np.ndarray]:
     return vertices, faces
 
 
-def _read_plain_binary_ply(data: bytes) -> tuple[np.ndarray, np.ndarray] | None:
+def _read_plain_binary_ply(data: bytes, path) -> tuple[np.ndarray, np.ndarray] | None:
     """Vertices and triangles of a binary PLY that holds exactly a ``vertex`` element of
     scalar properties (x, y, z among them) and a ``face`` element of one index list, every
     list of three entries, the body exactly the size the header gives; None for any other
     file (the general readers then parse it, and report what is wrong)."""
     end = data.find(b"end_header")
-    if end < 0 or not data.startswith(b"ply"):
+    if end < 0 or b"format binary_" not in data[:end]:
         return None
-    body = end + len(b"end_header") + (2 if data[end + 10:end + 12] == b"\r\n" else 1)
-    lines = [line.split() for line in data[:end].decode("ascii", "replace").splitlines()]
-    lines = [w for w in lines[1:] if w and w[0] not in ("comment", "obj_info")]
-    formats = {"binary_little_endian": "<", "binary_big_endian": ">"}
-    if not lines or lines[0][:1] != ["format"] or len(lines[0]) < 2:
+    try:
+        order, body, elements = _binary_ply_header(data, path)
+    except MeshParseError:
         return None
-    order = formats.get(lines[0][1])
-    elements = []
-    for words in lines[1:]:
-        if words[0] == "element" and len(words) == 3 and words[2].isdigit():
-            elements.append((words[1], int(words[2]), []))
-        elif words[0] == "property" and elements:
-            elements[-1][2].append(words[1:])
-        else:
-            return None
-    if order is None or [e[0] for e in elements] != ["vertex", "face"]:
+    if [name for name, _, _ in elements] != ["vertex", "face"]:
         return None
     (_, n_v, v_props), (_, n_f, f_props) = elements
-    if any(len(p) != 2 or p[0] not in _PLY_TYPES for p in v_props):
+    names = [prop for prop, _, _ in v_props]
+    if (any(kind is not None for _, kind, _ in v_props) or not {"x", "y", "z"} <= set(names)
+            or len(set(names)) != len(names) or len(f_props) != 1 or n_v < 0 or n_f <= 0):
         return None
-    names = [p[1] for p in v_props]
-    if len(f_props) != 1 or len(f_props[0]) != 4 or f_props[0][0] != "list":
+    list_name, count_type, index_type = f_props[0]
+    if (list_name not in ("vertex_indices", "vertex_index") or count_type is None
+            or index_type[0] not in "iu"):
         return None
-    _, count_type, index_type, list_name = f_props[0]
-    if not (list_name in ("vertex_indices", "vertex_index") and {"x", "y", "z"} <= set(names) and count_type in _PLY_TYPES
-            and index_type in _PLY_TYPES and _PLY_TYPES[index_type][0] in "iu"
-            and _PLY_TYPES[count_type][0] in "iu" and len(set(names)) == len(names)):
-        return None
-    vertex = np.dtype([(nm, order + _PLY_TYPES[t]) for t, nm in v_props])
-    face = np.dtype([("count", order + _PLY_TYPES[count_type]),
-                     ("index", order + _PLY_TYPES[index_type], 3)])
+    vertex = np.dtype([(prop, order + t) for prop, _, t in v_props])
+    face = np.dtype([("count", order + count_type), ("index", order + index_type, 3)])
     if len(data) != body + n_v * vertex.itemsize + n_f * face.itemsize:
         return None
     v = np.frombuffer(data, vertex, n_v, body)
     f = np.frombuffer(data, face, n_f, body + n_v * vertex.itemsize)
-    if not n_f or np.any(f["count"] != 3):
+    if np.any(f["count"] != 3):
         return None
     vertices = np.stack([v["x"], v["y"], v["z"]], axis=1).astype(np.float64)
     return vertices, f["index"].astype(np.int64)
@@ -279,16 +265,15 @@ _PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short":
               "float64": "f8"}
 
 
-def _read_binary_ply(data: bytes, path) -> tuple[np.ndarray, list, list]:
-    """Vertices (x, y, z), face lists and triangle-strip lists of a binary PLY, any list
-    lengths. The rows of an element with list properties are walked once for their offsets
-    (a Python loop over the rows), the list entries then gathered in one numpy step."""
+def _binary_ply_header(data: bytes, path) -> tuple[str, int, list]:
+    """A binary PLY's byte order (numpy's ``<`` or ``>``), the offset of its body, and its
+    elements: (name, count, [(property, list count type or None, item type)]), the types as
+    numpy codes. Raises :class:`MeshParseError` for a header line it does not understand."""
     end = data.find(b"end_header")
     head = data[:end].decode("ascii", errors="replace").splitlines()
     body = end + len(b"end_header") + (2 if data[end + 10:end + 12] == b"\r\n" else 1)
     big = any(x.startswith("format binary_big_endian") for x in head)
-    order = ">" if big else "<"
-    elements = []  # (name, count, [(property, count type or None, item type)])
+    elements = []
     try:
         for line in head[2:]:
             words = line.split()
@@ -303,6 +288,15 @@ def _read_binary_ply(data: bytes, path) -> tuple[np.ndarray, list, list]:
                 elements[-1][2].append((words[2], None, _PLY_TYPES[words[1]]))
     except (IndexError, KeyError, ValueError) as e:
         raise MeshParseError(path, f"PLY header line {line!r} is not understood") from e
+    return (">" if big else "<"), body, elements
+
+
+def _read_binary_ply(data: bytes, path) -> tuple[np.ndarray, list, list]:
+    """Vertices (x, y, z), face lists and triangle-strip lists of a binary PLY, any list
+    lengths. The rows of an element with list properties are walked once for their offsets
+    (a Python loop over the rows), the list entries then gathered in one numpy step."""
+    order, body, elements = _binary_ply_header(data, path)
+    big = order == ">"
     raw = np.frombuffer(data, np.uint8)
     offset, found = body, {}
     for name, count, props in elements:

@@ -413,7 +413,8 @@ def _picture(fit: SaiFit, dome, faces, colors, path: Path) -> Path:
             (Mesh(dome.sphere, faces), "SAI", _sphere_faces_seen(fit.level)))):
         image = render_mesh(mesh, "oblique", size=_PICTURE_SIZE, face_colors=face_colors,
                             faces_seen=seen)
-        canvas.alpha_composite(Image.fromarray(image, "RGBA"), (13 + 320 * k, 320 - 294))
+        canvas.alpha_composite(Image.fromarray(image, "RGBA"),
+                               ((320 - _PICTURE_SIZE) // 2 + 320 * k, 320 - _PICTURE_SIZE))
         draw.text((160 + 320 * k, 13), f"{fit.name}: {title}", fill="black", font=font,
                   anchor="mm")
     # zlib level 1: a fifth of the default's encoding time, the same pixels.

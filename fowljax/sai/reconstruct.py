@@ -25,7 +25,7 @@ from ..config import CompareSettings, InverseSettings, load_settings
 from ..core.results import RESULTS
 from ..core.dome import simplex_mesh
 from ..core.interpolate import interpolate_sais
-from ..core.inverse import inverse_map
+from ..core.inverse import LeastSquaresOptions, ThesisOptions, inverse_map
 from ..core.match import MIRROR, MatchOptions, match_sais
 from ..io import save_mesh
 from ..errors import NonFiniteResultError
@@ -34,9 +34,8 @@ from ..data.mesh import Mesh
 from .fit import angle_colors, node_mesh
 
 __all__ = ["Reconstruction", "read_sai", "reconstruct", "reconstruct_file", "match_options",
-           "match_files",
-           "match_result", "match_fits", "match_all", "interpolate", "interpolate_files",
-           "FRAMES", "save_reconstruction"]
+           "match_files", "match_result", "match_fits", "match_all", "interpolate",
+           "interpolate_files", "FRAMES", "save_reconstruction"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,6 +99,15 @@ def _settings(settings: InverseSettings | None) -> InverseSettings:
     return load_settings().inverse if settings is None else settings
 
 
+def _settings_into(kwargs: dict, settings: InverseSettings, options) -> None:
+    """Fill ``kwargs`` (where not given) with the settings' values of the fields of the
+    solver's ``options`` type that are ``[inverse]`` keys (but the step limit and the
+    tolerance, which the caller sets per stage)."""
+    for key in options._fields:
+        if key not in ("max_steps", "tolerance") and hasattr(settings, key):
+            kwargs.setdefault(key, getattr(settings, key))
+
+
 def reconstruct(phi: np.ndarray, level: int, *, settings: InverseSettings | None = None,
                 method: str | None = None, scale: float | None = None,
                 metric: np.ndarray | None = None, **kwargs) -> Reconstruction:
@@ -117,17 +125,12 @@ def reconstruct(phi: np.ndarray, level: int, *, settings: InverseSettings | None
     if method == "least_squares":
         kwargs.setdefault("start", s.start)
         kwargs.setdefault("start_steps", s.max_steps)
-        for key in ("cg_steps", "metric_weight", "continuation", "adjoint_cg_steps"):
-            kwargs.setdefault(key, getattr(s, key))
+        _settings_into(kwargs, s, LeastSquaresOptions)
         steps = kwargs.pop("max_steps", 10 if kwargs["start"] == "thesis" else 100)
     else:
         steps = kwargs.pop("max_steps", s.max_steps)
     if method == "thesis" or kwargs["start"] == "thesis":
-        for key in ("alpha", "beta", "damping", "max_height"):
-            kwargs.setdefault(key, getattr(s, key))
-        kwargs.setdefault("stall_tolerance", s.stall_tolerance)
-        kwargs.setdefault("stall_steps", s.stall_steps)
-        kwargs.setdefault("residual_tolerance", s.residual_tolerance)
+        _settings_into(kwargs, s, ThesisOptions)
     t0 = time.perf_counter()
     sol = inverse_map(jnp.asarray(phi), level, None if metric is None else jnp.asarray(metric),
                       method=method, max_steps=steps, tolerance=s.tolerance, **kwargs)
@@ -231,9 +234,8 @@ def match_files(a: str | os.PathLike, b: str | os.PathLike, *, mirror: bool = Fa
                 options: MatchOptions | None = None) -> dict:
     """``fowljax match A.sai.npz B.sai.npz [--mirror] [--json]``: :func:`match_result` of
     :func:`~fowljax.core.match.match_sais` (``options``, default :func:`match_options`),
-    with the models' map
-    read through the files' frames, and ``unconverged``: the inputs whose fit did not
-    converge."""
+    with the models' map read through the files' frames, and ``unconverged``: the inputs
+    whose fit did not converge."""
     sa, sb = read_sai(a), read_sai(b)
     if int(sa["level"]) != int(sb["level"]):
         raise SaiFileError(f"{a} (level {int(sa['level'])}) and {b} (level "
