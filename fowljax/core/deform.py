@@ -412,9 +412,9 @@ def deform(model: SurfaceModel, sphere: Float[Array, "n 3"] | None,
     closest points as ``search`` says (:class:`Search`; ``"exact"`` also searches the
     Reverse force's nodes exactly every step). ``initial`` (n, 3, the model's canonical
     frame, as :attr:`DeformSolution.canonical`): start from these positions (at rest)
-    instead of the enclosing sphere (``sphere`` may then be None), and ``nearest`` (:attr:`DeformSolution.nearest`) their
-    exact closest model vertices, so the first exact search is skipped. The terms are
-    compile-time constants (hashable).
+    instead of the enclosing sphere (``sphere`` then None), and ``nearest``
+    (:attr:`DeformSolution.nearest`) their exact closest model vertices, so the first exact
+    search is skipped. The terms are compile-time constants (hashable).
     ``histories=False`` (a run with no stop rule but ``max_steps``) leaves the per-step
     histories zero and skips their reductions (about a sixth of a step's time on a CPU).
 
