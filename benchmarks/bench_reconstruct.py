@@ -67,10 +67,7 @@ def _memory_mb(field: str) -> float:
 
 
 def _settings(voxel_mm: float) -> MergeSettings:
-    try:
-        return dataclasses.replace(load_settings().merge, voxel_size_mm=voxel_mm)
-    except Exception:  # a configuration being edited elsewhere must not stop the benchmark
-        return MergeSettings(voxel_mm, 4.0, 1.0, 0.01)
+    return dataclasses.replace(load_settings().merge, voxel_size_mm=voxel_mm)
 
 
 def _exact_distances(vertices, triangles, points):
@@ -249,7 +246,7 @@ def bench_icp(views, repeat: int, iterations: int = 20, max_distance: float = 0.
         tf = np.asarray(conv.transform)
         rows[name] = (best[iterations] / iterations, _marginal(best, iterations),
                       *_evaluate(tf, src, tgt, tn, usable, max_distance),
-                      *pose_error(tf, truth), int(conv.iterations))
+                      *pose_error(tf, truth), int(conv.steps))
     import open3d as o3d
 
     reg = o3d.pipelines.registration

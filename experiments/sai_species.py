@@ -135,10 +135,10 @@ def smoothed_distances(phis, trans, level: int, rounds=(0, 4, 16, 64)):
     return d + d.T
 
 
-def pca_distances(phis, trans, medoid: int, level: int, variance: float = 0.9, **vectors):
+def pca_distances(phis, trans, medoid: int, level: int, compare, variance: float = 0.9):
     """Euclidean distances of the PCA scores (``variance`` kept) of the matched SAIs
-    (:func:`fowljax.sai.compare.matched_vectors` with ``vectors``)."""
-    x = matched_vectors(phis, trans[medoid], level, **vectors)[1]
+    (:func:`fowljax.sai.compare.matched_vectors` by the ``compare`` settings)."""
+    x = matched_vectors(phis, trans[medoid], level, compare)[1]
     x = x - x.mean(0)
     u, s, _ = np.linalg.svd(x, full_matrices=False)
     k = int(np.searchsorted(np.cumsum(s ** 2) / (s ** 2).sum(), variance)) + 1
@@ -211,14 +211,15 @@ def main() -> None:
     phis, nodes, scale, steps = fitted(specimens, args.level, cache / "fits.npz", args.refit)
     dist, trans = match_all(phis, args.level)
     medoid = int(np.argmin(dist.sum(1)))
+    compare = load_settings().compare
     centred = nodes - nodes.mean(1, keepdims=True)
     cs = scale * np.sqrt((centred ** 2).sum(2).mean(1))  # centroid sizes
     methods = {
         "sai": dist,
         "sai_smoothed": smoothed_distances(phis, trans, args.level),
-        "sai_pca": pca_distances(phis, trans, medoid, args.level, reference="medoid",
-                                 smoothing=0),
-        "sai_pca_mean": pca_distances(phis, trans, medoid, args.level),
+        "sai_pca": pca_distances(phis, trans, medoid, args.level, dataclasses.replace(
+            compare, vector_reference="medoid", vector_smoothing=0)),
+        "sai_pca_mean": pca_distances(phis, trans, medoid, args.level, compare),
         "nodes_shape": node_distances(nodes, trans, args.level, size=False),
         "nodes_form": node_distances(nodes * scale[:, None, None], trans, args.level),
         "nodes_gpa": gpa_distances(nodes, trans, medoid, args.level),

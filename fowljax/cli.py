@@ -304,7 +304,7 @@ def _cmd_align(args) -> int:
                                  units_per_mm=args.units_per_mm)
     mm = result.units.units_per_mm
     print(result.units.describe("the scans'"))
-    print(f"{len(result.poses)} views aligned ({result.iterations} multi-view iterations); "
+    print(f"{len(result.poses)} views aligned ({result.steps} multi-view steps); "
           f"mean point-to-plane residual {np.mean(result.residuals) / mm:.4g} mm (pairwise "
           f"ICP alone {np.mean(result.pairwise_residuals) / mm:.4g} mm); wrote {args.output}")
     return 0
@@ -368,14 +368,14 @@ def _cmd_match(args) -> int:
 
 def _cmd_interpolate(args) -> int:
     from .config import load_settings
-    from .sai.reconstruct import interpolate_files, match_options
+    from .sai.reconstruct import interpolate_files
 
     _enable_x64()
     settings = load_settings(args.config)
     with _outputs(args, folder=False) as out, _progress(args, "interpolate", 1) as bar:
         rec, match = interpolate_files(args.a, args.b, args.s, out, mirror=args.mirror,
                                        settings=settings.inverse, picture=args.picture,
-                                       options=match_options(settings.compare))
+                                       compare=settings.compare)
         bar.update()
     print(f"s = {args.s:g}: match distance {match['distance']:.4g}; {rec.method} "
           f"reconstruction {rec.result.message}; wrote {args.output}")

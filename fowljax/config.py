@@ -47,6 +47,7 @@ class ScanSettings:
     field_of_view_deg: float = setting(lo=1.0, hi=120.0)
     stand_off_mm: float = setting(lo=0.0, lo_open=True)
     working_distance_mm: tuple[float, ...] = setting(lo=0.0, lo_open=True, length=2)
+    view_fill: float = setting(lo=0.0, lo_open=True, hi=1.0)
     depth_noise_mm: float = setting(lo=0.0)
     grazing_dropout_deg: float = setting(lo=0.0, hi=90.0)
     turntable_error_deg: float = setting(lo=0.0, hi=45.0)
@@ -74,6 +75,8 @@ class AlignSettings:
     robust_scale_mm: float = setting(lo=0.0, lo_open=True)
     association: str = setting(choices=("auto", "projective", "closest"))
     min_overlap: float = setting(lo=0.0, hi=1.0)
+    overlap_source_step: int = setting(lo=1, hi=1024)
+    overlap_target_step: int = setting(lo=1, hi=1024)
     residual_distance_mm: float = setting(lo=0.0, lo_open=True)
     closest_distances_mm: tuple[float, ...] = setting(lo=0.0, lo_open=True)
     closest_source_steps: tuple[int, ...] = setting(lo=1, hi=1024)
@@ -123,6 +126,10 @@ class MergeSettings:
     truncation_voxels: float = setting(lo=1.0)
     behind_voxels: float = setting(lo=0.0)
     min_fragment_fraction: float = setting(lo=0.0, hi=1.0)
+    plane_sigma_cells: float = setting(lo=0.0, lo_open=True)
+    plane_layer_cells: float = setting(lo=0.0, lo_open=True)
+    grazing_cos_min: float = setting(lo=0.0, hi=1.0)
+    weight_floor: float = setting(lo=0.0, hi=1.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -148,6 +155,13 @@ class SectionSettings:
     symmetry_samples: int = setting(lo=100, hi=1_000_000)
     refine_plane: bool = setting()
     feature_dense_samples: int = setting(lo=100, hi=1_000_000)
+    symmetry_queries: int = setting(lo=10, hi=1_000_000)
+    symmetry_scan_deg: float = setting(lo=0.1, hi=90.0)
+    plane_refine_evaluations: int = setting(lo=1, hi=100_000)
+    plane_refine_step_deg: float = setting(lo=0.0, lo_open=True, hi=45.0)
+    envelope_stations: int = setting(lo=10, hi=10_000_000)
+    procrustes_tolerance: float = setting(lo=0.0, lo_open=True)
+    procrustes_max_steps: int = setting(lo=1, hi=100_000)
 
     def __post_init__(self):
         if len(self.beak_direction) != len(self.dorsal_direction) or len(
@@ -229,6 +243,9 @@ class CompareSettings:
     match_refine_steps: int = setting(lo=0, hi=10_000)
     match_refine_level: int = setting(lo=0, hi=6)
     match_distance_smoothing: int = setting(lo=0, hi=256)
+    mean_alignment_steps: int = setting(lo=1, hi=10_000)
+    mean_alignment_rtol: float = setting(lo=0.0)
+    interpolation_frame: str = setting(choices=("a", "nearer"))
 
 
 @dataclasses.dataclass(frozen=True)

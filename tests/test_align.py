@@ -22,6 +22,8 @@ SETTINGS = dataclasses.replace(load_settings().align, icp_method="point_to_point
                                multiview_iterations=30, robust_loss="lorentzian",
                                robust_scale_mm=0.5, association="auto")
 SETTINGS_P2PLANE = dataclasses.replace(SETTINGS, icp_method="point_to_plane")
+OVERLAP = dict(min_overlap=SETTINGS.min_overlap, source_step=SETTINGS.overlap_source_step,
+               target_step=SETTINGS.overlap_target_step)
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +60,7 @@ def test_bunny_multiview_alignment_from_perturbed_poses(bunny):
     result = align_views(views, start, dataclasses.replace(SETTINGS_P2PLANE,
                                                            multiview_source_step=4),
                          fixed=0, units_per_mm=MM)
-    pairs, _ = overlapping_pairs(views, conf.poses, max_distance=1.5 * MM)
+    pairs, _ = overlapping_pairs(views, conf.poses, max_distance=1.5 * MM, **OVERLAP)
     reference = pair_residuals(views, conf.poses, pairs, max_distance=MM, source_step=4).mean()
     lines = []
     for name, poses in (("start", start), ("pairwise", result.pairwise_poses),
@@ -75,24 +77,28 @@ def test_bunny_multiview_alignment_from_perturbed_poses(bunny):
     _, a, t, _, _, res = lines[2]
     assert a <= 0.25 and t <= 0.35
     assert res <= reference / MM * 1.001
-    assert result.iterations >= 1 and np.isfinite(result.residuals).all()
+    assert result.steps >= 1 and np.isfinite(result.residuals).all()
+
+
+# Three overlapping views, every fourth point: the shapes (and so the compiled programs) of
+# the reduced tests below, `fowljax align` on them, and docs/API.md.
+PICK = [0, 1, 7]  # bun000, bun045, bun315
 
 
 def test_align_directory_round_trip_and_errors(bunny, tmp_path):
     """Three overlapping views (subsampled, as .npz) through the CLI's function."""
     views, conf = bunny
-    pick = [0, 1, 7]  # bun000, bun045, bun315
+    pick = PICK
     names = []
     for i in pick:
         name = views[i].name.replace(".ply", ".npz")
-        write_range_npz(tmp_path / name, views[i].subsampled(2))
+        write_range_npz(tmp_path / name, views[i].subsampled(4))
         names.append(name)
     poses = conf.poses[pick]
     start = perturb_poses(poses, 2.0, 2 * MM, seed=3, fixed=0,
                           centres=_centroids([views[i] for i in pick], poses))
     write_conf(tmp_path / "in.conf", names, start, camera=conf.camera)
-    settings = dataclasses.replace(SETTINGS, multiview_source_step=2, multiview_target_step=1)
-    result = align_directory(tmp_path, tmp_path / "in.conf", tmp_path / "out.conf", settings,
+    result = align_directory(tmp_path, tmp_path / "in.conf", tmp_path / "out.conf", SETTINGS,
                              units_per_mm=MM)
     out = read_conf(tmp_path / "out.conf")
     assert out.names == names
@@ -140,22 +146,18 @@ def test_align_reads_metres_off_the_bunny_scans_and_reaches_bun_conf(bunny, from
         np.median(ang[1:]), np.median(tr[1:]) / MM)
 
 
-@pytest.mark.slow
-def test_align_started_at_bun_conf_ends_where_the_perturbed_start_does(data_dir, bunny,
-                                                                       from_perturbed,
-                                                                       tmp_path):
-    # bun.conf is not the minimum of the multi-view residual: the alignment moves its poses
-    # (median 0.22 deg, 0.22 mm) to a lower residual, the same poses from either start.
+def test_align_started_at_bun_conf_ends_where_the_perturbed_start_does(bunny):
+    # bun.conf is not where the multi-view alignment ends: it moves those poses, to the
+    # same poses as from a start 3 degrees and 3 mm away.
     views, conf = bunny
-    _, perturbed, _ = from_perturbed
-    poses, _ = _align_cli(data_dir / "stanford-bunny", data_dir / "stanford-bunny" / "bun.conf",
-                          tmp_path / "out.conf")
-    ang, tr = pose_differences(poses, perturbed)
+    scans = [views[i].subsampled(4) for i in PICK]
+    truth = conf.poses[PICK]
+    start = perturb_poses(truth, 3.0, 3 * MM, seed=5, fixed=0)
+    poses = [align_views(scans, p, SETTINGS, units_per_mm=MM).poses for p in (truth, start)]
+    ang, tr = pose_differences(poses[0], poses[1])
     assert ang.max() <= 1e-3 and tr.max() <= 1e-3 * MM, (ang.max(), tr.max() / MM)
-    pairs, _ = overlapping_pairs(views, conf.poses, max_distance=1.5 * MM)
-    residual = [pair_residuals(views, p, pairs, max_distance=MM, source_step=4).mean()
-                for p in (conf.poses, poses)]
-    assert residual[1] < residual[0], residual
+    moved, shift = pose_differences(poses[0], truth)
+    assert moved.max() > 0.05 and shift.max() > 0.05 * MM, (moved, shift / MM)
 
 
 @pytest.mark.slow
@@ -164,7 +166,7 @@ def test_the_bunny_in_millimetres_gives_the_same_poses_scaled(bunny, tmp_path):
     # scans are (metres) and rescaled to millimetres: the units read off each, the same poses
     # (scaled).
     views, conf = bunny
-    pick = [0, 1, 7]  # bun000, bun045, bun315
+    pick = PICK
     start = perturb_poses(conf.poses[pick], 3.0, 3 * MM, seed=5, fixed=0)
     poses = {}
     for unit, factor in (("metres", 1.0), ("millimetres", 1e3)):

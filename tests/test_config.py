@@ -72,3 +72,86 @@ def test_bad_values_name_the_file_and_key(tmp_path, text, words):
 def test_missing_file(tmp_path):
     with pytest.raises(ConfigError, match="not found"):
         load_settings(tmp_path / "nope.toml")
+
+
+# Parameters whose defaults are not method constants: sizes of work units, seeds, labels,
+# output formats, picture layout, and index offsets.
+NOT_METHOD = {"chunk", "block", "batch", "seed", "eps", "axis", "name", "what", "where", "title",
+              "digits", "dpi", "xlabel", "suffix", "fmt", "precision", "view", "size", "zoom",
+              "supersample", "out_dir", "progress", "n", "whose", "option", "baudrate",
+              "order", "fixed", "anchor", "offset", "scale_a", "scale_b", "max_reallocations",
+              "units_per_mm", "description"}
+# Checks on the data (validation tolerances), not steps of the method.
+DATA_CHECKS = {"check_pose.tol", "mesh_from_arrays.area_tolerance", "fit_pinhole.tol_px",
+               "fit_pinhole.min_points"}
+# Defaults that switch an effect off (the operation as stated, no extra term).
+NEUTRAL = {"render_range.noise_std", "render_range.grazing_deg",
+           "scan_mesh.turntable_error_deg", "multilevel_basis.growth", "surface_mosaic.scale",
+           "pca.normalization", "pca.solver"}
+# Tools that measure or display a result and no stage calls.
+EVALUATION = {"fit_coverage.n_samples", "pair_residuals.source_step",
+              "pair_residuals.target_step", "range_triangles.edge_factor"}
+# Parameters named otherwise than their key; the rest match a key's name in some section.
+KEY_OF = {"curve_features.dense": "section.feature_dense_samples",
+          "jacobi_eigh.tol": "section.jacobi_tolerance",
+          "jacobi_eigh.max_sweeps": "section.jacobi_max_sweeps",
+          "pca.tol": "section.jacobi_tolerance", "pca.max_sweeps": "section.jacobi_max_sweeps",
+          "procrustes_superimpose.tol": "section.procrustes_tolerance",
+          "procrustes_superimpose.max_steps": "section.procrustes_max_steps",
+          "linkage.method": "section.linkage", "linkage_points.method": "section.linkage",
+          "candidate_table.coarse_level": "compare.match_coarse_level",
+          "align_to_mean.smoothing": "compare.vector_smoothing",
+          "align_to_mean.max_steps": "compare.mean_alignment_steps",
+          "align_to_mean.rtol": "compare.mean_alignment_rtol",
+          "align_to_mean.refine_steps": "compare.match_refine_steps",
+          "align_to_mean.refine_level": "compare.match_refine_level",
+          "interpolate.frame": "compare.interpolation_frame",
+          "multiview_refine.max_iterations": "align.multiview_iterations",
+          "multiview_refine.tolerance": "align.icp_tolerance",
+          "multiview_refine.robust_scale": "align.robust_scale_mm",
+          "near_sets.rings": "sai.near_rings", "surface_model.rings": "sai.near_rings",
+          "stack_models.rings": "sai.near_rings",
+          "inverse_map.start_steps": "inverse.max_steps"}
+
+
+def _signature_defaults():
+    import ast
+    import pathlib
+
+    import fowljax
+
+    root = pathlib.Path(fowljax.__file__).parent
+    for path in sorted(root.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if not isinstance(node, ast.FunctionDef) or node.name.startswith("_"):
+                continue
+            a = node.args
+            pos = a.posonlyargs + a.args
+            pairs = list(zip(pos[len(pos) - len(a.defaults):], a.defaults))
+            pairs += [(k, d) for k, d in zip(a.kwonlyargs, a.kw_defaults) if d is not None]
+            for arg, d in pairs:
+                try:
+                    value = ast.literal_eval(d)
+                except ValueError:
+                    continue
+                if isinstance(value, (int, float, str)) and not isinstance(value, bool):
+                    yield f"{path.relative_to(root)}:{node.lineno}", node.name, arg.arg, value
+
+
+def test_every_method_constant_in_a_signature_is_a_key():
+    # Outside the JAX core the default is the key's value, so a call without settings does
+    # what the shipped configuration does; a core kernel's default may differ (the stage
+    # passes the key), but the key exists.
+    table = read_toml(config_path("thesis.toml"))
+    wrong = []
+    for where, function, param, value in _signature_defaults():
+        qualified = f"{function}.{param}"
+        if param in NOT_METHOD or qualified in DATA_CHECKS | NEUTRAL | EVALUATION:
+            continue
+        keys = ([KEY_OF[qualified]] if qualified in KEY_OF else
+                [f"{s}.{param}" for s in table if param in table[s]])
+        values = [table[k.split(".")[0]][k.split(".")[1]] for k in keys]
+        same = where.startswith("core/") or all(v == value for v in values)
+        if not values or not same:
+            wrong.append(f"{where} {function}({param}={value!r}) keys {dict(zip(keys, values))}")
+    assert not wrong, "\n".join(wrong)

@@ -228,7 +228,7 @@ def test_icp_recovers_a_known_motion_of_a_real_scan(scan, method):
     assert np.linalg.norm(err[:3, 3]) < 1e-8  # metres: 1e-5 mm
     assert int(sol.result) == RESULTS.successful and float(sol.rmse) < 1e-8
     assert float(sol.fitness) > 0.97
-    assert 1 < int(sol.iterations) < 200
+    assert 1 < int(sol.steps) < 200
 
 
 def test_fast_search_icp_recovers_the_motion_as_the_exact_search_does(scan):

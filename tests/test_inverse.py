@@ -6,6 +6,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 import pytest
 
 from fowljax.config import load_settings
@@ -85,6 +86,7 @@ def test_thesis_iteration_recovers_a_shape_from_its_angles_and_metric():
     sol = inverse_map(phi, 3, metric, method="thesis", max_steps=4000, tolerance=1e-6)
     assert int(sol.result) == RESULTS.successful and 0 < int(sol.steps) < 4000
     assert rms_percent(np.asarray(sol.positions), x) < 0.01
+    assert sol.solver_result is None  # no optimistix solve
     p = np.asarray(sol.positions)  # the gauge: centroid 0, the unit dome's mean edge
     assert np.abs(p.mean(0)).max() < 1e-10
     d = simplex_mesh(3)
@@ -99,6 +101,7 @@ def test_least_squares_recovers_a_shape_from_its_angles_and_metric():
     x, phi, metric = ellipsoid(2)
     sol = inverse_map(phi, 2, metric, **LS)
     assert int(sol.result) == RESULTS.successful
+    assert sol.solver_result == optx.RESULTS.successful  # the solve's own code, kept
     assert float(sol.phi_rms) < 1e-8 and float(sol.metric_rms) < 1e-8
     assert rms_percent(np.asarray(sol.positions), x) < 1e-4
 
@@ -152,8 +155,6 @@ def test_bad_input_and_nonfinite_angles():
 
 
 def test_every_optimistix_failure_keeps_a_failure_code():
-    import optimistix as optx
-
     expected = {"successful": RESULTS.successful,
                 "nonlinear_max_steps_reached": RESULTS.max_steps_reached,
                 "max_steps_reached": RESULTS.max_steps_reached,

@@ -77,7 +77,7 @@ def test_random_symmetric_matches_numpy(n):
     sol = eigh(a)
     # Eigenvectors: projector error ~ off(A) / gap, off(A) <= 1e-12 ||A||_F.
     check_against_numpy(a, sol, vtol=1e-8)
-    assert int(sol.sweeps) <= 12
+    assert int(sol.steps) <= 12
     np.testing.assert_allclose((np.asarray(sol.vectors) * np.asarray(sol.values))
                                @ np.asarray(sol.vectors).T, a, atol=1e-9 * np.abs(a).max())
 
@@ -119,12 +119,12 @@ def test_repeated_eigenvalues():
 def test_diagonal_and_zero_matrices():
     d = np.array([1.0, -4.0, 2.5, 0.0, 7.0])
     sol = eigh(np.diag(d))
-    assert int(sol.result) == RESULTS.successful and int(sol.sweeps) == 0
+    assert int(sol.result) == RESULTS.successful and int(sol.steps) == 0
     order = np.argsort(-d)
     np.testing.assert_array_equal(np.asarray(sol.values), d[order])
     np.testing.assert_array_equal(np.asarray(sol.vectors), np.eye(5)[:, order])
     zero = eigh(np.zeros((4, 4)))
-    assert int(zero.result) == RESULTS.successful and int(zero.sweeps) == 0
+    assert int(zero.result) == RESULTS.successful and int(zero.steps) == 0
     assert np.all(np.asarray(zero.values) == 0.0)
     assert np.all(np.isfinite(np.asarray(zero.vectors)))
 
@@ -153,13 +153,13 @@ def test_vmap_matches_single_calls():
         assert projector_error(np.asarray(sols.vectors[i]), np.asarray(one.vectors),
                                np.asarray(one.values)) < 1e-9
         assert int(sols.result[i]) == RESULTS.successful
-    assert int(sols.sweeps[2]) == 0 and int(sols.sweeps.max()) > 0
+    assert int(sols.steps[2]) == 0 and int(sols.steps.max()) > 0
 
 
 def test_max_sweeps_flag():
     a = random_symmetric(np.random.default_rng(5), 50)
     sol = eigh(a, max_sweeps=1)
-    assert int(sol.result) == RESULTS.max_steps_reached and int(sol.sweeps) == 1
+    assert int(sol.result) == RESULTS.max_steps_reached and int(sol.steps) == 1
     assert np.all(np.isfinite(np.asarray(sol.values)))
 
 
@@ -167,7 +167,7 @@ def test_nonfinite_input_is_flagged():
     a = np.eye(3)
     a[0, 1] = a[1, 0] = np.nan
     sol = eigh(a)
-    assert int(sol.result) == RESULTS.nonfinite and int(sol.sweeps) == 0
+    assert int(sol.result) == RESULTS.nonfinite and int(sol.steps) == 0
 
 
 def test_bad_shape_raises():

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from fowljax.config import MergeSettings, load_settings
+from fowljax.config import load_settings
 from fowljax.core import tsdf
 from fowljax.data.mesh import face_components, mesh_from_arrays, mesh_info
 from fowljax.scan.merge import MergeError, _drop_fragments, _prepare, extract_surface, merge_views
@@ -17,8 +17,8 @@ from fowljax.data.rangeimage import RangeImage
 from helpers import surface_distances
 
 # The closed forms below are of the plain weighted mean: no ramp behind the surface.
-SETTINGS = MergeSettings(voxel_size_mm=1.0, truncation_voxels=4.0, behind_voxels=0.0,
-                         min_fragment_fraction=0.01)
+SETTINGS = dataclasses.replace(load_settings().merge, voxel_size_mm=1.0, truncation_voxels=4.0,
+                               behind_voxels=0.0, min_fragment_fraction=0.01)
 
 
 def _pose(rotation, translation):
@@ -149,7 +149,8 @@ def test_fusion_weight_closed_form():
     t = 4.0
     d = np.array([0.0, 1.0, 2.0, 3.0, -3.5, 3.99, 4.0, -5.0, 0.5, -1.9, -2.5])
     cos = np.array([0.8] * 8 + [0.25, 0.3, 0.3])
-    w = np.asarray(tsdf.fusion_weight(d, cos, t, 0.05, 2.0))
+    weighting = tsdf.FusionWeighting(cos_min=0.05, floor=0.05)
+    w = np.asarray(tsdf.fusion_weight(d, cos, t, 2.0, weighting))
     ray = np.abs(d) / cos  # distance along the line of sight
     band = np.abs(d) < np.maximum(t * cos, 2.0)
     expect = cos * np.maximum(np.clip(2 * (1 - ray / t), 0, 1), 0.05) * band
@@ -158,9 +159,9 @@ def test_fusion_weight_closed_form():
     # the ray: inside the 2-voxel band, 5 % weight; -2.5 at cos 0.3 is outside the band.
     np.testing.assert_allclose(w[-3:], [0.25, 0.3 * 0.05, 0.0], atol=1e-12)
     assert w[6] == w[7] == 0.0
-    assert float(tsdf.fusion_weight(0.0, 0.04, t, 0.05, 2.0)) == 0.0  # grazing: no weight
+    assert float(tsdf.fusion_weight(0.0, 0.04, t, 2.0, weighting)) == 0.0  # grazing: no weight
     # With the ramp behind the surface (1 unit): unchanged in front, 1 + d behind, floor 5 %.
-    wb = np.asarray(tsdf.fusion_weight(d, cos, t, 0.05, 2.0, behind=1.0))
+    wb = np.asarray(tsdf.fusion_weight(d, cos, t, 2.0, weighting._replace(behind=1.0)))
     ramp = np.clip(1 + np.minimum(d, 0.0), 0, 1)
     expect_b = cos * np.maximum(np.minimum(np.clip(2 * (1 - ray / t), 0, 1), ramp), 0.05) * band
     np.testing.assert_allclose(wb, expect_b, atol=1e-12)

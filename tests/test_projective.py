@@ -140,7 +140,7 @@ def test_projective_icp_recovers_a_known_motion_between_rendered_views(finch):
                                                robust_loss="none", robust_scale=1.0,
                                                normal_cos=0.95, window=0),
                              active=[True, False])
-        assert int(sol.result) == 0 and int(sol.iterations) < 100
+        assert int(sol.result) == 0 and int(sol.steps) < 100
         assert float(sol.fitness) > 0.3 and float(sol.plane_rmse) < 0.01
         est = np.asarray(sol.transform) @ motion  # identity when the motion is undone
         ang = np.rad2deg(np.arccos(np.clip((np.trace(est[:3, :3]) - 1) / 2, -1, 1)))
@@ -178,7 +178,7 @@ def test_multiview_projective_recovers_perturbed_poses(finch):
     ang, _ = pose_differences(np.asarray(sol.poses), true)
     a0, _ = pose_differences(start, true)
     assert a0[1:].min() > 0.99 and ang.max() < 0.03
-    assert int(sol.result) == 0 and int(sol.iterations) < 60
+    assert int(sol.result) == 0 and int(sol.steps) < 60
 
 
 def test_non_pinhole_views_take_the_closest_point_path(data_dir, finch, monkeypatch):

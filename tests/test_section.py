@@ -100,8 +100,7 @@ def test_plane_section_matches_trimesh(finches):
 
 def test_pca_rule_is_the_thesis_plane(finches):
     _, mesh, _ = finches[1]
-    plane = characteristic_plane(mesh, rule="pca", tolerance=SETTINGS.jacobi_tolerance,
-                                 max_sweeps=SETTINGS.jacobi_max_sweeps)
+    plane = characteristic_plane(mesh, dataclasses.replace(SETTINGS, plane_rule="pca"))
     v = mesh.vertices - mesh.vertices.mean(0)
     w, u = np.linalg.eigh(v.T @ v / len(v))
     np.testing.assert_allclose(plane.variances, w[::-1], rtol=1e-10)
@@ -113,9 +112,8 @@ def test_pca_rule_is_the_thesis_plane(finches):
 def test_symmetric_rule_finds_the_mid_sagittal_plane_where_pca_does_not(skulls, finches):
     for name, mesh, rot in skulls[:1] + finches[1:2]:  # syamo01, T.BicolorE
         truth = rot @ [0.0, 1.0, 0.0]
-        kw = dict(tolerance=SETTINGS.jacobi_tolerance, max_sweeps=SETTINGS.jacobi_max_sweeps)
-        pca = characteristic_plane(mesh, rule="pca", **kw)
-        sym = characteristic_plane(mesh, rule="symmetric", **kw)
+        pca = characteristic_plane(mesh, dataclasses.replace(SETTINGS, plane_rule="pca"))
+        sym = characteristic_plane(mesh, dataclasses.replace(SETTINGS, plane_rule="symmetric"))
         assert abs(pca.normal @ truth) < 0.5, name  # w3 is not the mid-sagittal normal here
         assert abs(sym.normal @ truth) > 0.99, name
         np.testing.assert_allclose(sym.scores, pca.scores)  # both rules record all three
@@ -215,15 +213,15 @@ def test_a_specimen_whose_plane_misses_it_fails_alone(batch):
 
 def test_extract_profile_errors(finches):
     _, mesh, _ = finches[0]
-    plane = characteristic_plane(mesh, rule="symmetric", tolerance=1e-12, max_sweeps=50)
+    plane = characteristic_plane(mesh, SETTINGS)
     far = plane.origin + 1e3 * plane.normal
     empty = plane_section(mesh.vertices, mesh.triangles, far, plane.normal)
     assert empty.shape == (0, 2, 3)
     with pytest.raises(SectionError, match="specimen-x: .*section is empty"):
-        extract_profile(empty, plane, mesh, name="specimen-x")
+        extract_profile(empty, plane, mesh, SETTINGS, name="specimen-x")
     seg = plane_section(mesh.vertices, mesh.triangles, plane.origin, plane.normal)
     with pytest.raises(ValueError, match="both"):
-        extract_profile(seg, plane, mesh, beak_direction=np.array([1.0, 0, 0]))
+        extract_profile(seg, plane, mesh, SETTINGS, beak_direction=np.array([1.0, 0, 0]))
     with pytest.raises(ValueError, match="3-vector"):
         profile_specimens([("a", mesh)], SETTINGS, beak_direction=[1, 0],
                           dorsal_direction=[0, 0, 1])
@@ -231,14 +229,15 @@ def test_extract_profile_errors(finches):
 
 def test_known_pose_overrides_the_shape_rule(finches):
     _, mesh, rot = finches[2]
-    plane = characteristic_plane(mesh, rule="symmetric", tolerance=1e-12, max_sweeps=50)
+    plane = characteristic_plane(mesh, SETTINGS)
     seg = plane_section(mesh.vertices, mesh.triangles, plane.origin, plane.normal)
-    auto = extract_profile(seg, plane, mesh)
+    auto = extract_profile(seg, plane, mesh, SETTINGS)
     beak, up = rot @ [-1.0, 0, 0], rot @ [0, 0, 1.0]
-    same = extract_profile(seg, plane, mesh, beak_direction=beak, dorsal_direction=up)
+    same = extract_profile(seg, plane, mesh, SETTINGS, beak_direction=beak, dorsal_direction=up)
     assert same.orientation == "pose"
     np.testing.assert_allclose(same.points, auto.points, atol=1e-12)
-    flipped = extract_profile(seg, plane, mesh, beak_direction=-beak, dorsal_direction=-up)
+    flipped = extract_profile(seg, plane, mesh, SETTINGS, beak_direction=-beak,
+                              dorsal_direction=-up)
     np.testing.assert_allclose(flipped.t_axis, -auto.t_axis, atol=1e-12)
     np.testing.assert_allclose(flipped.h_axis, -auto.h_axis, atol=1e-12)
 
@@ -352,11 +351,11 @@ def test_every_finch_of_the_five_species_gets_its_mid_sagittal_plane(data_dir):
             rot = random_rotation(rng)
             mesh = load_mesh(data_dir / "finch-skulls" / f"{species}{letter}.stl")
             mesh = mesh.transformed(rot, rng.normal(size=3) * 20)
-            plane = characteristic_plane(mesh, rule="symmetric", tolerance=1e-12,
-                                         max_sweeps=50)
+            plane = characteristic_plane(mesh, SETTINGS)
             seg = plane_section(mesh.vertices, mesh.triangles, plane.origin, plane.normal)
-            q = extract_profile(seg, plane, mesh)
+            q = extract_profile(seg, plane, mesh, SETTINGS)
             name = species + letter
             assert abs(plane.normal @ rot @ [0, 1, 0]) > 0.99, name
             assert q.t_axis @ rot @ [-1, 0, 0] < -0.85, name
             assert q.h_axis @ rot @ [0, 0, 1] > 0.85, name
+

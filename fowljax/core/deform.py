@@ -220,7 +220,10 @@ class DeformSolution(NamedTuple):
     ``error_mean`` and ``error_sum`` of the node-to-closest-point distances (eq. 4.8),
     ``edge_variance`` and ``edge_cv`` (coefficient of variation) of the
     mesh's edge lengths; ``nearest`` (n,) each node's exact closest model vertex (an index
-    into :attr:`SurfaceModel.points`), which :func:`regularise` starts from."""
+    into :attr:`SurfaceModel.points`), which :func:`regularise` starts from. A NamedTuple,
+    not an ``eqx.Module`` as the other solutions: the SAI fit's executables are stored on
+    disk with their output's tree structure pickled (:mod:`fowljax.executables`), which a
+    Module's does not survive."""
 
     positions: Array
     closest: Array

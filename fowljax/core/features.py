@@ -186,25 +186,25 @@ def procrustes_align(x: Float[Array, "k d"], ref: Float[Array, "k d"], *,
 class ProcrustesSolution(eqx.Module):
     """Generalized Procrustes superimposition: ``aligned`` (b, k, d) shapes (unit centroid
     size, rotated onto the mean; zeros where masked out), their ``mean`` (k, d), the
-    original ``centroid_size`` (b,), ``iterations`` and ``result`` (``successful``,
+    original ``centroid_size`` (b,), ``steps`` taken and ``result`` (``successful``,
     ``max_steps_reached``, or ``degenerate_input`` when no shape has extent)."""
 
     aligned: Float[Array, "b k d"]
     mean: Float[Array, "k d"]
     centroid_size: Float[Array, " b"]
-    iterations: Int[Array, ""]
+    steps: Int[Array, ""]
     result: Int[Array, ""]
 
 
-@functools.partial(jax.jit, static_argnames=("max_iterations",))
+@functools.partial(jax.jit, static_argnames=("max_steps",))
 def procrustes_superimpose(shapes: Float[Array, "b k d"], mask: Bool[Array, " b"] | None = None,
                            *, tol: float = 1e-12,
-                           max_iterations: int = 100) -> ProcrustesSolution:
+                           max_steps: int = 100) -> ProcrustesSolution:
     """Generalized (partial) Procrustes analysis of the shapes (b, k, d) where ``mask``:
     standardise each (centred, unit centroid size), start from their normalised mean, and
     repeat -- rotate every shape onto the mean, mean of the rotated shapes, normalised to
     unit size and re-centred -- until the mean moves by at most ``tol`` (Frobenius) or
-    ``max_iterations``. Padded shapes do not take part."""
+    ``max_steps``. Padded shapes do not take part."""
     b = shapes.shape[0]
     mask = jnp.ones(b, bool) if mask is None else jnp.asarray(mask, bool)
     std, size = jax.vmap(standardize_shape)(shapes)
@@ -221,7 +221,7 @@ def procrustes_superimpose(shapes: Float[Array, "b k d"], mask: Bool[Array, " b"
 
     def cond(state):
         _, _, it, change = state
-        return (it < max_iterations) & (change > tol)
+        return (it < max_steps) & (change > tol)
 
     def body(state):
         m, _, it, _ = state
@@ -235,5 +235,5 @@ def procrustes_superimpose(shapes: Float[Array, "b k d"], mask: Bool[Array, " b"
     z = rotate_all(m) * w[:, None, None]
     result = jnp.where(count == 0, RESULTS.degenerate_input,
                        jnp.where(change <= tol, RESULTS.successful, RESULTS.max_steps_reached))
-    return ProcrustesSolution(aligned=z, mean=m, centroid_size=size, iterations=it,
+    return ProcrustesSolution(aligned=z, mean=m, centroid_size=size, steps=it,
                               result=jnp.asarray(result, jnp.int32))

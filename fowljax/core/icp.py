@@ -335,14 +335,14 @@ class ICPSolution(eqx.Module):
     (``q ~ R p + t``); at the final transform, by an exact search: ``rmse`` of the inlier
     correspondence distances, ``plane_rmse`` of their point-to-plane residuals (NaN-free;
     equal to ``rmse`` without normals), ``fitness`` the inlier fraction of the real source
-    points, ``n_inliers``; ``iterations`` taken; ``result`` a :class:`RESULTS` code."""
+    points, ``n_inliers``; ``steps`` taken; ``result`` a :class:`RESULTS` code."""
 
     transform: Array
     rmse: Array
     plane_rmse: Array
     fitness: Array
     n_inliers: Array
-    iterations: Array
+    steps: Array
     result: Array
 
 

@@ -59,13 +59,17 @@ class InverseSolution(eqx.Module):
     """Result of an inverse mapping. ``positions`` (n, 3) in the gauge of the module
     docstring (centroid 0, mean edge length :func:`dome_edge_length`); ``result`` a
     :class:`RESULTS` code; ``steps`` taken (outer iterations); ``phi_rms`` the RMS of
-    phi(P) - phi* (rad) and ``metric_rms`` the RMS of e(P) - e* at the solution."""
+    phi(P) - phi* (rad) and ``metric_rms`` the RMS of e(P) - e* at the solution;
+    ``solver_result`` the least-squares solve's own ``optimistix.RESULTS`` (which ``result``
+    maps, :func:`~fowljax.core.results.result_of_optimistix`; None for the thesis
+    iteration, which has no optimistix solve)."""
 
     positions: Float[Array, "n 3"]
     result: Int[Array, ""]
     steps: Int[Array, ""]
     phi_rms: Float[Array, ""]
     metric_rms: Float[Array, ""]
+    solver_result: optx.RESULTS | None = None
 
 
 @functools.lru_cache(maxsize=8)
@@ -211,11 +215,13 @@ def _finite(phi, metric):
             jnp.where(jnp.isfinite(metric), metric, 1.0 / 3.0))
 
 
-def _solution(p, result, steps, phi, metric, neighbours) -> InverseSolution:
+def _solution(p, result, steps, phi, metric, neighbours, solver_result=None
+              ) -> InverseSolution:
     node = simplex_angles(p, neighbours)
     phi_rms = jnp.sqrt(jnp.mean((node.phi - phi) ** 2))
     metric_rms = jnp.sqrt(jnp.mean((node.metric - metric) ** 2))
-    return InverseSolution(p, jnp.asarray(result), jnp.asarray(steps), phi_rms, metric_rms)
+    return InverseSolution(p, jnp.asarray(result), jnp.asarray(steps), phi_rms, metric_rms,
+                           solver_result)
 
 
 class MultilevelBasis(NamedTuple):
@@ -411,7 +417,7 @@ def inverse_least_squares(phi: Float[Array, " n"], neighbours: Int[Array, "n 3"]
     result = jnp.where(jnp.all(jnp.isfinite(p)), result, int(RESULTS.nonfinite))
     p = jnp.where(bad, sphere, p)
     result = jnp.where(bad, int(RESULTS.degenerate_input), result)
-    return _solution(p, result, steps, phi, metric, neighbours)
+    return _solution(p, result, steps, phi, metric, neighbours, sol.result)
 
 
 def inverse_map(phi, level: int, metric=None, *, method: str = "least_squares",

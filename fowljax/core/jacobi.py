@@ -33,12 +33,12 @@ __all__ = ["EighSolution", "jacobi_eigh", "round_robin_pairs"]
 
 class EighSolution(eqx.Module):
     """Result of :func:`jacobi_eigh`: ``values`` (n,) sorted descending, ``vectors`` (n, n)
-    with the unit eigenvector of ``values[j]`` in column j, ``sweeps`` taken and ``result``
+    with the unit eigenvector of ``values[j]`` in column j, ``steps`` taken (sweeps) and ``result``
     (a :class:`RESULTS` code: ``successful``, ``max_steps_reached`` or ``nonfinite``)."""
 
     values: Float[Array, " n"]
     vectors: Float[Array, "n n"]
-    sweeps: Int[Array, ""]
+    steps: Int[Array, ""]
     result: Int[Array, ""]
 
 
@@ -136,5 +136,5 @@ def jacobi_eigh(a: Float[Array, "n n"], *, tol: float = 1e-12,
     result = jnp.where(
         ~finite, RESULTS.nonfinite.value,
         jnp.where(converged(a), RESULTS.successful.value, RESULTS.max_steps_reached.value))
-    return EighSolution(values=values[order], vectors=v[:n, :n][:, order], sweeps=k,
+    return EighSolution(values=values[order], vectors=v[:n, :n][:, order], steps=k,
                         result=jnp.asarray(result, jnp.int32))

@@ -233,17 +233,14 @@ def clade_support(reference: UInt32[Array, "c w"],
 
 
 def bootstrap_clades(data: Float[Array, "n m"], key: Array, tree_fn: Callable, *,
-                     n_replicates: int, resample: str = "columns",
-                     batch_size: int | None = None) -> Bool[Array, "r c n"]:
+                     n_replicates: int, batch_size: int | None = None) -> Bool[Array, "r c n"]:
     """Leaf sets of the trees of ``n_replicates`` bootstrap replicates of ``data``.
 
-    Each replicate draws the m columns (feature dimensions) with replacement (``resample =
-    "columns"``, Felsenstein's bootstrap over characters) and calls ``tree_fn(resampled)``,
+    Each replicate draws the m columns (feature dimensions) with replacement (Felsenstein's
+    bootstrap over characters) and calls ``tree_fn(resampled)``,
     which must return a (c, n) boolean ``members`` array (e.g. ``linkage_points(...).members``
     of its weighted scores). Replicates run in ``lax.map`` batches of ``batch_size``
     (vmapped inside a batch; None = all at once)."""
-    if resample != "columns":
-        raise ValueError(f"resample must be 'columns', got {resample!r}")
     if n_replicates < 1:
         raise ValueError(f"n_replicates must be positive, got {n_replicates}")
     data = jnp.asarray(data)

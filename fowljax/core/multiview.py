@@ -50,7 +50,7 @@ class MultiviewSolution(eqx.Module):
     """Result of :func:`multiview_refine`: ``poses`` (k, 4, 4) sensor-to-world; at the final
     poses, per view as the source of its pairs: ``residual`` (k,) RMS point-to-plane
     residual of the inliers, ``n_inliers`` (k,); per pair: ``pair_residual`` (P,) mean
-    absolute point-to-plane residual, ``pair_inliers`` (P,); ``iterations``; ``result`` a
+    absolute point-to-plane residual, ``pair_inliers`` (P,); ``steps`` taken; ``result`` a
     :class:`RESULTS` code."""
 
     poses: Array
@@ -58,7 +58,7 @@ class MultiviewSolution(eqx.Module):
     n_inliers: Array
     pair_residual: Array
     pair_inliers: Array
-    iterations: Array
+    steps: Array
     result: Array
 
 

@@ -50,7 +50,7 @@ class PCASolution(eqx.Module):
     ``mean`` (m,) and ``scale`` (m,) used to centre (and standardise) the columns,
     ``eigenvalues`` (q,) descending, ``proportions`` (q,) and ``cumulative`` (q,) in
     percent, ``components`` (m, k) unit eigenvectors as columns, ``scores`` (n, k),
-    ``weighted_scores`` (n, k), ``sweeps`` of the Jacobi solver, ``result`` a
+    ``weighted_scores`` (n, k), ``steps`` (sweeps) of the Jacobi solver, ``result`` a
     :class:`RESULTS` code (``degenerate_input`` when the data have no variance)."""
 
     mean: Float[Array, " m"]
@@ -61,7 +61,7 @@ class PCASolution(eqx.Module):
     components: Float[Array, "m k"]
     scores: Float[Array, "n k"]
     weighted_scores: Float[Array, "n k"]
-    sweeps: Int[Array, ""]
+    steps: Int[Array, ""]
     result: Int[Array, ""]
 
 
@@ -160,7 +160,7 @@ def _pca(x, n_components: int, *, tol: float, max_sweeps: int, standardize: bool
                        proportions=proportions, cumulative=jnp.cumsum(proportions),
                        components=components, scores=scores,
                        weighted_scores=weighted_scores(scores, proportions[:n_components]),
-                       sweeps=sol.sweeps, result=jnp.asarray(result, jnp.int32))
+                       steps=sol.steps, result=jnp.asarray(result, jnp.int32))
 
 
 class VarianceTable(eqx.Module):

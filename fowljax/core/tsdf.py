@@ -75,7 +75,8 @@ from .results import RESULTS
 from ._safe import safe_div
 from ._vec import Vec3, cross3, dot3, norm3
 
-__all__ = ["BLOCK_EDGE", "FusionViews", "PlaneImages", "BlockAllocation", "FusionSolution",
+__all__ = ["BLOCK_EDGE", "FusionViews", "FusionWeighting", "PlaneImages", "BlockAllocation",
+           "FusionSolution",
            "plane_images", "allocate_blocks",
            "fuse_blocks", "fusion_weight", "block_corners", "grid_geometry",
            "surface_blocks", "surface_mosaic"]
@@ -106,6 +107,16 @@ class FusionViews(NamedTuple):
     focal: Float[Array, " V"]
     lateral_origin: Float[Array, "V 2"]
     cell: Float[Array, " V"]
+
+
+class FusionWeighting(NamedTuple):
+    """How a view's weight falls off (:func:`fusion_weight`): none where the cos of its sight
+    angle is below ``cos_min``, at least ``floor`` inside its band, and Curless & Levoy's
+    ramp over ``behind`` (data units; None: no ramp) behind the surface."""
+
+    cos_min: float
+    floor: float
+    behind: Float[Array, ""] | float | None = None
 
 
 class PlaneImages(NamedTuple):
@@ -218,8 +229,8 @@ def _plane_image(points, normals, valid, pose, sight, origin, cell, *, dims, sig
 
 
 @eqx.filter_jit
-def plane_images(views: FusionViews, dims: tuple[int, int], *, sigma_cells: float = 0.5,
-                 layer_cells: float = 1.0) -> PlaneImages:
+def plane_images(views: FusionViews, dims: tuple[int, int], *, sigma_cells: float,
+                 layer_cells: float) -> PlaneImages:
     """Every view's plane image on a common (Gu, Gv) lateral grid, one view at a time
     (``lax.map``: memory O(Gu Gv + 9N) per view)."""
     dims = (int(dims[0]), int(dims[1]))
@@ -276,8 +287,8 @@ def allocate_blocks(views: FusionViews, origin: Float[Array, "3"], voxel: Float[
                            n_pairs, n_blocks > capacity, n_pairs > pair_capacity)
 
 
-def fusion_weight(d: Float[Array, "*b"], cos: Float[Array, "*b"], truncation, cos_min,
-                  min_band, floor: float = 0.05, behind=None) -> Float[Array, "*b"]:
+def fusion_weight(d: Float[Array, "*b"], cos: Float[Array, "*b"], truncation, min_band,
+                  weighting: FusionWeighting) -> Float[Array, "*b"]:
     """A view's weight for a voxel at signed distance d (to the plane, along its normal):
     ``cos theta * max(floor, min(1, 2 (1 - r / T), 1 + d / behind))`` with
     ``r = |d| / cos theta`` the distance along the line of sight, inside the band
@@ -285,7 +296,9 @@ def fusion_weight(d: Float[Array, "*b"], cos: Float[Array, "*b"], truncation, co
     outside it or where ``cos theta < cos_min``. The last term (only with ``behind``, and
     only behind the surface, d < 0) is Curless & Levoy's short ramp behind the surface: a
     view says little about space more than ``behind`` beyond what it saw, so the far side
-    of a structure thinner than the band (a beak tip) is decided by the views that see it."""
+    of a structure thinner than the band (a beak tip) is decided by the views that see it.
+    ``cos_min``, ``floor`` and ``behind`` are the fields of ``weighting``."""
+    cos_min, floor, behind = weighting
     ok = cos >= cos_min
     c = jnp.where(ok, cos, 1.0)
     r = jnp.abs(d) / c
@@ -300,8 +313,8 @@ def fusion_weight(d: Float[Array, "*b"], cos: Float[Array, "*b"], truncation, co
 @eqx.filter_jit
 def fuse_blocks(views: FusionViews, images: PlaneImages, blocks: BlockAllocation,
                 origin: Float[Array, "3"], voxel: Float[Array, ""],
-                truncation: Float[Array, ""], lateral_dims: tuple[int, int], *,
-                chunk: int = 128, cos_min: float = 0.05, behind=None) -> FusionSolution:
+                truncation: Float[Array, ""], lateral_dims: tuple[int, int],
+                weighting: FusionWeighting, *, chunk: int = 128) -> FusionSolution:
     """The weighted truncated signed-distance mean D and weight W on every allocated block,
     by a bounded loop over chunks of ``chunk`` (view, block) pairs (see the module
     docstring). Voxel (i, j, k) of the global grid has centre ``origin + (i+.5, j+.5, k+.5)
@@ -356,8 +369,8 @@ def fuse_blocks(views: FusionViews, images: PlaneImages, blocks: BlockAllocation
         d = (plane[..., 0] * (corner[:, None, 0] + local[None, :, 0])
              + plane[..., 1] * (corner[:, None, 1] + local[None, :, 1])
              + plane[..., 2] * (corner[:, None, 2] + local[None, :, 2]) - plane[..., 3])
-        w = jnp.where(inside, fusion_weight(d, plane[..., 4], truncation, cos_min,
-                                            2 * half * 2, behind=behind), 0.0)
+        w = jnp.where(inside, fusion_weight(d, plane[..., 4], truncation, 2 * half * 2,
+                                            weighting), 0.0)
         s_sum = s_sum.at[pb].add(w * d, mode="drop")
         w_sum = w_sum.at[pb].add(w, mode="drop")
         return s_sum, w_sum

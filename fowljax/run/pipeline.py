@@ -376,7 +376,7 @@ def _stage_align(ctx: _Context) -> None:
         path = store.path(f"{s.name}.conf")
         write_conf(path, conf.names, result.poses, camera=conf.camera)
         mm = result.units.units_per_mm
-        info = {"units": result.units.name, "iterations": int(result.iterations),
+        info = {"units": result.units.name, "steps": int(result.steps),
                 "result": int(result.result),
                 "residual_rms_mm": float(np.mean(result.residuals)) / mm,
                 "pairwise_residual_rms_mm": float(np.mean(result.pairwise_residuals)) / mm}
@@ -412,7 +412,7 @@ def _stage_merge(ctx: _Context) -> None:
     _per_specimen(ctx, "merge", _merge_key, work, "align")
     ctx.merged = {}
     columns = {"scan": ("views", "retries"),
-               "align": ("iterations", "residual_rms_mm", "nominal_error_max_deg",
+               "align": ("steps", "residual_rms_mm", "nominal_error_max_deg",
                          "pose_error_median_deg", "pose_error_max_deg"),
                "merge": ("voxel_mm", "vertices", "triangles", "fragments_dropped")}
     rows = [{"name": s.name, **{f"{stage}_{k}": ctx.diagnostics.get(s.name, {}).get(

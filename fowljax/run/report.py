@@ -40,7 +40,7 @@ SECTIONS = (
             tables=("meshes.csv",)),
     Section("Scan, alignment, merging (thesis ch. 2)",
             "Per specimen: views captured and line retries; the alignment's multi-view "
-            "iterations, RMS point-to-plane residual (mm) and, for the virtual rig, "
+            "steps, RMS point-to-plane residual (mm) and, for the virtual rig, "
             "the largest start error of the nominal poses and the median and largest pose "
             "error after alignment (degrees, relative to the fixed view); the merged mesh.",
             tables=("scan.csv",)),

@@ -169,9 +169,7 @@ def compare_sais(sais: Sequence[tuple[str, Mapping]], groups: Sequence[str],
     files += write_cluster_outputs(by_distance, out / "distances",
                                    title="SAI distances (UPGMA)")
     medoid = int(np.argmin(dist.sum(axis=1)))
-    to_vectors, vectors, vector_info = matched_vectors(
-        phis, trans[medoid], level, reference=compare.vector_reference,
-        smoothing=compare.vector_smoothing)
+    to_vectors, vectors, vector_info = matched_vectors(phis, trans[medoid], level, compare)
     matched = np.asarray(resampled_sais(phis, to_vectors, level))
     by_vector = cluster_features(names, vectors, groups=groups, options=options)
     files += write_cluster_outputs(by_vector, out / "vectors",
@@ -213,25 +211,33 @@ def compare_sais(sais: Sequence[tuple[str, Mapping]], groups: Sequence[str],
                          bool(mirror), files, vector_info, unconverged=unconverged)
 
 
-def matched_vectors(phis, to_medoid, level: int, *, reference: str = "mean",
-                    smoothing: int = 4) -> tuple[np.ndarray, np.ndarray, dict]:
+def matched_vectors(phis, to_medoid, level: int, compare: CompareSettings
+                    ) -> tuple[np.ndarray, np.ndarray, dict]:
     """The SAI vectors of the ``vectors`` tree (thesis 4.5): every SAI ``phis[i]`` read in
     one node order. ``to_medoid`` (n, 3, 3): each SAI's matched transform from the medoid's
-    sphere. ``reference``: ``"medoid"`` (the thesis's: resampled at ``to_medoid``) or
-    ``"mean"`` (beyond the thesis: the rotations refined to the SAIs' own mean,
-    :func:`~fowljax.core.match.align_to_mean`); each SAI smoothed by ``smoothing`` rounds of
+    sphere. ``compare.vector_reference``: ``"medoid"`` (the thesis's: resampled at
+    ``to_medoid``) or ``"mean"`` (beyond the thesis: the rotations refined to the SAIs' own
+    mean, :func:`~fowljax.core.match.align_to_mean`, at most ``mean_alignment_steps`` rounds
+    to a relative change ``mean_alignment_rtol``, each refined as the matcher refines, by
+    the ``match_refine_*`` keys); each SAI smoothed by ``vector_smoothing`` rounds of
     :func:`~fowljax.core.match.smooth_sai` first. Returns the transforms (n, 3, 3), the
     vectors (n, nodes) and a summary (``reference``, ``smoothing``, ``steps``,
     ``result``)."""
+    reference, smoothing = compare.vector_reference, int(compare.vector_smoothing)
     phis = np.asarray(phis, np.float64)
-    info = {"reference": reference, "smoothing": int(smoothing)}
+    info = {"reference": reference, "smoothing": smoothing}
     if reference == "mean":
-        sol = align_to_mean(phis, to_medoid, level, smoothing=int(smoothing))
+        sol = align_to_mean(phis, to_medoid, level, smoothing=smoothing,
+                            max_steps=compare.mean_alignment_steps,
+                            rtol=compare.mean_alignment_rtol,
+                            refine_smoothing=tuple(compare.match_refine_smoothing),
+                            refine_steps=compare.match_refine_steps,
+                            refine_level=compare.match_refine_level)
         info.update(steps=int(sol.steps), result=RESULTS(int(sol.result)).name)
         return np.asarray(sol.transforms), np.asarray(sol.aligned), info
     if reference != "medoid":
         raise ValueError(f"reference must be 'medoid' or 'mean', got {reference!r}")
-    smoothed = _smoothed_sais(phis, level, int(smoothing))
+    smoothed = _smoothed_sais(phis, level, smoothing)
     return (np.asarray(to_medoid, np.float64),
             np.asarray(resampled_sais(smoothed, to_medoid, level)), info)
 

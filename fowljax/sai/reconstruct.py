@@ -326,18 +326,22 @@ def interpolate(phi_a: np.ndarray, phi_b: np.ndarray, level: int, s, *, mirror: 
 def interpolate_files(a: str | os.PathLike, b: str | os.PathLike, s: float,
                       out: str | os.PathLike, *, mirror: bool = False,
                       method: str | None = None, settings: InverseSettings | None = None,
-                      picture: bool = False, options: MatchOptions | None = None,
+                      picture: bool = False, compare: CompareSettings | None = None,
                       **kwargs) -> tuple[Reconstruction, dict]:
-    """``fowljax interpolate A.sai.npz B.sai.npz --s 0.5 -o C.ply``: match (``options``,
-    default :func:`match_options`), blend (eq. 4.11), reconstruct at the scale
-    (1 - s) scale_A + s scale_B, write ``out``."""
+    """``fowljax interpolate A.sai.npz B.sai.npz --s 0.5 -o C.ply``: match (by the
+    ``[compare]`` settings ``compare``, default the shipped ones), blend (eq. 4.11, in their
+    ``interpolation_frame``), reconstruct at the scale (1 - s) scale_A + s scale_B, write
+    ``out``."""
+    compare = load_settings().compare if compare is None else compare
     if not 0.0 <= s <= 1.0:
         raise ValueError(f"s must be in [0, 1], got {s}")
     sa, sb = read_sai(a), read_sai(b)
     level = int(sa["level"])
     if int(sb["level"]) != level:
         raise SaiFileError(f"{a} and {b} are on different domes")
-    phi_c, match = interpolate(sa["phi"], sb["phi"], level, s, mirror=mirror, options=options)
+    phi_c, match = interpolate(sa["phi"], sb["phi"], level, s, mirror=mirror,
+                               frame=compare.interpolation_frame,
+                               options=match_options(compare))
     match = {**match, "unconverged": _unconverged((a, sa), (b, sb))}
     scale = (1.0 - s) * float(sa["scale"]) + s * float(sb["scale"])
     rec = reconstruct(phi_c, level, settings=settings, method=method, scale=scale, **kwargs)

@@ -65,8 +65,8 @@ class AlignResult:
     multi-view result); ``pairwise_poses`` (k, 4, 4) after sequential pairwise ICP alone;
     ``residuals`` (k,) RMS point-to-plane residual of each view against its overlapping
     views at ``poses`` (data units); ``pairwise_residuals`` the same at ``pairwise_poses``;
-    ``iterations`` of the multi-view loop, ``result`` its :class:`RESULTS` code;
-    ``pairwise_iterations`` (k,) summed over the stages (0 for the fixed view),
+    ``steps`` of the multi-view loop, ``result`` its :class:`RESULTS` code;
+    ``pairwise_steps`` (k,) summed over the stages (0 for the fixed view),
     ``pairwise_results`` (k,) each view's last stage code; ``order`` the placement order;
     ``pairs`` (P, 2) the (source, target) view pairs of the refinement; ``units`` the
     data's :class:`~fowljax.units.Units` the millimetre settings were read in."""
@@ -75,9 +75,9 @@ class AlignResult:
     pairwise_poses: np.ndarray
     residuals: np.ndarray
     pairwise_residuals: np.ndarray
-    iterations: int
+    steps: int
     result: int
-    pairwise_iterations: np.ndarray
+    pairwise_steps: np.ndarray
     pairwise_results: np.ndarray
     order: list
     pairs: np.ndarray
@@ -145,10 +145,10 @@ def _stack(blocks):
 
 
 class _Refinement(NamedTuple):
-    """How :func:`_multiview` moves the poses: ``iterations`` (0: only the residuals at
+    """How :func:`_multiview` moves the poses: ``steps`` (0: only the residuals at
     the given poses), ``tolerance``, the robust ``loss`` and its ``scale`` (data units)."""
 
-    iterations: int = 0
+    steps: int = 0
     tolerance: float = 1.0
     loss: str = "none"
     scale: float = 1.0
@@ -162,12 +162,12 @@ def _multiview(prep, poses, pairs, *, max_distance, steps, block, fixed=0,
     targets = ClosestTargets(*_stack_targets(prep, steps[1], block))
     r = refinement
     return multiview_refine(sources, targets, poses, pairs, max_distance=max_distance,
-                            fixed=fixed, max_iterations=r.iterations, tolerance=r.tolerance,
+                            fixed=fixed, max_iterations=r.steps, tolerance=r.tolerance,
                             robust_loss=r.loss, robust_scale=r.scale)
 
 
 def overlapping_pairs(views: list[RangeImage], poses, *, max_distance: float,
-                      min_overlap: float = 0.05, source_step: int = 4, target_step: int = 2,
+                      min_overlap: float, source_step: int, target_step: int,
                       block: int = 64, prep=None) -> tuple[np.ndarray, np.ndarray]:
     """Ordered pairs (i, j) whose overlap, the fraction of view i's (subsampled) points
     with a usable correspondence in view j within ``max_distance``, is at least
@@ -229,10 +229,10 @@ def _pairwise(prep: _Prepared, poses: np.ndarray, *, fixed, schedule, mm,
             poses[i] = np.asarray(sol.transform) @ poses[i]
             _log.debug("pairwise %s at %g mm: %d iterations, result %d, rmse %.3g, "
                        "fitness %.3f (%.1f s)", prep.views[i].name or i, dist,
-                       int(sol.iterations), int(sol.result), float(sol.rmse),
+                       int(sol.steps), int(sol.result), float(sol.rmse),
                        float(sol.fitness), time.perf_counter() - tick)
             tick = time.perf_counter()
-            iters[i] += int(sol.iterations)
+            iters[i] += int(sol.steps)
             codes[i] = int(sol.result)
         placed.append(i)
     return poses, iters, codes, placed
@@ -369,7 +369,7 @@ def _pairwise_projective(g: _Grids, poses, options: ProjectiveOptions, *, fixed,
                 raise AlignError(f"{g.views[i].name or f'view {i}'}: pairwise ICP failed "
                                  f"at {dist:g} mm: {RESULTS(int(sol.result)).message}")
             poses[i] = np.asarray(sol.transform) @ poses[i]
-            iters[i] += int(sol.iterations)
+            iters[i] += int(sol.steps)
             codes[i] = int(sol.result)
         placed.append(i)
     return poses, iters, codes, placed
@@ -423,7 +423,7 @@ def _align_projective(views, poses, settings, intrinsics, *, fixed, mm):
             raise AlignError(f"multi-view refinement failed: "
                              f"{RESULTS(int(sol.result)).message}")
         refined = np.asarray(sol.poses)
-        it_total += int(sol.iterations)
+        it_total += int(sol.steps)
         result = int(sol.result)
 
     def view_rms(p):
@@ -494,7 +494,9 @@ def align_views(views: list[RangeImage], poses, settings, *, fixed: int = 0,
         min_overlap=min_overlap, block=block)
     distance = settings.multiview_distance_mm * mm
     pairs, _ = overlapping_pairs(views, pw, max_distance=distance, min_overlap=min_overlap,
-                                 block=block, prep=prep)
+                                 source_step=settings.overlap_source_step,
+                                 target_step=settings.overlap_target_step, block=block,
+                                 prep=prep)
     lonely = sorted(set(range(k)) - set(pairs.ravel().tolist()))
     if lonely:
         raise AlignError(f"views {[views[i].name or i for i in lonely]} overlap no other view")
@@ -505,7 +507,7 @@ def align_views(views: list[RangeImage], poses, settings, *, fixed: int = 0,
                      block=block, fixed=fixed, refinement=refinement)
     refined = np.asarray(sol.poses)
     _log.debug("multiview: %d pairs, %d iterations, result %d", len(pairs),
-               int(sol.iterations), int(sol.result))
+               int(sol.steps), int(sol.result))
     if int(sol.result) in (RESULTS.nonfinite, RESULTS.degenerate_input):
         raise AlignError(f"multi-view refinement failed: {RESULTS(int(sol.result)).message}")
 
@@ -515,7 +517,7 @@ def align_views(views: list[RangeImage], poses, settings, *, fixed: int = 0,
         return np.asarray(s.residual)
 
     refined, pw = _rigid(refined), _rigid(pw)
-    return AlignResult(refined, pw, view_rms(refined), view_rms(pw), int(sol.iterations),
+    return AlignResult(refined, pw, view_rms(refined), view_rms(pw), int(sol.steps),
                        int(sol.result), iters, codes, order, pairs, units)
 
 

@@ -245,7 +245,8 @@ def merge_views(views: list[RangeImage], poses=None, settings: MergeSettings | N
     reallocations, overflow = 0, False
     t = time.perf_counter()
     images = _dev(fv)
-    planes = tsdf.plane_images(images, lateral_dims)
+    planes = tsdf.plane_images(images, lateral_dims, sigma_cells=settings.plane_sigma_cells,
+                               layer_cells=settings.plane_layer_cells)
     jax.block_until_ready(planes.planes)
     timings["plane_images"] = time.perf_counter() - t
 
@@ -274,7 +275,8 @@ def merge_views(views: list[RangeImage], poses=None, settings: MergeSettings | N
     t = time.perf_counter()
     sol = tsdf.fuse_blocks(images, planes, alloc, jnp.asarray(origin, jnp.float32),
                            jnp.float32(voxel), jnp.float32(truncation), lateral_dims,
-                           chunk=chunk, behind=behind)
+                           tsdf.FusionWeighting(settings.grazing_cos_min,
+                                                settings.weight_floor, behind), chunk=chunk)
     sdf, weight = jax.block_until_ready((sol.sdf, sol.weight))
     timings["fuse"] = time.perf_counter() - t
     result = int(sol.result)

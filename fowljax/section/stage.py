@@ -69,7 +69,7 @@ class CharacteristicPlane:
     ``w1, w2, w3`` as rows (variances ``variances``, descending); ``chosen``: the PCA axis
     closest to the normal (2 is the thesis's plane); ``scores`` (3,): the mirror asymmetry
     of the plane through the vertex mean with normal ``w_k`` (fraction of the RMS radius);
-    ``score``: the chosen plane's; ``rule``: which rule chose it; ``refine_iterations``:
+    ``score``: the chosen plane's; ``rule``: which rule chose it; ``refine_evaluations``:
     score evaluations of :func:`refine_symmetry_plane` (0 for ``"pca"``)."""
 
     rule: str
@@ -81,7 +81,7 @@ class CharacteristicPlane:
     scores: np.ndarray
     score: float
     jacobi_sweeps: int
-    refine_iterations: int
+    refine_evaluations: int
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,7 +123,7 @@ def _vertex_pca(vertices: np.ndarray, tolerance: float, max_sweeps: int):
     sol = _jitted_jacobi(float(tolerance), int(max_sweeps))(cov)
     if int(sol.result) != RESULTS.successful:
         raise FowljaxError(f"Jacobi eigen-solver: {RESULTS(int(sol.result)).message}")
-    return m, np.asarray(sol.values), np.asarray(sol.vectors).T, int(sol.sweeps)
+    return m, np.asarray(sol.values), np.asarray(sol.vectors).T, int(sol.steps)
 
 
 def mirror_asymmetry(samples: np.ndarray, origin: np.ndarray, normals: np.ndarray,
@@ -149,16 +149,17 @@ def _rms_radius(points: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum((points - points.mean(axis=0)) ** 2, axis=1))))
 
 
-def refine_symmetry_plane(samples: np.ndarray, origin: np.ndarray, normal: np.ndarray, *,
-                          max_evaluations: int = 150, step_deg: float = 3.0,
-                          tree: scipy.spatial.cKDTree | None = None, queries: int = 2000):
+def refine_symmetry_plane(samples: np.ndarray, origin: np.ndarray, normal: np.ndarray,
+                          settings: SectionSettings, *,
+                          tree: scipy.spatial.cKDTree | None = None):
     """Polish a mirror plane (beyond the thesis): minimise :func:`mirror_asymmetry` over the
     plane's two tilt angles and its offset along the normal (Nelder-Mead from the start
-    plane, initial steps ``step_deg`` and 1 % of the RMS radius, at most
-    ``max_evaluations``; ``queries`` reflected samples per evaluation). Returns
-    ``(origin, normal, evaluations)``."""
+    plane, initial steps ``settings.plane_refine_step_deg`` and 1 % of the RMS radius, at
+    most ``settings.plane_refine_evaluations``; ``settings.symmetry_queries`` reflected
+    samples per evaluation). Returns ``(origin, normal, evaluations)``."""
     import scipy.optimize
 
+    max_evaluations, queries = settings.plane_refine_evaluations, settings.symmetry_queries
     tree = scipy.spatial.cKDTree(samples) if tree is None else tree
     size = _rms_radius(samples)
     n0 = normal / np.linalg.norm(normal)
@@ -173,7 +174,7 @@ def refine_symmetry_plane(samples: np.ndarray, origin: np.ndarray, normal: np.nd
         o, n = plane(p)
         return float(mirror_asymmetry(samples, o, n[None], tree, queries=queries)[0])
 
-    step = np.deg2rad(step_deg)
+    step = np.deg2rad(settings.plane_refine_step_deg)
     simplex = np.array([[0, 0, 0], [step, 0, 0], [0, step, 0], [0, 0, 0.01]], dtype=float)
     res = scipy.optimize.minimize(score, np.zeros(3), method="Nelder-Mead",
                                   options=dict(initial_simplex=simplex, xatol=1e-4,
@@ -183,47 +184,52 @@ def refine_symmetry_plane(samples: np.ndarray, origin: np.ndarray, normal: np.nd
     return o, n, int(res.nfev)
 
 
-def characteristic_plane(mesh: Mesh, *, rule: str, tolerance: float, max_sweeps: int,
-                         symmetry_samples: int = 8000, symmetry_scan_deg: float = 10.0,
-                         refine: bool = True, seed: int = 0) -> CharacteristicPlane:
-    """The characteristic plane of ``mesh`` by ``rule``.
+def characteristic_plane(mesh: Mesh, settings: SectionSettings, *,
+                         seed: int = 0) -> CharacteristicPlane:
+    """The characteristic plane of ``mesh`` by ``settings.plane_rule``: the vertex PCA by
+    the Jacobi method (``jacobi_tolerance``, ``jacobi_max_sweeps``), mirror asymmetry scored
+    on ``symmetry_samples`` surface samples drawn with ``seed``.
 
     ``"pca"`` (thesis 3.1.1): normal ``w3`` through the vertex mean. ``"symmetric"`` (beyond
     the thesis): the most mirror-symmetric plane. Its start is the best of the three PCA
     planes and of the planes containing ``w1`` (normals ``cos a w2 + sin a w3`` every
-    ``symmetry_scan_deg``): when ``lambda2 ~ lambda3`` (skulls as wide as tall) ``w2`` and
-    ``w3`` are mixed arbitrarily and no PCA plane is the mid-sagittal one, but the long
-    axis ``w1`` still lies in it. With ``refine`` the start is polished by
-    :func:`refine_symmetry_plane`. The asymmetry scores of the three PCA planes are
-    recorded for either rule, and ``symmetric_score`` is the chosen plane's."""
+    ``symmetry_scan_deg``, scored on ``symmetry_queries`` samples): when ``lambda2 ~
+    lambda3`` (skulls as wide as tall) ``w2`` and ``w3`` are mixed arbitrarily and no PCA
+    plane is the mid-sagittal one, but the long axis ``w1`` still lies in it. With
+    ``refine_plane`` the start is polished by :func:`refine_symmetry_plane`. The asymmetry
+    scores of the three PCA planes are recorded for either rule, and ``symmetric_score`` is
+    the chosen plane's."""
+    rule, queries = settings.plane_rule, settings.symmetry_queries
     if rule not in ("pca", "symmetric"):
         raise ValueError(f"plane rule must be 'pca' or 'symmetric', not {rule!r}")
     v = np.asarray(mesh.vertices, dtype=np.float64)
-    m, values, axes, sweeps = _vertex_pca(v, tolerance, max_sweeps)
-    samples = surface_samples(v, mesh.triangles, symmetry_samples, seed=seed)
+    m, values, axes, sweeps = _vertex_pca(v, settings.jacobi_tolerance,
+                                          settings.jacobi_max_sweeps)
+    samples = surface_samples(v, mesh.triangles, settings.symmetry_samples, seed=seed)
     tree = scipy.spatial.cKDTree(samples)
     scores = mirror_asymmetry(samples, m, axes, tree)
     if rule == "pca":
         return CharacteristicPlane(rule=rule, origin=m, normal=axes[2], axes=axes,
                                    variances=values, chosen=2, scores=scores,
                                    score=float(scores[2]), jacobi_sweeps=sweeps,
-                                   refine_iterations=0)
-    angles = np.deg2rad(np.arange(0.0, 180.0, symmetry_scan_deg))
+                                   refine_evaluations=0)
+    angles = np.deg2rad(np.arange(0.0, 180.0, settings.symmetry_scan_deg))
     scan = np.cos(angles)[:, None] * axes[1] + np.sin(angles)[:, None] * axes[2]
-    scan_scores = mirror_asymmetry(samples, m, scan, tree, queries=2000)
+    scan_scores = mirror_asymmetry(samples, m, scan, tree, queries=queries)
     best = int(np.argmin(scores))
     origin, normal = m, axes[best]
     if scan_scores.min() < mirror_asymmetry(samples, m, axes[best][None], tree,
-                                            queries=2000)[0]:
+                                            queries=queries)[0]:
         normal = scan[int(np.argmin(scan_scores))]
     iterations = 0
-    if refine:
-        origin, normal, iterations = refine_symmetry_plane(samples, origin, normal, tree=tree)
+    if settings.refine_plane:
+        origin, normal, iterations = refine_symmetry_plane(samples, origin, normal, settings,
+                                                           tree=tree)
     score = float(mirror_asymmetry(samples, origin, normal[None], tree)[0])
     chosen = int(np.argmax(np.abs(axes @ normal)))
     return CharacteristicPlane(rule=rule, origin=origin, normal=normal, axes=axes,
                                variances=values, chosen=chosen, scores=scores, score=score,
-                               jacobi_sweeps=sweeps, refine_iterations=iterations)
+                               jacobi_sweeps=sweeps, refine_evaluations=iterations)
 
 
 # --------------------------------------------------------------------------- section
@@ -306,15 +312,15 @@ def _resample_polyline(points: np.ndarray, n: int) -> np.ndarray:
     return np.stack([np.interp(target, s, points[:, i]) for i in range(2)], axis=1)
 
 
-def extract_profile(segments: np.ndarray, plane: CharacteristicPlane, mesh: Mesh, *,
-                    name: str = "<mesh>", profile_points: int = 1000,
-                    envelope_stations: int = 4000,
+def extract_profile(segments: np.ndarray, plane: CharacteristicPlane, mesh: Mesh,
+                    settings: SectionSettings, *, name: str = "<mesh>",
                     beak_direction: np.ndarray | None = None,
                     dorsal_direction: np.ndarray | None = None) -> Profile:
     """The outer profile (SPEC 2.2) of the section ``segments`` (S, 2, 3) of ``mesh`` by
     ``plane``: horizontal line, orientation (by shape, or by ``beak_direction`` and
     ``dorsal_direction`` in the mesh's frame when both are given), the dorsal upper envelope
-    on ``envelope_stations`` stations, resampled to ``profile_points`` points at equal arc
+    on ``settings.envelope_stations`` stations, resampled to ``settings.profile_points``
+    points at equal arc
     length from the beak tip to the back. Raises :class:`SectionError` on an empty or
     degenerate section."""
     if (beak_direction is None) != (dorsal_direction is None):
@@ -351,7 +357,7 @@ def extract_profile(segments: np.ndarray, plane: CharacteristicPlane, mesh: Mesh
         a3, t3, n3 = a3 + length * t3, -t3, -n3
     frame = np.stack([t3, n3])
     local = (segments - a3) @ frame.T  # (S, 2, 2)
-    stations = np.linspace(0.0, length, envelope_stations)
+    stations = np.linspace(0.0, length, settings.envelope_stations)
     up = _envelope(local, stations, upper=True)
     down = _envelope(local, stations, upper=False)
     area_pos = np.nansum(np.maximum(up, 0.0))
@@ -368,13 +374,13 @@ def extract_profile(segments: np.ndarray, plane: CharacteristicPlane, mesh: Mesh
         local = local * np.array([1.0, -1.0])
         up = -down
     ok = np.isfinite(up)
-    if ok.sum() < 0.5 * envelope_stations:
+    if ok.sum() < 0.5 * settings.envelope_stations:
         raise SectionError(name, "the section's outer envelope covers less than half of the "
                                  "horizontal line")
     env = np.stack([stations[ok], up[ok]], axis=1)
     env = np.concatenate([[[0.0, 0.0]], env[env[:, 0] > 0.0]])
     env = np.concatenate([env[env[:, 0] < length], [[length, 0.0]]])
-    points = _resample_polyline(env, profile_points)
+    points = _resample_polyline(env, settings.profile_points)
     return Profile(points=points, line_length=length, origin=a3, t_axis=t3, h_axis=n3,
                    section=local, orientation=orientation, beak_score=float(beak_score),
                    dorsal_score=float(dorsal_score))
@@ -439,8 +445,7 @@ def _curve_points(degree: int):
 
 
 def _profile_one(name: str, mesh: Mesh, settings: SectionSettings, *, beak_direction,
-                 dorsal_direction, profile_points: int, symmetry_samples: int,
-                 refine_plane: bool) -> ProfileResult:
+                 dorsal_direction) -> ProfileResult:
     t0 = time.perf_counter()
     v = np.asarray(mesh.vertices)
     if mesh.n_triangles == 0 or not np.isfinite(v).all() or not np.ptp(v, axis=0).max() > 0:
@@ -457,12 +462,9 @@ def _profile_one(name: str, mesh: Mesh, settings: SectionSettings, *, beak_direc
     order, tri = canonical_order(y, mesh.triangles)
     local = Mesh(y[order], tri)
     turn = (lambda d: None if d is None else rot @ np.asarray(d, np.float64))
-    plane = characteristic_plane(local, rule=settings.plane_rule,
-                                 tolerance=settings.jacobi_tolerance,
-                                 max_sweeps=settings.jacobi_max_sweeps,
-                                 symmetry_samples=symmetry_samples, refine=refine_plane)
+    plane = characteristic_plane(local, settings)
     segments = plane_section(local.vertices, local.triangles, plane.origin, plane.normal)
-    profile = extract_profile(segments, plane, local, name=name, profile_points=profile_points,
+    profile = extract_profile(segments, plane, local, settings, name=name,
                               beak_direction=turn(beak_direction),
                               dorsal_direction=turn(dorsal_direction))
     plane = dataclasses.replace(plane, origin=frame.centre + plane.origin @ rot,
@@ -495,12 +497,11 @@ def profile_specimens(specimens: list[tuple[str, Mesh]], settings: SectionSettin
 
     if beak_direction is None and dorsal_direction is None and settings.beak_direction:
         beak_direction, dorsal_direction = settings.beak_direction, settings.dorsal_direction
-    profile_points = settings.profile_points if profile_points is None else profile_points
-    n_semilandmarks = settings.n_semilandmarks if n_semilandmarks is None else n_semilandmarks
-    symmetry_samples = (settings.symmetry_samples if symmetry_samples is None
-                        else symmetry_samples)
-    refine_plane = settings.refine_plane if refine_plane is None else refine_plane
-    dense = settings.feature_dense_samples if dense is None else dense
+    given = dict(profile_points=profile_points, n_semilandmarks=n_semilandmarks,
+                 symmetry_samples=symmetry_samples, refine_plane=refine_plane,
+                 feature_dense_samples=dense)
+    settings = dataclasses.replace(settings, **{k: v for k, v in given.items() if v is not None})
+    n_semilandmarks, dense = settings.n_semilandmarks, settings.feature_dense_samples
 
     from ..core.features import FeatureCounts, procrustes_superimpose, profile_features_batch
     from ..core.nurbs import fit_nurbs_batch
@@ -513,8 +514,7 @@ def profile_specimens(specimens: list[tuple[str, Mesh]], settings: SectionSettin
         try:
             results.append(_profile_one(
                 name, mesh, settings, beak_direction=beak_direction,
-                dorsal_direction=dorsal_direction, profile_points=profile_points,
-                symmetry_samples=symmetry_samples, refine_plane=refine_plane))
+                dorsal_direction=dorsal_direction))
         except FowljaxError as e:
             results.append(ProfileResult(name=name, reason=str(e)))
     usable = [i for i, r in enumerate(results) if r.profile is not None]
@@ -539,7 +539,9 @@ def profile_specimens(specimens: list[tuple[str, Mesh]], settings: SectionSettin
     finite = np.isfinite(np.asarray(feats.curvatures)).all(axis=1) & np.isfinite(
         np.asarray(feats.heights)).all(axis=1)
     good = fit_ok & finite
-    gpa = procrustes_superimpose(feats.semilandmarks, jnp.asarray(good))
+    gpa = procrustes_superimpose(feats.semilandmarks, jnp.asarray(good),
+                                 tol=settings.procrustes_tolerance,
+                                 max_steps=settings.procrustes_max_steps)
     for row, i in enumerate(usable):
         r = results[i]
         code = RESULTS(int(fit.result[row]))
@@ -586,7 +588,7 @@ def _plane_row(r: ProfileResult, u: str) -> dict:
                    **{f"variance{k + 1}_{u}2": f"{p.variances[k]:.6g}" for k in range(3)},
                    **{f"normal_{c}": f"{x:.9f}" for c, x in zip("xyz", p.normal)},
                    **{f"origin_{c}_{u}": f"{x:.9g}" for c, x in zip("xyz", p.origin)},
-                   refine_evaluations=p.refine_iterations, jacobi_sweeps=p.jacobi_sweeps)
+                   refine_evaluations=p.refine_evaluations, jacobi_sweeps=p.jacobi_sweeps)
     if r.profile is not None:
         q = r.profile
         row.update({f"line_length_{u}": f"{q.line_length:.9g}", "orientation": q.orientation,

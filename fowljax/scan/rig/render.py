@@ -19,8 +19,8 @@ still hides what is behind it, as on a real scanner.
 Units (:func:`rig_for_mesh`): meshes come in their own units (cohort skulls in mm, finch
 skulls ~20 mm, the bunny in metres). The rig works in millimetres; by default
 (``units_mm=None``) the rig frames the specimen, like choosing the lens: the stand-off in
-mesh units is the distance at which the bounding sphere fills ``fill`` of the vertical
-half-field, and that distance is the configured stand-off (600 mm), which fixes the mm per
+mesh units is the distance at which the bounding sphere fills ``view_fill`` of the
+vertical half-field, and that distance is the configured stand-off (600 mm), which fixes the mm per
 mesh unit. The working-distance window and depth noise are then applied in those mm. With
 ``units_mm`` given, the specimen is at its true size at the stand-off (a 20 mm skull then
 fills a fifth of the image). Ranges and points are always returned in mesh units.
@@ -113,12 +113,13 @@ class Rig:
 
 
 def rig_for_mesh(vertices: np.ndarray, scan, *, units_mm: float | None = None,
-                 stand_off_mm: float | None = None, fill: float = 0.9) -> Rig:
+                 stand_off_mm: float | None = None) -> Rig:
     """The rig that frames a specimen (see the module docstring for the units).
 
     The turntable centre is the centre of the vertices' bounding box, ``rho`` the largest
     distance of a vertex from it. With ``units_mm=None`` the stand-off is
-    ``rho / sin(fill * half_fov)`` mesh units (``half_fov`` the smaller half-field), which
+    ``rho / sin(fill * half_fov)`` mesh units (``fill`` the settings' ``view_fill``,
+    ``half_fov`` the smaller half-field), which
     is ``stand_off_mm``; otherwise the stand-off is ``stand_off_mm / units_mm``.
     """
     v = np.asarray(vertices, dtype=np.float64)
@@ -126,8 +127,7 @@ def rig_for_mesh(vertices: np.ndarray, scan, *, units_mm: float | None = None,
         raise ValueError(f"vertices must be (n, 3), got {v.shape}")
     if stand_off_mm is None:
         stand_off_mm = scan.stand_off_mm
-    if not 0.0 < fill <= 1.0:
-        raise ValueError(f"fill = {fill} must be in (0, 1]")
+    fill = scan.view_fill
     cam = camera_from_settings(scan)
     centre = 0.5 * (v.min(axis=0) + v.max(axis=0))
     rho = float(np.linalg.norm(v - centre, axis=1).max())
