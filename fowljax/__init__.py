@@ -8,8 +8,9 @@ from .data.mesh import mesh_info as mesh_info
 
 __version__ = "0.1.0"
 
-_API = ("Match", "as_mesh", "load_mesh", "save_mesh", "load_settings", "fit_sai", "fit_sais",
-        "match", "reconstruct", "profile")
+_API = ("Match", "SAI", "as_mesh", "load_mesh", "save_mesh", "load_settings", "fit_sai",
+        "fit_sais", "match", "interpolate", "reconstruct", "profile", "load_views", "align",
+        "merge")
 __all__ = ["Mesh", "MeshInfo", "mesh_from_arrays", "mesh_info", *_API]
 
 

@@ -3,10 +3,12 @@
 A mesh argument is anything :func:`as_mesh` takes: a :class:`~fowljax.data.mesh.Mesh`, a
 ``trimesh.Trimesh`` or a ``(vertices, faces)`` pair. Settings default to the shipped
 ``configs/thesis.toml`` (:func:`load_settings`). Results are the stages' own objects:
-:class:`~fowljax.sai.SaiFit`, :class:`Match`, :class:`~fowljax.sai.reconstruct.Reconstruction`,
-:class:`~fowljax.section.stage.ProfileResult`. ``match``, ``reconstruct`` and ``profile`` work in
-float64 for the call alone (:func:`~fowljax.precision.in_float64`); the fits in float32
-unless the caller has JAX's 64-bit mode on (``[sai] precision``).
+:class:`~fowljax.sai.SaiFit`, :class:`Match`, :class:`SAI`,
+:class:`~fowljax.sai.reconstruct.Reconstruction`, :class:`~fowljax.section.stage.ProfileResult`,
+:class:`~fowljax.scan.align.AlignResult`, :class:`~fowljax.scan.merge.MergeResult`. ``match``,
+``reconstruct`` and ``profile`` work in float64 for the call alone
+(:func:`~fowljax.precision.in_float64`); the fits in float32 unless the caller has JAX's
+64-bit mode on (``[sai] precision``).
 """
 
 from __future__ import annotations
@@ -22,8 +24,9 @@ from .io import save_mesh as _save_mesh
 from .data.mesh import Mesh, mesh_from_arrays
 from .precision import in_float64
 
-__all__ = ["Match", "as_mesh", "load_mesh", "save_mesh", "load_settings", "fit_sai",
-           "fit_sais", "match", "reconstruct", "profile"]
+__all__ = ["Match", "SAI", "as_mesh", "load_mesh", "save_mesh", "load_settings", "fit_sai",
+           "fit_sais", "match", "interpolate", "reconstruct", "profile", "load_views", "align",
+           "merge"]
 
 
 def as_mesh(mesh) -> Mesh:
@@ -90,8 +93,8 @@ class Match:
 
 @in_float64
 def match(a, b, *, mirror: bool = False) -> Match:
-    """Match the SAIs of fits ``a`` and ``b`` (:func:`fit_sai`); ``mirror`` also tries B's
-    mirror image."""
+    """Match the SAIs of fits ``a`` and ``b`` (:func:`fit_sai`, or :class:`SAI`); ``mirror``
+    also tries B's mirror image."""
     from .sai.reconstruct import match_fits
 
     if a.level != b.level:
@@ -101,10 +104,47 @@ def match(a, b, *, mirror: bool = False) -> Match:
                  np.asarray(m["sphere_transform"]))
 
 
+@dataclasses.dataclass(frozen=True)
+class SAI:
+    """An SAI that no fit produced (:func:`interpolate`): ``phi`` one simplex angle per node
+    of the dome of ``level``, ``scale`` the bounding-box diagonal :func:`reconstruct`
+    rebuilds it at, ``frame`` the canonical frame of the fit whose node order it has (so
+    :func:`reconstruct` places it in that skull's pose, and :func:`match` takes it)."""
+
+    phi: np.ndarray
+    level: int
+    scale: float
+    frame: object
+
+
+@in_float64
+def interpolate(a, b, s: float, *, mirror: bool = False,
+                settings: Settings | None = None) -> SAI:
+    """The SAI a fraction ``s`` of the way from fit ``a`` to fit ``b`` (eq. 4.11, thesis
+    4.5): B matched to A (``mirror``: B's mirror image allowed), the angles blended,
+    (1 - s) phi_A + s phi_B(T s), in the node order of the settings' ``[compare]
+    interpolation_frame`` (its ``frame`` that fit's); the scale blended alike.
+    :func:`reconstruct` makes it a shape."""
+    from .sai.reconstruct import interpolate as _interpolate
+    from .sai.reconstruct import match_options
+
+    if a.level != b.level:
+        raise ValueError(f"the SAIs are on domes of levels {a.level} and {b.level}")
+    if not 0.0 <= s <= 1.0:
+        raise ValueError(f"s must be in [0, 1], got {s}")
+    compare = _settings(settings).compare
+    phi, _ = _interpolate(a.phi, b.phi, a.level, float(s), mirror=mirror,
+                          frame=compare.interpolation_frame, options=match_options(compare))
+    in_a = compare.interpolation_frame == "a" or s <= 0.5
+    return SAI(np.asarray(phi), int(a.level), (1.0 - s) * float(a.scale) + s * float(b.scale),
+               a.frame if in_a else b.frame)
+
+
 @in_float64
 def reconstruct(fit, *, settings: Settings | None = None, method: str | None = None):
-    """The shape rebuilt from the fit's simplex angles alone (inverse mapping, thesis
-    4.3.5; the settings' ``[inverse]``), at the fit's size and in the mesh's pose: a
+    """The shape rebuilt from the simplex angles alone of a fit (or an :class:`SAI`)
+    (inverse mapping, thesis 4.3.5; the settings' ``[inverse]``), at its size and, for a
+    fit, in the mesh's pose: a
     :class:`~fowljax.sai.reconstruct.Reconstruction` (``positions``, ``result``, ``converged``,
     the residuals) whose :meth:`~fowljax.sai.reconstruct.Reconstruction.mesh` is the rebuilt
     surface."""
@@ -127,3 +167,35 @@ def profile(mesh, *, settings: Settings | None = None, name: str = "mesh"):
 
     return profile_specimens([(name, as_mesh(mesh))], _settings(settings).section)[0]
 
+
+
+def load_views(conf_path, directory=None) -> tuple[list, np.ndarray]:
+    """The range images a ``.conf`` lists (Stanford range-grid PLY or fowljax ``.npz``, read
+    from ``directory``, default the conf's folder) and their poses (k, 4, 4)."""
+    from .io.rangefile import read_conf, read_conf_views
+
+    views = read_conf_views(conf_path, directory)
+    return views, read_conf(conf_path).poses
+
+
+def align(views: Sequence, poses, *, settings: Settings | None = None, fixed: int = 0,
+          units_per_mm: float | None = None):
+    """Align range images from starting ``poses`` (k, 4, 4) (thesis 2.2: pairwise ICP, then
+    simultaneous multi-view refinement; the settings' ``[align]``), view ``fixed`` kept: an
+    :class:`~fowljax.scan.align.AlignResult` (``poses`` refined, ``residuals``, ``units``).
+    The data's units are read off the scans' extent unless ``units_per_mm`` is given."""
+    from .scan.align import align_views
+
+    return align_views(list(views), np.asarray(poses, np.float64), _settings(settings).align,
+                       fixed=fixed, units_per_mm=units_per_mm)
+
+
+def merge(views: Sequence, poses=None, *, settings: Settings | None = None,
+          units_per_mm: float | None = None):
+    """One mesh from aligned range images (thesis 2.3: signed-distance fusion and marching
+    cubes; the settings' ``[merge]``) at ``poses`` (default the views' own): a
+    :class:`~fowljax.scan.merge.MergeResult` (``mesh``, ``stats``, ``units``)."""
+    from .scan.merge import merge_views
+
+    return merge_views(list(views), poses, _settings(settings).merge,
+                       units_per_mm=units_per_mm)

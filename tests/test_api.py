@@ -36,7 +36,8 @@ def test_the_api_is_exported_and_import_is_light():
                           "print('jax' in sys.modules, sorted(fowljax.__all__))"],
                          capture_output=True, text=True, check=True).stdout
     assert out.startswith("False")
-    for name in ("fit_sai", "fit_sais", "match", "reconstruct", "profile", "as_mesh"):
+    for name in ("fit_sai", "fit_sais", "match", "interpolate", "reconstruct", "profile",
+                 "as_mesh", "load_views", "align", "merge"):
         assert name in out and callable(getattr(fowljax, name))
     with pytest.raises(AttributeError, match="no attribute 'fit'"):
         fowljax.fit  # noqa: B018
