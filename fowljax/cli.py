@@ -521,8 +521,9 @@ def build_parser() -> argparse.ArgumentParser:
                                    "cluster a distance matrix (--distances).")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("features", nargs="?", type=Path, default=None, metavar="FEATURES.csv",
-                     help="a feature table, or landmarks as a TPS file (FILE.tps: each "
-                          "specimen's coordinates are its features)")
+                     help="a feature table, or landmarks as a TPS file (FILE.tps) or "
+                          "a folder of 3D Slicer point lists (NAME.mrk.json): each "
+                          "specimen's coordinates are its features")
     src.add_argument("--scores", type=Path, default=None, metavar="CSV",
                      help="published PC scores (name, PC1, PC2, ...)")
     src.add_argument("--distances", type=Path, default=None, metavar="CSV",

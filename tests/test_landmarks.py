@@ -1,10 +1,14 @@
-"""TPS landmark files (tpsDig, MorphoJ, geomorph's readland.tps): layout, round trip and the
-errors that name the file and line."""
+"""Landmark files: TPS (tpsDig, MorphoJ, geomorph's readland.tps) and 3D Slicer point lists
+(.mrk.json): layout, round trip, units and coordinate systems, and the errors that name the
+file and line or point."""
+
+import json
 
 import numpy as np
 import pytest
 
-from fowljax.io.landmarks import LandmarkFileError, read_tps, write_tps
+from fowljax.io.landmarks import (LandmarkFileError, read_markups, read_markups_folder,
+                                  read_tps, write_markups, write_tps)
 
 
 @pytest.mark.parametrize("dim", [2, 3])
@@ -53,3 +57,40 @@ def test_nothing_non_finite_is_written(tmp_path):
     with pytest.raises(ValueError, match="not finite"):
         write_tps(tmp_path / "c.tps", ["a"], [[[np.nan, 1.0]]])
     assert not (tmp_path / "c.tps").exists()
+
+
+def test_markups_round_trip_units_and_systems(tmp_path):
+    x = np.random.default_rng(3).normal(size=(5, 3))
+    path = write_markups(tmp_path / "a.mrk.json", "a", x * 1e-3, units_per_mm=1e-3)  # metres
+    name, y = read_markups(path)
+    assert name == "a"
+    np.testing.assert_allclose(y, x, rtol=1e-9)  # written and read in millimetres
+    doc = json.loads(path.read_text())
+    doc["markups"][0].update(coordinateSystem="RAS", coordinateUnits="um")
+    for cp in doc["markups"][0]["controlPoints"]:
+        cp["position"] = [1e3 * -cp["position"][0], 1e3 * -cp["position"][1],
+                          1e3 * cp["position"][2]]
+    (tmp_path / "b.mrk.json").write_text(json.dumps(doc))
+    np.testing.assert_allclose(read_markups(tmp_path / "b.mrk.json")[1], x, rtol=1e-9)
+    names, both = read_markups_folder(tmp_path)
+    assert names == ["a", "b"] and both.shape == (2, 5, 3)
+
+
+@pytest.mark.parametrize("edit,words", [
+    (lambda d: d.update(markups=[]), "no point list"),
+    (lambda d: d["markups"][0].update(coordinateUnits="m"), "coordinateUnits"),
+    (lambda d: d["markups"][0].update(coordinateSystem="XYZ"), "coordinateSystem"),
+    (lambda d: d["markups"][0]["controlPoints"][1].update(positionStatus="undefined"),
+     "control point 2"),
+    (lambda d: d["markups"][0]["controlPoints"][0].update(position=[1, "x"]), "3 numbers"),
+])
+def test_bad_markups_name_the_file_and_point(tmp_path, edit, words):
+    path = write_markups(tmp_path / "a.mrk.json", "a", np.eye(3))
+    doc = json.loads(path.read_text())
+    edit(doc)
+    path.write_text(json.dumps(doc))
+    with pytest.raises(LandmarkFileError, match=words):
+        read_markups(path)
+    path.write_text("{not json")
+    with pytest.raises(LandmarkFileError, match="not a JSON"):
+        read_markups(path)

@@ -359,3 +359,68 @@ def test_every_finch_of_the_five_species_gets_its_mid_sagittal_plane(data_dir):
             assert q.t_axis @ rot @ [-1, 0, 0] < -0.85, name
             assert q.h_axis @ rot @ [0, 0, 1] > 0.85, name
 
+
+# Slicer's markups schema v1.0.3 (Modules/Loadable/Markups/Resources/Schema), the parts a
+# point list uses: the document, a markup, and its control points.
+_POINT = {"type": "object", "additionalProperties": True, "properties": {
+    "id": {"type": "string"}, "label": {"type": "string"}, "description": {"type": "string"},
+    "associatedNodeID": {"type": "string"},
+    "position": {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3},
+    "orientation": {"type": "array", "items": {"type": "number"}, "minItems": 9,
+                    "maxItems": 9},
+    "selected": {"type": "boolean"}, "locked": {"type": "boolean"},
+    "visibility": {"type": "boolean"},
+    "positionStatus": {"type": "string", "enum": ["undefined", "preview", "defined"]}}}
+MARKUPS_SCHEMA = {
+    "$schema": "http://json-schema.org/draft-07/schema", "type": "object",
+    "required": ["@schema", "markups"], "additionalProperties": True,
+    "properties": {"@schema": {"type": "string"}, "markups": {"type": "array", "items": {
+        "type": "object", "required": ["type"], "additionalProperties": True, "properties": {
+            "type": {"type": "string", "enum": ["Fiducial", "Line", "Angle", "Curve",
+                                                "ClosedCurve", "Plane", "ROI"]},
+            "name": {"type": "string"},
+            "coordinateSystem": {"type": "string", "enum": ["LPS", "RAS"]},
+            "coordinateUnits": {"anyOf": [
+                {"type": "string", "enum": ["mm", "um"]},
+                {"type": "array", "items": {"type": "string"}, "minItems": 3, "maxItems": 3}]},
+            "locked": {"type": "boolean"}, "labelFormat": {"type": "string"},
+            "controlPoints": {"type": "array", "items": _POINT}}}}}}
+
+
+def test_slicer_point_lists_validate_lie_on_the_profile_and_cluster(batch, tmp_path):
+    import json
+
+    import jsonschema
+
+    from fowljax.io.landmarks import MARKUPS_SCHEMA as SCHEMA_ID, read_markups_folder
+
+    results = list(batch.values())
+    write_profile_outputs(results, tmp_path, pictures=False)
+    ok = [r for r in results if r.ok]
+    folder = tmp_path / "landmarks"
+    assert sorted(p.name for p in folder.iterdir()) == sorted(f"{r.name}.mrk.json" for r in ok)
+    for r in ok:
+        doc = json.loads((folder / f"{r.name}.mrk.json").read_text())
+        jsonschema.validate(doc, MARKUPS_SCHEMA)
+        assert doc["@schema"] == SCHEMA_ID and doc["markups"][0]["coordinateUnits"] == "mm"
+        points = np.array([cp["position"] for cp in doc["markups"][0]["controlPoints"]])
+        assert points.shape == (SETTINGS.n_semilandmarks, 3)
+        # On the mid-sagittal plane, and on the profile curve the semilandmarks sample.
+        size = np.linalg.norm(np.ptp(points, axis=0))
+        assert np.abs((points - r.plane.origin) @ r.plane.normal).max() < 1e-6 * size, r.name
+        curve = r.profile.to_mesh_frame(r.profile.points)
+        gap = np.linalg.norm(points[:, None] - curve[None], axis=-1).min(axis=1)
+        spacing = np.linalg.norm(np.diff(curve, axis=0), axis=1).max()
+        assert gap.max() < 2 * spacing, (r.name, gap.max(), spacing)
+    # Read back (the specimens in name order) and clustered as the TPS file of the same
+    # points is: the same coordinates, the same number of features.
+    names, x = read_markups_folder(folder)
+    assert names == sorted(r.name for r in ok)
+    by_name = {r.name: r for r in ok}
+    for name, pts in zip(names, x):
+        r = by_name[name]
+        np.testing.assert_allclose(pts, r.profile.to_mesh_frame(r.raw_semilandmarks),
+                                   rtol=1e-9, atol=1e-9)
+    options = cluster_options(SETTINGS, n_components=2, bootstrap_replicates=0)
+    result, _ = cluster_files(tmp_path / "c", features_csv=folder, options=options)
+    assert list(result.names) == names and len(result.feature_names) == 3 * x.shape[1]

@@ -1,12 +1,20 @@
-"""Landmark files in the TPS layout of tpsDig, MorphoJ and geomorph's ``readland.tps``.
+"""Landmark files: the TPS layout of tpsDig, MorphoJ and geomorph's ``readland.tps``, and
+3D Slicer's markups point lists (``.mrk.json``, SlicerMorph's landmark files).
 
-One block per specimen: ``LM=K``, then K lines of coordinates (2 or 3 numbers each), then
-``ID=name``; other ``KEY=value`` lines (``IMAGE=``, ``SCALE=``, ``COMMENT=``) are ignored
-on reading. Coordinates are written with 10 significant digits.
+TPS: one block per specimen: ``LM=K``, then K lines of coordinates (2 or 3 numbers each),
+then ``ID=name``; other ``KEY=value`` lines (``IMAGE=``, ``SCALE=``, ``COMMENT=``) are
+ignored on reading. Coordinates are written with 10 significant digits.
+
+Markups: one ``Fiducial`` markup per file (Slicer's markups schema v1.0.3), its control
+points labelled ``NAME-1`` ... in order, positions in millimetres in the axes of the mesh
+file, declared ``LPS``: the system Slicer reads a mesh file without a coordinate-system
+header in, so the points lie on the mesh loaded beside them. Reading accepts ``RAS`` (turned
+to LPS) and micrometres (turned to millimetres).
 """
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -15,7 +23,11 @@ import numpy as np
 from ..errors import FowljaxError
 from .files import write_bytes_atomic
 
-__all__ = ["LandmarkFileError", "read_tps", "write_tps"]
+__all__ = ["LandmarkFileError", "read_tps", "write_tps", "MARKUPS_SCHEMA", "write_markups",
+           "read_markups", "read_markups_folder"]
+
+MARKUPS_SCHEMA = ("https://raw.githubusercontent.com/slicer/slicer/master/Modules/Loadable/"
+                  "Markups/Resources/Schema/markups-schema-v1.0.3.json#")
 
 
 class LandmarkFileError(FowljaxError, ValueError):
@@ -98,3 +110,94 @@ def read_tps(path: str | os.PathLike) -> tuple[list[str], np.ndarray]:
     if not np.isfinite(x).all():
         raise LandmarkFileError(f"{p}: coordinates that are not finite")
     return names, x
+
+
+def write_markups(path: str | os.PathLike, name: str, points, *, units_per_mm: float = 1.0,
+                  description: str = "") -> Path:
+    """Write ``points`` (K, 3), in data units with ``units_per_mm`` of them to a millimetre,
+    as the Slicer point list ``name`` (module docstring), atomically."""
+    x = np.asarray(points, dtype=np.float64)
+    if x.ndim != 2 or x.shape[1] != 3:
+        raise ValueError(f"points must be (K, 3), got {x.shape}")
+    if not np.isfinite(x).all():
+        raise ValueError(f"{path}: not written: landmarks that are not finite")
+    if not units_per_mm > 0:
+        raise ValueError(f"units_per_mm must be positive, got {units_per_mm}")
+    mm = x / units_per_mm
+    points = [{"id": str(k + 1), "label": f"{name}-{k + 1}", "description": description,
+               "position": [float(f"{v:.10g}") for v in row], "positionStatus": "defined"}
+              for k, row in enumerate(mm)]
+    doc = {"@schema": MARKUPS_SCHEMA,
+           "markups": [{"type": "Fiducial", "name": str(name), "coordinateSystem": "LPS",
+                        "coordinateUnits": "mm", "labelFormat": "%N-%d",
+                        "controlPoints": points}]}
+    write_bytes_atomic(path, (json.dumps(doc, indent=1) + "\n").encode("utf-8"))
+    return Path(path)
+
+
+def read_markups(path: str | os.PathLike) -> tuple[str, np.ndarray]:
+    """The name and the defined control points (K, 3), in millimetres and LPS, of the first
+    point list (``Fiducial``) in a Slicer ``.mrk.json``. :class:`LandmarkFileError` names
+    the file and what is wrong."""
+    p = Path(path)
+    try:
+        doc = json.loads(p.read_text(encoding="utf-8-sig"))
+    except FileNotFoundError:
+        raise LandmarkFileError(f"{p}: markups file not found") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise LandmarkFileError(f"{p}: not a JSON markups file: {exc}") from None
+    lists = [m for m in (doc.get("markups") or []) if isinstance(m, dict)
+             and m.get("type") == "Fiducial"] if isinstance(doc, dict) else []
+    if not lists:
+        raise LandmarkFileError(f"{p}: no point list (a markup of type Fiducial)")
+    m = lists[0]
+    scale = {"mm": 1.0, "um": 1e-3}.get(_unit_code(m.get("coordinateUnits", "mm")))
+    if scale is None:
+        raise LandmarkFileError(f"{p}: coordinateUnits {m.get('coordinateUnits')!r}: "
+                                "millimetres or micrometres are read")
+    flip = {"LPS": 1.0, "RAS": -1.0}.get(m.get("coordinateSystem", "LPS"))
+    if flip is None:
+        raise LandmarkFileError(f"{p}: coordinateSystem {m.get('coordinateSystem')!r} is "
+                                "neither LPS nor RAS")
+    rows = []
+    for k, cp in enumerate(m.get("controlPoints") or []):
+        where = f"{p}: control point {k + 1} ({cp.get('label', '')!r})"
+        if cp.get("positionStatus", "defined") != "defined":
+            raise LandmarkFileError(f"{where} has no position ({cp.get('positionStatus')})")
+        pos = cp.get("position")
+        try:
+            row = np.array(pos, dtype=np.float64).reshape(3)
+        except (TypeError, ValueError):
+            raise LandmarkFileError(f"{where}: position {pos!r} is not 3 numbers") from None
+        if not np.isfinite(row).all():
+            raise LandmarkFileError(f"{where}: position {pos!r} is not finite")
+        rows.append(row * scale * [flip, flip, 1.0])
+    if not rows:
+        raise LandmarkFileError(f"{p}: the point list has no control points")
+    return str(m.get("name") or p.name.removesuffix(".mrk.json")), np.stack(rows)
+
+
+def read_markups_folder(folder: str | os.PathLike) -> tuple[list[str], np.ndarray]:
+    """Every ``NAME.mrk.json`` of ``folder`` in name order: the specimens' names (the file
+    names) and landmarks (n, K, 3) in millimetres; every file must hold the same K."""
+    files = sorted(Path(folder).glob("*.mrk.json"))
+    if not files:
+        raise LandmarkFileError(f"{folder}: no .mrk.json files")
+    names, blocks = [], []
+    for f in files:
+        _, x = read_markups(f)
+        if blocks and x.shape != blocks[0].shape:
+            raise LandmarkFileError(f"{f}: {len(x)} landmarks, but {files[0].name} has "
+                                    f"{len(blocks[0])}")
+        names.append(f.name.removesuffix(".mrk.json"))
+        blocks.append(x)
+    return names, np.stack(blocks)
+
+
+def _unit_code(units) -> str | None:
+    """``mm`` of ``"mm"`` or of a DICOM-style code ``["mm", "UCUM", "millimeter"]``."""
+    if isinstance(units, str):
+        return units
+    if isinstance(units, list) and units and isinstance(units[0], str):
+        return units[0]
+    return None

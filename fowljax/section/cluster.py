@@ -43,7 +43,7 @@ from ..core.linkage import linkage as agglomerate
 from ..core.pca import pca, variance_decomposition
 from ..errors import FowljaxError, FowljaxWarning
 from ..io import write_bytes_atomic, write_csv
-from ..io.landmarks import read_tps
+from ..io.landmarks import read_markups_folder, read_tps
 from .metrics import adjusted_rand_index, nearest_neighbour_accuracy
 from .trees import (Tree, cut_tree, figure_png, newick, plot_dendrogram, tree_from_linkage,
                     tree_from_nj, with_support)
@@ -227,7 +227,7 @@ def cluster_features(names: Sequence[str], features=None, *, scores=None, propor
         if pca_result != RESULTS.successful:
             warnings.warn(f"Jacobi PCA: {pca_result.message} ({sweeps} sweeps)", ClusterWarning,
                           stacklevel=2)
-        pca_sweeps = int(sol.sweeps)
+        pca_sweeps = int(sol.steps)
         eig, prop, cum = (np.asarray(a) for a in (sol.eigenvalues, sol.proportions,
                                                   sol.cumulative))
         comps, raw, weighted = (np.asarray(a) for a in (sol.components, sol.scores,
@@ -534,8 +534,11 @@ def cluster_files(out_dir: str | os.PathLike, *, features_csv=None, scores_csv=N
     if (scores_csv is None) != (proportions is None):
         raise TableError("--scores needs --proportions (and --proportions needs --scores)")
     inputs = {}
-    if features_csv is not None and Path(features_csv).suffix.lower() == ".tps":
-        names, landmarks = read_tps(features_csv)  # each specimen's coordinates, flattened
+    landmark_input = features_csv is not None and (Path(features_csv).suffix.lower() == ".tps"
+                                                   or Path(features_csv).is_dir())
+    if landmark_input:  # each specimen's coordinates, flattened
+        read = read_markups_folder if Path(features_csv).is_dir() else read_tps
+        names, landmarks = read(features_csv)
         axes = "xyz"[:landmarks.shape[2]]
         columns = [f"{c}{j + 1}" for j in range(landmarks.shape[1]) for c in axes]
         inputs = dict(features=landmarks.reshape(len(names), -1), feature_names=columns)

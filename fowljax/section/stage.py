@@ -44,7 +44,7 @@ from ..core.results import RESULTS
 from ..core.frame import canonical_frame, canonical_order, proper_frame, to_frame
 from ..errors import FowljaxError
 from ..io.files import write_bytes_atomic, write_csv
-from ..io.landmarks import write_tps
+from ..io.landmarks import write_markups, write_tps
 from ..data.mesh import Mesh, face_areas, surface_samples
 from ..units import Units, extent_of, median_units
 
@@ -625,7 +625,9 @@ def write_profile_outputs(results: list[ProfileResult], out_dir: str | Path, *,
     """Write the stage's tables into ``out_dir``: ``heights.csv``, ``curvatures.csv``,
     ``size_free_heights.csv``, ``semilandmarks.csv`` (rows = specimens with features, first
     column ``name``), the semilandmarks as TPS files (``semilandmarks_mm.tps`` raw, in the
-    data's units, and ``semilandmarks_aligned.tps``) with ``centroid_sizes.csv``,
+    data's units, and ``semilandmarks_aligned.tps``) with ``centroid_sizes.csv``, and per
+    specimen as a 3D Slicer point list on the mid-sagittal profile, in millimetres
+    (``landmarks/NAME.mrk.json``, :func:`~fowljax.io.landmarks.write_markups`),
     ``planes.csv`` (every specimen: plane rule, scores, orientation, fit,
     failure reason), and per specimen ``NAME.profile.csv`` (profile points ``t, h`` and
     ``x, y, z`` in the mesh frame), ``NAME.control.csv`` (NURBS control points and weights),
@@ -636,7 +638,8 @@ def write_profile_outputs(results: list[ProfileResult], out_dir: str | Path, *,
     paths written."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    u = (units or profile_units(results)).symbol
+    units = units or profile_units(results)
+    u = units.symbol
     paths = []
     for attr, prefix, suffix, fname in (("heights", "h", f"_{u}", "heights.csv"),
                                         ("curvatures", "c", "", "curvatures.csv"),
@@ -656,6 +659,12 @@ def write_profile_outputs(results: list[ProfileResult], out_dir: str | Path, *,
                   [{"name": r.name, f"centroid_size_{u}": f"{r.centroid_size:.10g}"} for r in ok],
                   ["name", f"centroid_size_{u}"])
         paths.append(out / "centroid_sizes.csv")
+        (out / "landmarks").mkdir(exist_ok=True)
+        for r in ok:
+            paths.append(write_markups(
+                out / "landmarks" / f"{r.name}.mrk.json", r.name,
+                r.profile.to_mesh_frame(r.raw_semilandmarks), units_per_mm=units.units_per_mm,
+                description="semilandmark on the mid-sagittal profile"))
     write_csv(out / "planes.csv", [_plane_row(r, u) for r in results], _plane_fields(u))
     paths.append(out / "planes.csv")
     for r in results:
