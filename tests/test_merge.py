@@ -313,11 +313,13 @@ def test_bunny_merge_matches_the_zipper_surface(data_dir):
                                   _samples(zipper.vertices, zipper.triangles, n, 2))
     symmetric_mm = 0.5 * (to_zipper.mean() + to_merged.mean()) * 1e3
     assert symmetric_mm <= 0.1
-    # Regions seen by a single scan are kept: every scan's points lie on the merged surface.
-    for view in views:
-        pts = view.world_points()[::40]
-        d = surface_distances(mesh.vertices, mesh.triangles, pts)
-        assert np.mean(d < 2 * res.stats.voxel) > 0.99, view.name
+    # Regions seen by a single scan are kept: every scan's points lie on the merged surface
+    # (one distance query for all the scans, so the surface's search tree is built once).
+    pts = [view.world_points()[::40] for view in views]
+    d = np.split(surface_distances(mesh.vertices, mesh.triangles, np.concatenate(pts)),
+                 np.cumsum([len(p) for p in pts])[:-1])
+    for view, dv in zip(views, d):
+        assert np.mean(dv < 2 * res.stats.voxel) > 0.99, view.name
     info = mesh_info(mesh)
     assert info.n_components == 1 and info.winding_consistent
     # A sparse band, not the dense box: allocated voxels vs the bounding box's.
