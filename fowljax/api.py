@@ -125,8 +125,8 @@ def interpolate(a, b, s: float, *, mirror: bool = False,
     (1 - s) phi_A + s phi_B(T s), in the node order of the settings' ``[compare]
     interpolation_frame`` (its ``frame`` that fit's); the scale blended alike.
     :func:`reconstruct` makes it a shape."""
+    from .sai.reconstruct import in_a_order, match_options
     from .sai.reconstruct import interpolate as _interpolate
-    from .sai.reconstruct import match_options
 
     if a.level != b.level:
         raise ValueError(f"the SAIs are on domes of levels {a.level} and {b.level}")
@@ -135,9 +135,9 @@ def interpolate(a, b, s: float, *, mirror: bool = False,
     compare = _settings(settings).compare
     phi, _ = _interpolate(a.phi, b.phi, a.level, float(s), mirror=mirror,
                           frame=compare.interpolation_frame, options=match_options(compare))
-    in_a = compare.interpolation_frame == "a" or s <= 0.5
+    frame = a.frame if in_a_order(compare.interpolation_frame, s) else b.frame
     return SAI(np.asarray(phi), int(a.level), (1.0 - s) * float(a.scale) + s * float(b.scale),
-               a.frame if in_a else b.frame)
+               frame)
 
 
 @in_float64

@@ -83,6 +83,7 @@ def test_markups_round_trip_units_and_systems(tmp_path):
     (lambda d: d["markups"][0]["controlPoints"][1].update(positionStatus="undefined"),
      "control point 2"),
     (lambda d: d["markups"][0]["controlPoints"][0].update(position=[1, "x"]), "3 numbers"),
+    (lambda d: d["markups"][0]["controlPoints"].append(7), "control point 4 is not an object"),
 ])
 def test_bad_markups_name_the_file_and_point(tmp_path, edit, words):
     path = write_markups(tmp_path / "a.mrk.json", "a", np.eye(3))

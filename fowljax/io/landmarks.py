@@ -161,6 +161,8 @@ def read_markups(path: str | os.PathLike) -> tuple[str, np.ndarray]:
                                 "neither LPS nor RAS")
     rows = []
     for k, cp in enumerate(m.get("controlPoints") or []):
+        if not isinstance(cp, dict):
+            raise LandmarkFileError(f"{p}: control point {k + 1} is not an object: {cp!r}")
         where = f"{p}: control point {k + 1} ({cp.get('label', '')!r})"
         if cp.get("positionStatus", "defined") != "defined":
             raise LandmarkFileError(f"{where} has no position ({cp.get('positionStatus')})")

@@ -35,7 +35,7 @@ from .fit import angle_colors, node_mesh
 
 __all__ = ["Reconstruction", "read_sai", "reconstruct", "reconstruct_file", "match_options",
            "match_files", "match_result", "match_fits", "match_all", "interpolate",
-           "interpolate_files", "FRAMES", "save_reconstruction"]
+           "interpolate_files", "FRAMES", "in_a_order", "save_reconstruction"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -294,6 +294,12 @@ def match_all(phis, level: int, *, mirror: bool = False, batch: int = 24,
 FRAMES = ("nearer", "a")  # the node order an interpolated SAI is blended in
 
 
+def in_a_order(frame: str, s) -> np.ndarray:
+    """Whether the blend at ``s`` (a value or an array) by ``frame`` (:data:`FRAMES`) is in
+    A's node order (else B's): always for ``"a"``, for s <= 1/2 for ``"nearer"``."""
+    return np.logical_or(frame == "a", np.asarray(s, dtype=float) <= 0.5)
+
+
 def interpolate(phi_a: np.ndarray, phi_b: np.ndarray, level: int, s, *, mirror: bool = False,
                 match: dict | None = None, frame: str = "nearer",
                 options: MatchOptions | None = None) -> tuple[np.ndarray, dict]:
@@ -320,7 +326,7 @@ def interpolate(phi_a: np.ndarray, phi_b: np.ndarray, level: int, s, *, mirror: 
     if frame == "a":
         return in_a, match
     in_b = np.asarray(interpolate_sais(b, a, t.T, 1.0 - s, level))
-    return np.where((s <= 0.5)[..., None], in_a, in_b), match
+    return np.where(in_a_order(frame, s)[..., None], in_a, in_b), match
 
 
 def interpolate_files(a: str | os.PathLike, b: str | os.PathLike, s: float,
