@@ -67,10 +67,10 @@ class AlignSettings:
     """ICP and simultaneous multi-view alignment (thesis 2.2)."""
 
     icp_method: str = setting(choices=("point_to_point", "point_to_plane"))
-    icp_max_iterations: int = setting(lo=1, hi=10_000)
+    icp_max_steps: int = setting(lo=1, hi=10_000)
     icp_tolerance: float = setting(lo=0.0, lo_open=True)
     icp_trim: float = setting(lo=0.0, lo_open=True, hi=1.0)
-    multiview_iterations: int = setting(lo=0, hi=10_000)
+    multiview_max_steps: int = setting(lo=0, hi=10_000)
     robust_loss: str = setting(choices=("none", "huber", "lorentzian", "tukey"))
     robust_scale_mm: float = setting(lo=0.0, lo_open=True)
     association: str = setting(choices=("auto", "projective", "closest"))
@@ -144,10 +144,12 @@ class SectionSettings:
     n_curvatures: int = setting(lo=1, hi=10_000)
     curvature_offset: int = setting(lo=1, hi=1000)
     jacobi_tolerance: float = setting(lo=0.0, lo_open=True)
-    jacobi_max_sweeps: int = setting(lo=1, hi=1000)
+    jacobi_max_steps: int = setting(lo=1, hi=1000)
     n_components: int = setting(lo=1, hi=1000)
     linkage: str = setting(choices=("centroid", "upgma", "ward", "nj"))
     bootstrap_replicates: int = setting(lo=0, hi=100_000)
+    bootstrap_seed: int = setting(lo=0)
+    bootstrap_solver: str = setting(choices=("jacobi", "lapack"))
     beak_direction: tuple[float, ...] = setting()
     dorsal_direction: tuple[float, ...] = setting()
     profile_points: int = setting(lo=10, hi=100_000)
@@ -311,6 +313,11 @@ def read_toml(path: str | os.PathLike) -> dict:
         raise ConfigError(f"{p}: is a folder, not a config file") from None
 
 
+# Keys of earlier releases: a file that still uses one is told the new name.
+_RENAMED = {"icp_max_iterations": "icp_max_steps", "multiview_iterations": "multiview_max_steps",
+            "jacobi_max_sweeps": "jacobi_max_steps"}
+
+
 def parse_table(cls: type, table: Any, where: str) -> Any:
     """Build dataclass ``cls`` from a TOML table, checking keys, types and ranges.
 
@@ -320,6 +327,10 @@ def parse_table(cls: type, table: Any, where: str) -> Any:
         raise ConfigError(f"{where}: expected a table, got {type(table).__name__}")
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(table) - set(fields))
+    renamed = [key for key in unknown if _RENAMED.get(key) in fields]
+    if renamed:
+        raise ConfigError(f"{where}: key {renamed[0]!r} is now called "
+                          f"{_RENAMED[renamed[0]]!r}")
     if unknown:
         raise ConfigError(f"{where}: unknown key {unknown[0]!r} "
                           f"(known keys: {', '.join(fields)})")

@@ -18,8 +18,8 @@ from fowljax.io.rangefile import read_conf, read_conf_views, write_conf, write_r
 MM = 1e-3  # the bunny is in metres
 
 SETTINGS = dataclasses.replace(load_settings().align, icp_method="point_to_point",
-                               icp_max_iterations=50, icp_tolerance=1e-6,
-                               multiview_iterations=30, robust_loss="lorentzian",
+                               icp_max_steps=50, icp_tolerance=1e-6,
+                               multiview_max_steps=30, robust_loss="lorentzian",
                                robust_scale_mm=0.5, association="auto")
 SETTINGS_P2PLANE = dataclasses.replace(SETTINGS, icp_method="point_to_plane")
 OVERLAP = dict(min_overlap=SETTINGS.min_overlap, source_step=SETTINGS.overlap_source_step,

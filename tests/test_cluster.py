@@ -93,7 +93,8 @@ GROUP_SS = {"gifu": [491.2878891, 228.9501804, 14.53245, 4.493621, 9.262205],
             "wl": [1808.653744, 121.189421, 4.768217, 10.79117, 37.47684]}
 
 OPTIONS = ClusterOptions(n_components=5, linkage="centroid", bootstrap_replicates=0,
-                         jacobi_tolerance=1e-12, jacobi_max_sweeps=50)
+                         jacobi_tolerance=1e-12, jacobi_max_steps=50, seed=0,
+                         bootstrap_solver="jacobi")
 
 
 def table(text):
@@ -317,7 +318,7 @@ def test_loadings_are_the_principal_axes_of_the_centred_features(tmp_path):
     names = [f"s{i}" for i in range(12)]
     r = cluster_features(names, x, feature_names=[f"h{j}" for j in range(6)],
                          options=replace(OPTIONS, n_components=3, jacobi_tolerance=1e-14,
-                                         jacobi_max_sweeps=60))
+                                         jacobi_max_steps=60))
     write_cluster_outputs(r, tmp_path, figures=False)
     with open(tmp_path / "loadings.csv", newline="") as f:
         rows = list(csv.DictReader(f))

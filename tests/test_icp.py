@@ -221,7 +221,7 @@ def test_icp_recovers_a_known_motion_of_a_real_scan(scan, method):
     pts, normals, ok = scan
     motion = _motion(3.0, 2.0, pts.mean(axis=0))  # moves points by up to ~5 mm
     source = pts[::2] @ motion[:3, :3].T + motion[:3, 3]  # half the points, moved
-    sol = icp(source, pts, ICPOptions(0.01, method, max_iterations=200, tolerance=1e-10),
+    sol = icp(source, pts, ICPOptions(0.01, method, max_steps=200, tolerance=1e-10),
               target_normals=normals, target_usable=ok)
     err = np.asarray(sol.transform) @ motion  # identity if recovered
     assert _angle_deg(err[:3, :3]) < 1e-5
@@ -240,7 +240,7 @@ def test_fast_search_icp_recovers_the_motion_as_the_exact_search_does(scan):
     source = pts[::2] @ motion[:3, :3].T + motion[:3, 3]
     near = scipy.spatial.cKDTree(pts).query(pts, k=16)[1]
     near[:5, -1] = len(pts)  # padding entries are allowed
-    options = ICPOptions(0.01, "point_to_plane", max_iterations=200, tolerance=1e-10)
+    options = ICPOptions(0.01, "point_to_plane", max_steps=200, tolerance=1e-10)
     kw = dict(target_normals=normals, target_usable=ok)
     fast = icp(source, pts, options, search=ICPSearch(target_near=near, full_search_every=5),
                **kw)

@@ -10,7 +10,7 @@ import pytest
 from fowljax.core.results import RESULTS
 from fowljax.core.jacobi import jacobi_eigh, round_robin_pairs
 
-eigh = jax.jit(jacobi_eigh, static_argnames=("tol", "max_sweeps"))
+eigh = jax.jit(jacobi_eigh, static_argnames=("tol", "max_steps"))
 
 
 def random_symmetric(rng, n):
@@ -156,9 +156,9 @@ def test_vmap_matches_single_calls():
     assert int(sols.steps[2]) == 0 and int(sols.steps.max()) > 0
 
 
-def test_max_sweeps_flag():
+def test_max_steps_flag():
     a = random_symmetric(np.random.default_rng(5), 50)
-    sol = eigh(a, max_sweeps=1)
+    sol = eigh(a, max_steps=1)
     assert int(sol.result) == RESULTS.max_steps_reached and int(sol.steps) == 1
     assert np.all(np.isfinite(np.asarray(sol.values)))
 

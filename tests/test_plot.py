@@ -91,7 +91,8 @@ x = np.random.default_rng(0).normal(size=(8, 5))
 r = cluster_features([f"s{{i}}" for i in range(8)], x, groups=list("aabbccdd"),
                      options=ClusterOptions(n_components=3, linkage="centroid",
                                             bootstrap_replicates=0, jacobi_tolerance=1e-12,
-                                            jacobi_max_sweeps=50))
+                                            jacobi_max_steps=50, seed=0,
+                                            bootstrap_solver="jacobi"))
 write_cluster_outputs(r, r"{tmp_path}", figures=True)
 plot_dendrogram(r.tree, groups=r.groups)
 save_reconstruction(simplex_mesh(2).sphere, 2, r"{tmp_path / 'rec.ply'}",

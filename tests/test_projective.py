@@ -20,8 +20,8 @@ from fowljax.data.rangeimage import RangeImage, fit_pinhole, grid_normals
 from fowljax.scan.rig.render import Camera, render_range, turntable_pose
 
 SETTINGS = dataclasses.replace(load_settings().align, icp_method="point_to_plane",
-                               icp_max_iterations=50, icp_tolerance=1e-6,
-                               multiview_iterations=30, robust_loss="lorentzian",
+                               icp_max_steps=50, icp_tolerance=1e-6,
+                               multiview_max_steps=30, robust_loss="lorentzian",
                                robust_scale_mm=0.5, association="auto")
 CAMERA = Camera.from_fov(160, 120, 12.0)
 
@@ -135,7 +135,7 @@ def test_projective_icp_recovers_a_known_motion_between_rendered_views(finch):
                              np.ones(len(p), bool),
                              PinholeGrids(grids, gn, use, intr, views[0].shape),
                              np.stack([v.pose for v in views]),
-                             ProjectiveOptions(max_distance=2.0, max_iterations=100,
+                             ProjectiveOptions(max_distance=2.0, max_steps=100,
                                                tolerance=0.0, step_tolerance=1e-7,
                                                robust_loss="none", robust_scale=1.0,
                                                normal_cos=0.95, window=0),
@@ -171,7 +171,7 @@ def test_multiview_projective_recovers_perturbed_poses(finch):
     sol = multiview_projective(pts, nn, mask,
                                PinholeGrids(grids, gn, use, view_intrinsics(views),
                                             views[0].shape), start, pairs,
-                               ProjectiveOptions(max_distance=1.5, max_iterations=60,
+                               ProjectiveOptions(max_distance=1.5, max_steps=60,
                                                  tolerance=0.0, step_tolerance=1e-3,
                                                  robust_loss="none", robust_scale=1.0,
                                                  normal_cos=0.95, window=0), fixed=0)

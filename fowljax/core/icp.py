@@ -15,7 +15,7 @@ Correspondences farther than ``max_distance`` (or to a target point flagged unus
 range image's boundary pixel) are rejected; optionally only the ``trim`` fraction of the
 closest ones is kept (trimmed ICP), and the rest are weighted by a robust M-estimator
 (:func:`robust_weights`). The loop stops when the relative change of the mean squared
-correspondence distance falls below ``tolerance`` (``successful``), after ``max_iterations``
+correspondence distance falls below ``tolerance`` (``successful``), after ``max_steps``
 (``max_steps_reached``), when values become non-finite (``nonfinite``), or when fewer
 correspondences than the step needs remain / the source has no extent (``degenerate_input``).
 
@@ -350,13 +350,13 @@ class ICPOptions(NamedTuple):
     """Settings of :func:`icp`. ``max_distance``: correspondences farther apart are
     rejected. ``method``: ``point_to_point`` or ``point_to_plane``. ``tolerance``: stop when
     the relative change of the mean squared error is at most this, or after
-    ``max_iterations``. ``trim`` in (0, 1]: keep that fraction of the closest inliers.
+    ``max_steps``. ``trim`` in (0, 1]: keep that fraction of the closest inliers.
     ``robust_loss`` / ``robust_scale``: IRLS weights (:func:`robust_weights`). The align
     stage fills them from ``[align]`` (``configs/thesis.toml``)."""
 
     max_distance: float
     method: str = "point_to_plane"
-    max_iterations: int = 50
+    max_steps: int = 50
     tolerance: float = 1e-6
     trim: float = 1.0
     robust_loss: str = "none"
@@ -384,7 +384,7 @@ class ICPSearch(NamedTuple):
 
 class _Params(NamedTuple):
     method: str
-    max_iterations: int
+    max_steps: int
     trim: float
     loss: str
     full_search_every: int  # 0: every iteration exact (no near sets)
@@ -487,7 +487,7 @@ def _icp_run(source: PointBlocks, target: PointBlocks, arrays, init, numbers, pa
 
     def cond(state):
         _, it, _, result, _ = state
-        return (result == RESULTS.max_steps_reached) & (it < params.max_iterations)
+        return (result == RESULTS.max_steps_reached) & (it < params.max_steps)
 
     finite_in = jnp.all(jnp.isfinite(jnp.where(source.mask[..., None], source.points, 0.0)))
     start = jnp.where(finite_in, RESULTS.max_steps_reached, RESULTS.degenerate_input)
@@ -527,7 +527,7 @@ def icp(source: ArrayLike, target: ArrayLike, options: ICPOptions, *,
 
     Host wrapper: validates and prepares on the host, then one jitted call.
     """
-    max_distance, method, max_iterations, tolerance, trim, robust_loss, robust_scale = options
+    max_distance, method, max_steps, tolerance, trim, robust_loss, robust_scale = options
     block, source_blocks, target_blocks, pad_to, target_near, full_search_every = search
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
@@ -535,8 +535,8 @@ def icp(source: ArrayLike, target: ArrayLike, options: ICPOptions, *,
         raise ValueError(f"robust_loss must be one of {LOSSES}, got {robust_loss!r}")
     if not 0.0 < trim <= 1.0:
         raise ValueError(f"trim must lie in (0, 1], got {trim}")
-    if max_iterations < 1:
-        raise ValueError(f"max_iterations must be >= 1, got {max_iterations}")
+    if max_steps < 1:
+        raise ValueError(f"max_steps must be >= 1, got {max_steps}")
     if not max_distance > 0:
         raise ValueError(f"max_distance must be > 0, got {max_distance}")
     if target_near is not None and full_search_every < 1:
@@ -592,7 +592,7 @@ def icp(source: ArrayLike, target: ArrayLike, options: ICPOptions, *,
     arrays = (jnp.asarray(tgt_p, dtype), jnp.asarray(nrm_p, dtype), jnp.asarray(use_p),
               jnp.asarray(near))
     numbers = tuple(jnp.asarray(x, dtype) for x in (max_distance, tolerance, robust_scale))
-    params = _Params(method, int(max_iterations), float(trim), robust_loss, every)
+    params = _Params(method, int(max_steps), float(trim), robust_loss, every)
     sol = _icp_run(sblocks, tblocks, arrays, jnp.asarray(init, dtype), numbers, params=params)
     if throw and int(sol.result) != RESULTS.successful:
         raise RuntimeError(f"icp: {RESULTS(int(sol.result)).message}")

@@ -94,15 +94,15 @@ def _off_norm2(a):
     return jnp.sum(jnp.where(jnp.eye(a.shape[0], dtype=bool), 0.0, a * a))
 
 
-@functools.partial(jax.jit, static_argnames=("tol", "max_sweeps"))
+@functools.partial(jax.jit, static_argnames=("tol", "max_steps"))
 def jacobi_eigh(a: Float[Array, "n n"], *, tol: float = 1e-12,
-                max_sweeps: int = 50) -> EighSolution:
+                max_steps: int = 50) -> EighSolution:
     """Eigenvalues (descending) and eigenvectors (columns) of one symmetric matrix by cyclic
     Jacobi sweeps (see the module docstring). Only the symmetric part (A + A^T)/2 is used.
 
     Stops when ``||off(A)||_F <= tol * ||A||_F`` (``successful``; a zero matrix needs no
-    sweep) or after ``max_sweeps`` (``max_steps_reached``); a non-finite input returns
-    ``nonfinite`` without sweeping. ``tol`` and ``max_sweeps`` are static.
+    sweep) or after ``max_steps`` (``max_steps_reached``); a non-finite input returns
+    ``nonfinite`` without sweeping. ``tol`` and ``max_steps`` are static.
     """
     a = jnp.asarray(a)
     if a.ndim != 2 or a.shape[0] != a.shape[1] or a.shape[0] == 0:
@@ -123,7 +123,7 @@ def jacobi_eigh(a: Float[Array, "n n"], *, tol: float = 1e-12,
 
     def cond(state):
         a, _, k = state
-        return finite & (k < max_sweeps) & ~converged(a)
+        return finite & (k < max_steps) & ~converged(a)
 
     def sweep(state):
         a, v, k = state

@@ -19,7 +19,7 @@ Nishino & Ikeuchi), with view ``fixed`` held (the gauge). The 6k x 6k normal equ
 assembled from one 6 x 6 sum per pair; a view with no correspondences keeps its pose (a
 small damping makes its block regular). The iterations run in one jitted, bounded
 ``lax.while_loop``; it stops when the relative change of the weighted error is below
-``tolerance`` (``successful``) or after ``max_iterations`` (``max_steps_reached``).
+``tolerance`` (``successful``) or after ``max_steps`` (``max_steps_reached``).
 
 Closest points use :func:`fowljax.core.icp.block_nearest` in the target view's own frame
 (its blocks are built once): the source points are moved by ``T_j^-1 T_i``. From the
@@ -75,7 +75,7 @@ class ClosestTargets(NamedTuple):
 
 
 class _Params(NamedTuple):
-    max_iterations: int
+    max_steps: int
     loss: str
     fixed: int
 
@@ -197,13 +197,13 @@ def _refine(sources, targets: ClosestTargets, poses, pairs, centre, extent, max_
 
     def cond(state):
         _, it, _, result, _ = state
-        return (result == RESULTS.max_steps_reached) & (it < params.max_iterations)
+        return (result == RESULTS.max_steps_reached) & (it < params.max_steps)
 
     none = jnp.full((pairs.shape[0], sources.mask[0].size), jnp.max(targets.blocks.size),
                     jnp.int32)
     init = (poses, jnp.int32(0), jnp.asarray(jnp.inf, dtype),
             jnp.int32(RESULTS.max_steps_reached), none)
-    if params.max_iterations > 0:
+    if params.max_steps > 0:
         poses, it, _, result, previous = jax.lax.while_loop(cond, body, init)
     else:
         poses, it, _, result, previous = init
@@ -227,7 +227,7 @@ def multiview_solution(poses, stats, pairs, k: int, steps, result) -> "Multiview
 
 def multiview_refine(sources: PointBlocks, targets: ClosestTargets, poses: ArrayLike,
                      pairs: ArrayLike, *, max_distance: float, fixed: int = 0,
-                     max_iterations: int = 30, tolerance: float = 1e-6,
+                     max_steps: int = 30, tolerance: float = 1e-6,
                      robust_loss: str = "lorentzian", robust_scale: float = 1.0
                      ) -> MultiviewSolution:
     """Refine the poses (k, 4, 4) of k views together; returns :class:`MultiviewSolution`.
@@ -238,7 +238,7 @@ def multiview_refine(sources: PointBlocks, targets: ClosestTargets, poses: Array
     to use, typically the overlapping ones both ways. ``max_distance``: correspondences
     farther apart are rejected. ``fixed``: the gauge view. ``robust_loss`` /
     ``robust_scale`` (in the data's units): IRLS weights
-    (:func:`fowljax.core.icp.robust_weights`). ``max_iterations`` 0 only evaluates the
+    (:func:`fowljax.core.icp.robust_weights`). ``max_steps`` 0 only evaluates the
     residuals at ``poses``.
     """
     if robust_loss not in LOSSES:
@@ -256,8 +256,8 @@ def multiview_refine(sources: PointBlocks, targets: ClosestTargets, poses: Array
         raise ValueError("pairs must hold distinct view indices in 0..k-1")
     if not 0 <= fixed < k:
         raise ValueError(f"fixed must be in 0..{k - 1}, got {fixed}")
-    if max_iterations < 0:
-        raise ValueError(f"max_iterations must be >= 0, got {max_iterations}")
+    if max_steps < 0:
+        raise ValueError(f"max_steps must be >= 0, got {max_steps}")
     targets = ClosestTargets(blocks, jnp.asarray(targets.points, poses.dtype),
                              jnp.asarray(targets.normals, poses.dtype),
                              jnp.asarray(targets.usable, bool))
@@ -268,7 +268,7 @@ def multiview_refine(sources: PointBlocks, targets: ClosestTargets, poses: Array
     extent = jnp.sqrt(jnp.sum(jnp.where(m, jnp.sum((world - centre) ** 2, -1), 0.0))
                       / jnp.sum(m))
     extent = jnp.where(extent > 0, extent, 1.0)
-    params = _Params(int(max_iterations), robust_loss, int(fixed))
+    params = _Params(int(max_steps), robust_loss, int(fixed))
     return _refine(sources, targets, poses, jnp.asarray(pairs_np), centre, extent,
                    jnp.asarray(max_distance, poses.dtype), jnp.asarray(tolerance, poses.dtype),
                    jnp.asarray(robust_scale, poses.dtype), params=params)

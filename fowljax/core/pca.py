@@ -79,35 +79,35 @@ def weighted_scores(scores: Float[Array, "n k"],
 
 
 def pca(x: Float[Array, "n m"], n_components: int, *, tol: float = 1e-12,
-        max_sweeps: int = 50, normalization: str = "scatter", standardize: bool = False,
+        max_steps: int = 50, normalization: str = "scatter", standardize: bool = False,
         gram: bool | None = None, solver: str = "jacobi") -> PCASolution:
     """PCA of the rows of ``x`` by the Jacobi method (module docstring; SPEC 2.5).
 
     ``n_components`` (k <= min(n, m)) components are kept; ``gram`` forces (True) or
     forbids (False) the n x n Gram-matrix route, None picks it when m > n. ``tol`` and
-    ``max_sweeps`` go to :func:`~fowljax.core.jacobi.jacobi_eigh`; ``solver="lapack"``
+    ``max_steps`` go to :func:`~fowljax.core.jacobi.jacobi_eigh`; ``solver="lapack"``
     (beyond the thesis) uses ``jnp.linalg.eigh`` instead, ~10x faster under a large ``vmap``
     on CPU (bootstrap replicates). Jittable and vmappable (every keyword is static)."""
     if normalization not in NORMALIZATIONS:
         raise ValueError(f"normalization must be one of {NORMALIZATIONS}, got {normalization!r}")
     if solver not in SOLVERS:
         raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
-    sol = _pca(x, n_components, tol=tol, max_sweeps=max_sweeps, standardize=standardize,
+    sol = _pca(x, n_components, tol=tol, max_steps=max_steps, standardize=standardize,
                gram=gram, solver=solver)
     n = jnp.shape(x)[0]
     divisor = {"scatter": 1.0, "population": float(n), "sample": float(n - 1)}[normalization]
     return eqx.tree_at(lambda s: s.eigenvalues, sol, sol.eigenvalues / divisor)
 
 
-@functools.partial(jax.jit, static_argnames=("n_components", "tol", "max_sweeps",
+@functools.partial(jax.jit, static_argnames=("n_components", "tol", "max_steps",
                                              "standardize", "gram", "solver"))
-def _pca(x, n_components: int, *, tol: float, max_sweeps: int, standardize: bool,
+def _pca(x, n_components: int, *, tol: float, max_steps: int, standardize: bool,
          gram: bool | None, solver: str) -> PCASolution:
     """:func:`pca` with scatter-matrix eigenvalues."""
 
     def eigh(a):
         if solver == "jacobi":
-            return jacobi_eigh(a, tol=tol, max_sweeps=max_sweeps)
+            return jacobi_eigh(a, tol=tol, max_steps=max_steps)
         values, vectors = jnp.linalg.eigh(a)
         ok = jnp.all(jnp.isfinite(values))
         return EighSolution(values[::-1], vectors[:, ::-1], jnp.asarray(0, jnp.int32),

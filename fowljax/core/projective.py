@@ -113,12 +113,12 @@ class ProjectiveOptions(NamedTuple):
     normals less aligned than ``normal_cos`` are rejected; ``window`` the pixel neighbourhood
     searched around each projection (:func:`projective_nearest`); the pairs are weighted by
     ``robust_loss`` / ``robust_scale`` (:func:`fowljax.core.icp.robust_weights`). A loop
-    stops after ``max_iterations``, when the relative change of its error is at most
+    stops after ``max_steps``, when the relative change of its error is at most
     ``tolerance``, or when no point moves by more than ``step_tolerance`` (data units) in a
     step. The align stage fills them from ``[align]`` (``configs/thesis.toml``)."""
 
     max_distance: float
-    max_iterations: int
+    max_steps: int
     tolerance: float
     step_tolerance: float
     robust_loss: str
@@ -143,7 +143,7 @@ class _Numbers(NamedTuple):
     scale: Array
     normal_cos: Array
     loss: Array            # index into LOSSES
-    max_iterations: Array
+    max_steps: Array
     fixed: Array           # the gauge view (multi-view only)
 
 
@@ -154,7 +154,7 @@ def _numbers(options: ProjectiveOptions, dtype, fixed: int = 0) -> _Numbers:
                                          options.step_tolerance, options.robust_scale,
                                          options.normal_cos)]
     return _Numbers(*f, jnp.int32(LOSSES.index(options.robust_loss)),
-                    jnp.int32(options.max_iterations), jnp.int32(fixed))
+                    jnp.int32(options.max_steps), jnp.int32(fixed))
 
 
 def _pairs_into(target: _Targets, j, pose_j, world, world_normals, mask, max_distance,
@@ -250,7 +250,7 @@ def _icp_run(source, target: _Targets, target_poses, active, init, num: _Numbers
         return new, it + 1, mse, result.astype(jnp.int32)
 
     def cond(state):
-        return (state[3] == RESULTS.max_steps_reached) & (state[1] < num.max_iterations)
+        return (state[3] == RESULTS.max_steps_reached) & (state[1] < num.max_steps)
 
     state = (init, jnp.int32(0), jnp.asarray(jnp.inf, init.dtype),
              jnp.int32(RESULTS.max_steps_reached))
@@ -282,13 +282,13 @@ def projective_icp(points: ArrayLike, normals: ArrayLike, mask: ArrayLike,
     ``options`` keeps (:class:`ProjectiveOptions`), weighted by its robust loss, give one
     point-to-plane step. Stops when the relative change of the mean squared point-to-plane
     residual is at most ``options.tolerance`` (``successful``), after
-    ``options.max_iterations``, on a non-finite value or a singular step
+    ``options.max_steps``, on a non-finite value or a singular step
     (``degenerate_input``).
     """
     o = options
-    if o.max_iterations < 1 or not o.max_distance > 0 or o.window < 0:
-        raise ValueError(f"need max_iterations >= 1, max_distance > 0, window >= 0; got "
-                         f"{o.max_iterations}, {o.max_distance}, {o.window}")
+    if o.max_steps < 1 or not o.max_distance > 0 or o.window < 0:
+        raise ValueError(f"need max_steps >= 1, max_distance > 0, window >= 0; got "
+                         f"{o.max_steps}, {o.max_distance}, {o.window}")
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
     num = _numbers(o, dtype)
     tp = jnp.asarray(target_poses, dtype)
@@ -361,7 +361,7 @@ def _mv_run(sources, target: _Targets, poses, pairs, pair_use, centre, extent, n
         return new, it + 1, werr, result.astype(jnp.int32)
 
     def cond(state):
-        return (state[3] == RESULTS.max_steps_reached) & (state[1] < num.max_iterations)
+        return (state[3] == RESULTS.max_steps_reached) & (state[1] < num.max_steps)
 
     init = (poses, jnp.int32(0), jnp.asarray(jnp.inf, dtype),
             jnp.int32(RESULTS.max_steps_reached))
@@ -385,7 +385,7 @@ def multiview_projective(points: ArrayLike, normals: ArrayLike, masks: ArrayLike
     every pair list). ``fixed``: the gauge view. ``options`` (:class:`ProjectiveOptions`):
     stops when the relative change of the weighted error is at most ``tolerance`` or no
     view's points (within the data's RMS extent of its centre) move by more than
-    ``step_tolerance`` in a step; ``max_iterations`` 0 only evaluates the residuals at
+    ``step_tolerance`` in a step; ``max_steps`` 0 only evaluates the residuals at
     ``poses``.
     """
     dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
@@ -401,9 +401,9 @@ def multiview_projective(points: ArrayLike, normals: ArrayLike, masks: ArrayLike
     pairs = jnp.asarray(pairs, jnp.int32).reshape(-1, 2)
     if pairs.shape[0] == 0:
         raise ValueError("pairs is empty: no overlapping views to register")
-    if not 0 <= fixed < k or options.max_iterations < 0:
-        raise ValueError(f"fixed must be in 0..{k - 1} and max_iterations >= 0, got {fixed}, "
-                         f"{options.max_iterations}")
+    if not 0 <= fixed < k or options.max_steps < 0:
+        raise ValueError(f"fixed must be in 0..{k - 1} and max_steps >= 0, got {fixed}, "
+                         f"{options.max_steps}")
     m = jnp.asarray(masks, bool)
     world = jnp.einsum("kij,knj->kni", poses[:, :3, :3], pts) + poses[:, None, :3, 3]
     centre = jnp.sum(jnp.where(m[..., None], world, 0.0), axis=(0, 1)) / jnp.sum(m)

@@ -8,9 +8,9 @@ is repaired silently), after a structural check of the raw data trimesh lacks (a
 PLY or STL reads as fewer elements). Parsed here too: a binary PLY with lists of several
 lengths (polygons of mixed sizes), which trimesh cannot read, and OBJ and OFF, whose
 variants trimesh reads loosely or not at all. Polygon faces are triangulated
-(:mod:`fowljax.data.polygons`) with a warning that counts them, PLY triangle strips decoded; the arrays then go through
-:func:`fowljax.data.mesh.mesh_from_arrays`, which checks coordinates, index range, and degenerate
-and duplicate faces.
+(:mod:`fowljax.data.polygons`) with a warning that counts them, PLY triangle strips
+decoded; the arrays then go through :func:`fowljax.data.mesh.mesh_from_arrays`, which
+checks coordinates, index range, and degenerate and duplicate faces.
 """
 
 from __future__ import annotations

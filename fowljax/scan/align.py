@@ -162,7 +162,7 @@ def _multiview(prep, poses, pairs, *, max_distance, steps, block, fixed=0,
     targets = ClosestTargets(*_stack_targets(prep, steps[1], block))
     r = refinement
     return multiview_refine(sources, targets, poses, pairs, max_distance=max_distance,
-                            fixed=fixed, max_iterations=r.steps, tolerance=r.tolerance,
+                            fixed=fixed, max_steps=r.steps, tolerance=r.tolerance,
                             robust_loss=r.loss, robust_scale=r.scale)
 
 
@@ -342,7 +342,7 @@ class _Grids:
 def _evaluation(options: ProjectiveOptions, max_distance: float) -> ProjectiveOptions:
     """``options`` that only evaluate the pairs within ``max_distance``: no step, no
     robust weights."""
-    return options._replace(max_distance=max_distance, max_iterations=0, tolerance=1.0,
+    return options._replace(max_distance=max_distance, max_steps=0, tolerance=1.0,
                             step_tolerance=0.0, robust_loss="none", robust_scale=1.0)
 
 
@@ -399,7 +399,7 @@ def _align_projective(views, poses, settings, intrinsics, *, fixed, mm):
     min_overlap = settings.min_overlap
     unit = _scan_diagonal(views, poses)  # the schedules' distances are fractions of it
     options = ProjectiveOptions(
-        max_distance=schedule[0][0] * unit, max_iterations=settings.icp_max_iterations,
+        max_distance=schedule[0][0] * unit, max_steps=settings.icp_max_steps,
         tolerance=settings.icp_tolerance, step_tolerance=settings.step_tolerance_mm * mm,
         robust_loss=settings.robust_loss, robust_scale=settings.robust_scale_mm * mm,
         normal_cos=settings.normal_cos, window=settings.window)
@@ -417,7 +417,7 @@ def _align_projective(views, poses, settings, intrinsics, *, fixed, mm):
     refined, it_total, result = pw, 0, RESULTS.successful
     for dist, n in multiview_schedule:
         sol = g.multiview(refined, options._replace(
-            max_distance=dist * unit, max_iterations=settings.multiview_iterations), use, n=n,
+            max_distance=dist * unit, max_steps=settings.multiview_max_steps), use, n=n,
             fixed=fixed)
         if int(sol.result) in (RESULTS.nonfinite, RESULTS.degenerate_input):
             raise AlignError(f"multi-view refinement failed: "
@@ -489,7 +489,7 @@ def align_views(views: list[RangeImage], poses, settings, *, fixed: int = 0,
     block, min_overlap = settings.block, settings.min_overlap
     pw, iters, codes, order = _pairwise(
         prep, poses, fixed=fixed, schedule=settings.closest_schedule, mm=mm,
-        icp_options=ICPOptions(0.0, settings.icp_method, settings.icp_max_iterations,
+        icp_options=ICPOptions(0.0, settings.icp_method, settings.icp_max_steps,
                                settings.icp_tolerance, settings.icp_trim),
         min_overlap=min_overlap, block=block)
     distance = settings.multiview_distance_mm * mm
@@ -500,7 +500,7 @@ def align_views(views: list[RangeImage], poses, settings, *, fixed: int = 0,
     lonely = sorted(set(range(k)) - set(pairs.ravel().tolist()))
     if lonely:
         raise AlignError(f"views {[views[i].name or i for i in lonely]} overlap no other view")
-    refinement = _Refinement(settings.multiview_iterations, settings.icp_tolerance,
+    refinement = _Refinement(settings.multiview_max_steps, settings.icp_tolerance,
                              settings.robust_loss, settings.robust_scale_mm * mm)
     sol = _multiview(prep, pw, pairs, max_distance=distance,
                      steps=(settings.multiview_source_step, settings.multiview_target_step),

@@ -93,7 +93,7 @@ class ClusterResult:
     loo_accuracy: float | None
     bootstrap_replicates: int
     seed: int
-    pca_sweeps: int | None
+    pca_steps: int | None
     pca_result: RESULTS | None
 
     @property
@@ -108,16 +108,16 @@ class ClusterOptions:
     vmapped batches of ``batch_size`` with their PCA by ``bootstrap_solver`` ("jacobi", or
     "lapack": ``jnp.linalg.eigh``, much faster on CPU; the tree does not depend on it beyond
     round-off) seeded by ``seed``, and the Jacobi solver's ``jacobi_tolerance`` and
-    ``jacobi_max_sweeps``. :func:`cluster_options` reads them from ``[section]``."""
+    ``jacobi_max_steps``. :func:`cluster_options` reads them from ``[section]``."""
 
     n_components: int
     linkage: str
     bootstrap_replicates: int
     jacobi_tolerance: float
-    jacobi_max_sweeps: int
-    seed: int = 0
+    jacobi_max_steps: int
+    seed: int
+    bootstrap_solver: str
     batch_size: int = 100
-    bootstrap_solver: str = "jacobi"
 
 
 def cluster_options(section, **changes) -> ClusterOptions:
@@ -125,7 +125,9 @@ def cluster_options(section, **changes) -> ClusterOptions:
     options = ClusterOptions(n_components=section.n_components, linkage=section.linkage,
                              bootstrap_replicates=section.bootstrap_replicates,
                              jacobi_tolerance=section.jacobi_tolerance,
-                             jacobi_max_sweeps=section.jacobi_max_sweeps)
+                             jacobi_max_steps=section.jacobi_max_steps,
+                             seed=section.bootstrap_seed,
+                             bootstrap_solver=section.bootstrap_solver)
     return dataclasses.replace(options, **changes)
 
 
@@ -146,7 +148,7 @@ def _bootstrap_runner(kind: str, method: str, n_components: int | None, tol: flo
 
     def points(data):
         if kind == "features":
-            return pca(data, n_components, tol=tol, max_sweeps=sweeps,
+            return pca(data, n_components, tol=tol, max_steps=sweeps,
                        solver=solver).weighted_scores
         return data
 
@@ -184,7 +186,7 @@ def cluster_features(names: Sequence[str], features=None, *, scores=None, propor
     accuracy)."""
     n_components, linkage = options.n_components, options.linkage
     bootstrap_replicates, seed = options.bootstrap_replicates, options.seed
-    jacobi_tolerance, jacobi_max_sweeps = options.jacobi_tolerance, options.jacobi_max_sweeps
+    jacobi_tolerance, jacobi_max_steps = options.jacobi_tolerance, options.jacobi_max_steps
     batch_size, bootstrap_solver = options.batch_size, options.bootstrap_solver
     names = tuple(str(s) for s in names)
     n = len(names)
@@ -206,10 +208,10 @@ def cluster_features(names: Sequence[str], features=None, *, scores=None, propor
             raise TableError(f"{len(groups)} groups for {n} specimens")
     if bootstrap_replicates < 0:
         raise TableError(f"bootstrap_replicates must be >= 0, got {bootstrap_replicates}")
-    tol, sweeps = float(jacobi_tolerance), int(jacobi_max_sweeps)
+    tol, sweeps = float(jacobi_tolerance), int(jacobi_max_steps)
 
     eig = prop = cum = comps = raw = weighted = None
-    pca_sweeps = pca_result = None
+    pca_steps = pca_result = None
     k = None
     if features is not None:
         source = "features"
@@ -220,14 +222,14 @@ def cluster_features(names: Sequence[str], features=None, *, scores=None, propor
                              f"{x.shape[0]} specimens x {x.shape[1]} features (the command "
                              f"takes --pcs N; [section] n_components in a --config file)")
         k = n_components
-        sol = pca(jnp.asarray(x), k, tol=tol, max_sweeps=sweeps)
+        sol = pca(jnp.asarray(x), k, tol=tol, max_steps=sweeps)
         pca_result = RESULTS(int(sol.result))
         if pca_result in (RESULTS.nonfinite, RESULTS.degenerate_input):
             raise TableError(f"PCA failed: {pca_result.message} (features without variance?)")
         if pca_result != RESULTS.successful:
             warnings.warn(f"Jacobi PCA: {pca_result.message} ({sweeps} sweeps)", ClusterWarning,
                           stacklevel=2)
-        pca_sweeps = int(sol.steps)
+        pca_steps = int(sol.steps)
         eig, prop, cum = (np.asarray(a) for a in (sol.eigenvalues, sol.proportions,
                                                   sol.cumulative))
         comps, raw, weighted = (np.asarray(a) for a in (sol.components, sol.scores,
@@ -299,7 +301,7 @@ def cluster_features(names: Sequence[str], features=None, *, scores=None, propor
         weighted_scores=weighted, distances=dist, tree=tree, variance=variance, k=n_groups,
         cut_labels=cut, ari=ari, loo_accuracy=loo, bootstrap_replicates=(
             bootstrap_replicates if data is not None else 0), seed=seed,
-        pca_sweeps=pca_sweeps, pca_result=pca_result)
+        pca_steps=pca_steps, pca_result=pca_result)
 
 
 def _bootstrap_support(tree: Tree, members, *, unrooted: bool) -> np.ndarray:

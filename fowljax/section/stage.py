@@ -80,7 +80,7 @@ class CharacteristicPlane:
     chosen: int
     scores: np.ndarray
     score: float
-    jacobi_sweeps: int
+    jacobi_steps: int
     refine_evaluations: int
 
 
@@ -114,13 +114,13 @@ class Profile:
 # --------------------------------------------------------------------------- plane
 
 
-def _vertex_pca(vertices: np.ndarray, tolerance: float, max_sweeps: int):
+def _vertex_pca(vertices: np.ndarray, tolerance: float, max_steps: int):
     """Mean, eigenvalues (desc), eigenvectors (rows) and sweeps of the vertex covariance
     (SPEC 2.1), by the JAX Jacobi solver."""
     m = vertices.mean(axis=0)
     x = vertices - m
     cov = x.T @ x / len(x)
-    sol = _jitted_jacobi(float(tolerance), int(max_sweeps))(cov)
+    sol = _jitted_jacobi(float(tolerance), int(max_steps))(cov)
     if int(sol.result) != RESULTS.successful:
         raise FowljaxError(f"Jacobi eigen-solver: {RESULTS(int(sol.result)).message}")
     return m, np.asarray(sol.values), np.asarray(sol.vectors).T, int(sol.steps)
@@ -187,7 +187,7 @@ def refine_symmetry_plane(samples: np.ndarray, origin: np.ndarray, normal: np.nd
 def characteristic_plane(mesh: Mesh, settings: SectionSettings, *,
                          seed: int = 0) -> CharacteristicPlane:
     """The characteristic plane of ``mesh`` by ``settings.plane_rule``: the vertex PCA by
-    the Jacobi method (``jacobi_tolerance``, ``jacobi_max_sweeps``), mirror asymmetry scored
+    the Jacobi method (``jacobi_tolerance``, ``jacobi_max_steps``), mirror asymmetry scored
     on ``symmetry_samples`` surface samples drawn with ``seed``.
 
     ``"pca"`` (thesis 3.1.1): normal ``w3`` through the vertex mean. ``"symmetric"`` (beyond
@@ -204,14 +204,14 @@ def characteristic_plane(mesh: Mesh, settings: SectionSettings, *,
         raise ValueError(f"plane rule must be 'pca' or 'symmetric', not {rule!r}")
     v = np.asarray(mesh.vertices, dtype=np.float64)
     m, values, axes, sweeps = _vertex_pca(v, settings.jacobi_tolerance,
-                                          settings.jacobi_max_sweeps)
+                                          settings.jacobi_max_steps)
     samples = surface_samples(v, mesh.triangles, settings.symmetry_samples, seed=seed)
     tree = scipy.spatial.cKDTree(samples)
     scores = mirror_asymmetry(samples, m, axes, tree)
     if rule == "pca":
         return CharacteristicPlane(rule=rule, origin=m, normal=axes[2], axes=axes,
                                    variances=values, chosen=2, scores=scores,
-                                   score=float(scores[2]), jacobi_sweeps=sweeps,
+                                   score=float(scores[2]), jacobi_steps=sweeps,
                                    refine_evaluations=0)
     angles = np.deg2rad(np.arange(0.0, 180.0, settings.symmetry_scan_deg))
     scan = np.cos(angles)[:, None] * axes[1] + np.sin(angles)[:, None] * axes[2]
@@ -229,7 +229,7 @@ def characteristic_plane(mesh: Mesh, settings: SectionSettings, *,
     chosen = int(np.argmax(np.abs(axes @ normal)))
     return CharacteristicPlane(rule=rule, origin=origin, normal=normal, axes=axes,
                                variances=values, chosen=chosen, scores=scores, score=score,
-                               jacobi_sweeps=sweeps, refine_evaluations=iterations)
+                               jacobi_steps=sweeps, refine_evaluations=iterations)
 
 
 # --------------------------------------------------------------------------- section
@@ -427,12 +427,12 @@ class ProfileResult:
 
 
 @functools.lru_cache(maxsize=8)
-def _jitted_jacobi(tolerance: float, max_sweeps: int):
+def _jitted_jacobi(tolerance: float, max_steps: int):
     import jax
 
     from ..core.jacobi import jacobi_eigh
 
-    return jax.jit(lambda a: jacobi_eigh(a, tol=tolerance, max_sweeps=max_sweeps))
+    return jax.jit(lambda a: jacobi_eigh(a, tol=tolerance, max_steps=max_steps))
 
 
 @functools.lru_cache(maxsize=8)
@@ -588,7 +588,7 @@ def _plane_row(r: ProfileResult, u: str) -> dict:
                    **{f"variance{k + 1}_{u}2": f"{p.variances[k]:.6g}" for k in range(3)},
                    **{f"normal_{c}": f"{x:.9f}" for c, x in zip("xyz", p.normal)},
                    **{f"origin_{c}_{u}": f"{x:.9g}" for c, x in zip("xyz", p.origin)},
-                   refine_evaluations=p.refine_evaluations, jacobi_sweeps=p.jacobi_sweeps)
+                   refine_evaluations=p.refine_evaluations, jacobi_steps=p.jacobi_steps)
     if r.profile is not None:
         q = r.profile
         row.update({f"line_length_{u}": f"{q.line_length:.9g}", "orientation": q.orientation,
@@ -605,7 +605,7 @@ def _plane_fields(u: str) -> list[str]:
     return (["name", "ok", "rule", "chosen_axis", "score", "score_w1", "score_w2", "score_w3"]
             + [f"variance{k}_{u}2" for k in (1, 2, 3)]
             + [f"normal_{c}" for c in "xyz"] + [f"origin_{c}_{u}" for c in "xyz"]
-            + ["refine_evaluations", "jacobi_sweeps", f"line_length_{u}", "orientation",
+            + ["refine_evaluations", "jacobi_steps", f"line_length_{u}", "orientation",
                "beak_score", "dorsal_score"] + [f"beak_{c}_{u}" for c in "xyz"]
             + [f"{k}_{c}" for k in ("t_axis", "h_axis") for c in "xyz"]
             + [f"fit_rms_{u}", "fit_result", "reason"])
