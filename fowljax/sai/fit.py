@@ -119,9 +119,10 @@ def _specimen_map(fn, chunk: int, n_devices: int = 1):
     first two arguments: ``vmap`` over chunks of ``chunk`` specimens, ``lax.map`` over the
     chunks (``chunk`` 0: one ``vmap`` over all). On a CPU small chunks keep each step's
     arrays in cache (24 built-in skulls: 0.86 ms per specimen-step in one ``vmap``, 0.52 ms
-    in chunks of 4, 0.30 in chunks of 1; docs/BENCHMARKS.md). Each chunk also stops when its own specimens have converged. With
-    ``n_devices`` > 1 the specimen axis is split across the devices (``shard_map``; the
-    caller pads it to a multiple) and each device maps over its own chunks."""
+    in chunks of 4, 0.30 in chunks of 1; docs/BENCHMARKS.md). Each chunk also stops when
+    its own specimens have converged. With ``n_devices`` > 1 the specimen axis is split
+    across the devices (``shard_map``; the caller pads it to a multiple) and each device
+    maps over its own chunks."""
     lifted = jax.vmap(fn, in_axes=(0, 0, None))
 
     def mapped(first, second, nb):
