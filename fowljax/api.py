@@ -116,6 +116,20 @@ class SAI:
     scale: float
     frame: object
 
+    @classmethod
+    @in_float64
+    def sphere(cls, level: int) -> "SAI":
+        """The sphere's SAI: the simplex angles of the dome of ``level`` itself (scale 1, no
+        frame), where a gradient descent on the angles can start."""
+        import jax.numpy as jnp
+
+        from .core.dome import simplex_mesh
+        from .core.simplex import simplex_angles
+
+        dome = simplex_mesh(level)
+        phi = simplex_angles(jnp.asarray(dome.sphere), jnp.asarray(dome.neighbours)).phi
+        return cls(np.asarray(phi), int(level), 1.0, None)
+
 
 @in_float64
 def interpolate(a, b, s: float, *, mirror: bool = False,
@@ -140,18 +154,32 @@ def interpolate(a, b, s: float, *, mirror: bool = False,
                frame)
 
 
-@in_float64
 def reconstruct(fit, *, settings: Settings | None = None, method: str | None = None):
     """The shape rebuilt from the simplex angles alone of a fit (or an :class:`SAI`)
     (inverse mapping, thesis 4.3.5; the settings' ``[inverse]``), at its size and, for a
     fit, in the mesh's pose: a
     :class:`~fowljax.sai.reconstruct.Reconstruction` (``positions``, ``result``, ``converged``,
     the residuals) whose :meth:`~fowljax.sai.reconstruct.Reconstruction.mesh` is the rebuilt
-    surface."""
-    from .sai.reconstruct import reconstruct as _reconstruct
+    surface. Differentiable in ``fit.phi`` with ``method="least_squares"`` (the implicit
+    adjoint of the solve): under ``jax.grad`` or ``jax.jit`` the fields are JAX arrays. A
+    transformation's derivative is traced outside this call, so the call cannot switch to
+    float64 for its own duration there: tracing it needs JAX's 64-bit mode on."""
+    import jax
 
-    rec = _reconstruct(fit.phi, fit.level, settings=_settings(settings).inverse,
-                       method=method, scale=float(fit.scale))
+    if not isinstance(fit.phi, jax.core.Tracer):
+        return in_float64(_reconstruct)(fit, settings, method)
+    if not jax.config.jax_enable_x64:
+        raise ValueError("reconstruct under jax.grad or jax.jit needs JAX's 64-bit mode "
+                         "(jax.config.update('jax_enable_x64', True)): the least-squares "
+                         "solve and its adjoint run in float64")
+    return _reconstruct(fit, settings, method)
+
+
+def _reconstruct(fit, settings: Settings | None, method: str | None):
+    from .sai.reconstruct import reconstruct as _rebuild
+
+    rec = _rebuild(fit.phi, fit.level, settings=_settings(settings).inverse, method=method,
+                   scale=float(fit.scale))
     if fit.frame is not None:
         rec = dataclasses.replace(rec, positions=rec.positions @ fit.frame.axes
                                   + fit.frame.centre)

@@ -45,7 +45,8 @@ def test_the_api_is_exported_and_import_is_light():
 
 def test_calls_work_in_float64_and_leave_the_process_in_float32(data_dir):
     """In a process in JAX's default 32-bit mode, ``profile`` computes in float64 and the
-    mode is 32-bit again afterwards."""
+    mode is 32-bit again afterwards; ``reconstruct`` under ``jax.grad``, which cannot switch
+    the mode for its duration, says it needs 64-bit mode."""
     import subprocess
     import sys
 
@@ -53,10 +54,19 @@ def test_calls_work_in_float64_and_leave_the_process_in_float32(data_dir):
 import jax, fowljax
 prof = fowljax.profile(fowljax.load_mesh(r"{data_dir / 'finch-skulls' / 'G.FortisA.stl'}"))
 print(prof.ok, prof.curvatures.dtype, prof.fit_rms < 0.05, jax.config.jax_enable_x64)
+sphere = fowljax.SAI.sphere(1)
+def loss(phi):
+    rec = fowljax.reconstruct(fowljax.SAI(phi, 1, 1.0, None), method="least_squares")
+    return rec.positions.sum()
+try:
+    jax.grad(loss)(jax.numpy.asarray(sphere.phi, "float32"))
+except ValueError as error:
+    print("64-bit" in str(error), sphere.phi.dtype, jax.config.jax_enable_x64)
 """
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert out.stdout.split() == ["True", "float64", "True", "False"]
+    assert out.stdout.split() == ["True", "float64", "True", "False", "True", "float64",
+                                  "False"]
 
 
 def test_fit_sais_checks_its_names():
@@ -78,3 +88,41 @@ def test_the_api_document_runs_as_written(data_dir, capsys, tmp_path, monkeypatc
     assert isinstance(namespace["skull"], Mesh)
     assert fowljax.load_mesh(tmp_path / "G.FortisA.rec.ply").n_vertices == 1280
     assert "converged (1280,)" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_grad_through_reconstruct_matches_central_differences():
+    """``jax.grad`` of a loss on the nodes ``fowljax.reconstruct`` rebuilds from a level-2
+    SAI, by the implicit adjoint of the least-squares solve, against central differences
+    along a random direction. The loss depends on the nodes' orientation, which the solve's
+    rotation gauge fixes. The shape is a lopsided ellipsoid: on a mirror-symmetric one the
+    bounding box that sets the size has tied extreme nodes, where it has no derivative."""
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+
+    from fowljax.core.dome import simplex_mesh
+    from fowljax.core.simplex import simplex_angles
+
+    dome, rng = simplex_mesh(2), np.random.default_rng(0)
+    s = dome.sphere
+    a, b, c = rng.normal(size=(3, 3))
+    shape = s * (1.0 + 0.1 * (s @ a) + 0.08 * (s @ b) * (s @ c))[:, None] * [1.3, 1.0, 0.8]
+    phi = simplex_angles(jnp.asarray(shape), jnp.asarray(dome.neighbours)).phi
+    settings = fowljax.load_settings()
+    settings = dataclasses.replace(settings, inverse=dataclasses.replace(
+        settings.inverse, method="least_squares", start="dome", tolerance=1e-12))
+    weights, axis = rng.uniform(0.5, 1.5, dome.n_nodes), np.array([0.6, -0.3, 0.74])
+
+    @jax.jit
+    def loss(phi):
+        p = fowljax.reconstruct(fowljax.SAI(phi, 2, 1.0, None), settings=settings).positions
+        return jnp.sum(weights * (p @ axis) ** 2) + jnp.sum(p[:, 0] * p[:, 1])
+
+    direction = rng.normal(size=dome.n_nodes)
+    g = jax.grad(loss)(phi)
+    assert np.isfinite(np.asarray(g)).all()
+    eps = 1e-5
+    fd = (loss(phi + eps * direction) - loss(phi - eps * direction)) / (2 * eps)
+    assert float(g @ direction) == pytest.approx(float(fd), rel=1e-4)

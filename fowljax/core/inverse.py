@@ -4,9 +4,11 @@ Given the simplex angle phi_i of every node of a 2-simplex mesh (and the metric 
 it should have, 1/3 each for a locally regular mesh), find node positions with those angles.
 The shape is determined up to a similarity (rotation, translation, scale); we fix the
 translation and scale with the centroid at 0 and the mean edge length equal to the unit
-dome's. The rotation is left free: both ways move the nodes from the dome by small steps, so
-the result stays near the dome's orientation; a comparison with a reference shape aligns
-it by a similarity first.
+dome's. The thesis iteration leaves the rotation free (it moves the nodes from the dome by
+small steps, so the result stays near the dome's orientation); the least-squares solve fixes
+it too, with no net rotation from its start, so its solution, and the derivative of any
+function of the nodes, is unique. A comparison with a reference shape aligns it by a
+similarity first.
 
 Two ways, both jitted, both starting from the dome (the unit sphere):
 
@@ -352,7 +354,12 @@ def _residuals(z, args):
     root_n = jnp.sqrt(n)
     centroid = root_n * jnp.mean(p, axis=0) / edge
     scale = root_n * (_mean_edge(p, neighbours) / edge - 1.0)
-    return (r_phi, r_metric.reshape(-1), jnp.concatenate([centroid, scale[None]]))
+    # No net rotation from the start (its mean angular displacement, sum b x (p - b) = 0):
+    # the angles and the metric do not see a rotation, so without it the solution, and the
+    # derivative of anything that does, would not be unique.
+    radius = jnp.sqrt(jnp.mean(jnp.sum(base * base, axis=1)))
+    turn = root_n * jnp.mean(jnp.cross(base, p - base), axis=0) / (edge * radius)
+    return (r_phi, r_metric.reshape(-1), jnp.concatenate([centroid, scale[None], turn]))
 
 
 def inverse_least_squares(phi: Float[Array, " n"], neighbours: Int[Array, "n 3"],
@@ -364,7 +371,8 @@ def inverse_least_squares(phi: Float[Array, " n"], neighbours: Int[Array, "n 3"]
     with ``options`` (:class:`LeastSquaresOptions`, whose fields are named below).
 
     Residuals: phi_i(P) - phi_i (n), ``metric_weight`` (e_i - e_i*) for e1, e2 (2n), and
-    sqrt(n) times the gauge (centroid / edge, mean edge / edge - 1: 4; no rotation term).
+    sqrt(n) times the gauge (centroid / edge, mean edge / edge - 1, and the mean of
+    b_i x (p_i - b_i) / (edge rms|b|) for the start b: 7).
     Unknowns: the displacements of ``basis`` (:func:`multilevel_basis` of the
     dome's level) from ``initial`` (default the dome). Solver: ``optimistix.LevenbergMarquardt``
     with rtol = atol = ``tolerance`` and ``lineax.Normal`` conjugate gradients truncated at

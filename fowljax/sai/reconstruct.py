@@ -42,7 +42,8 @@ __all__ = ["Reconstruction", "read_sai", "reconstruct", "reconstruct_file", "mat
 class Reconstruction:
     """A shape from simplex angles: ``positions`` (n, 3), ``level``, ``method``, ``result``
     (:class:`RESULTS`), ``steps``, ``phi_rms`` and ``metric_rms`` (residuals at the
-    solution), ``seconds`` (wall time of the solve, compilation included on first use)."""
+    solution), ``seconds`` (wall time of the solve, compilation included on first use).
+    NumPy values and a :class:`RESULTS`; JAX arrays under a JAX transformation."""
 
     positions: np.ndarray
     level: int
@@ -119,7 +120,12 @@ def reconstruct(phi: np.ndarray, level: int, *, settings: InverseSettings | None
     steps (default 10 from the thesis's result, 100 from the dome). ``scale``: rescale to
     that bounding-box diagonal. Other ``kwargs`` go to the core method
     (:func:`~fowljax.core.inverse.inverse_thesis` /
-    :func:`~fowljax.core.inverse.inverse_least_squares`)."""
+    :func:`~fowljax.core.inverse.inverse_least_squares`).
+
+    Differentiable in ``phi`` and ``metric`` with ``"least_squares"`` (the implicit adjoint
+    of the solve; the thesis iteration is a bounded while loop, which has no reverse-mode
+    derivative): under a JAX transformation (``jax.grad``, ``jax.jit``) the fields are JAX
+    arrays and ``seconds`` is 0."""
     s = _settings(settings)
     method = s.method if method is None else method
     if method == "least_squares":
@@ -134,6 +140,13 @@ def reconstruct(phi: np.ndarray, level: int, *, settings: InverseSettings | None
     t0 = time.perf_counter()
     sol = inverse_map(jnp.asarray(phi), level, None if metric is None else jnp.asarray(metric),
                       method=method, max_steps=steps, tolerance=s.tolerance, **kwargs)
+    if isinstance(sol.positions, jax.core.Tracer):
+        p = sol.positions - jnp.mean(sol.positions, axis=0)
+        if scale is not None:
+            extent = jnp.ptp(p, axis=0)
+            p = p * (scale / jnp.sqrt(jnp.maximum(jnp.sum(extent * extent), 1e-300)))
+        return Reconstruction(p, level, method, sol.result, sol.steps, sol.phi_rms,
+                              sol.metric_rms, 0.0)
     p = np.asarray(sol.positions)
     seconds = time.perf_counter() - t0
     p = p - p.mean(axis=0)
