@@ -126,3 +126,25 @@ def test_grad_through_reconstruct_matches_central_differences():
     eps = 1e-5
     fd = (loss(phi + eps * direction) - loss(phi - eps * direction)) / (2 * eps)
     assert float(g @ direction) == pytest.approx(float(fd), rel=1e-4)
+
+
+@pytest.mark.slow
+def test_the_top_level_alone_on_a_finch_skull_read_by_trimesh(data_dir):
+    """Nothing but ``fowljax`` itself (no submodule) on a ``trimesh.Trimesh`` of a real finch
+    skull: the mesh as trimesh has it, an SAI whose match with itself is exact, its shape
+    rebuilt from the angles (scipy's Procrustes to the fitted nodes), and the profile."""
+    from scipy.spatial import procrustes
+
+    tri = trimesh.load(data_dir / "finch-skulls" / "G.FortisA.stl")
+    mesh = fowljax.as_mesh(tri)
+    np.testing.assert_array_equal(mesh.vertices, tri.vertices)
+    np.testing.assert_array_equal(mesh.triangles, tri.faces)
+    fit = fowljax.fit_sai(tri, level=2)
+    assert fit.status == "converged" and fit.phi.shape == (320,)
+    same = fowljax.match(fit, fit)
+    assert same.distance < 1e-9 and not same.mirrored
+    np.testing.assert_allclose(same.rotation, np.eye(3), atol=1e-9)
+    rec = fowljax.reconstruct(fit)
+    assert rec.converged and procrustes(fit.positions, rec.positions)[2] < 5e-3
+    prof = fowljax.profile(tri)
+    assert prof.ok and prof.heights.shape == (100,) and np.isfinite(prof.curvatures).all()

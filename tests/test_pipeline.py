@@ -16,6 +16,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
@@ -172,6 +173,7 @@ def test_killed_run_resumes_without_redoing_finished_specimens(tmp_path, float32
     reference = run(settings, tmp_path / "whole", cohort=cohort, scan=False, stages=("sai",),
                     progress="quiet", log=lambda *a: None)
     assert not reference.failures
+    assert not jax.config.jax_enable_x64  # the run worked in float64 for its duration only
 
     out = tmp_path / "killed"
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
@@ -264,6 +266,7 @@ def test_a_later_run_of_some_stages_keeps_the_record_of_the_others(data_dir, tmp
     (out / "run.json").write_text(json.dumps(earlier))
     run(load_settings(), out, cohort=CohortInput(folder, group_by="species"),
         stages=("report",), progress="quiet", log=lambda *a: None)
+    assert jax.config.jax_enable_x64  # the caller's 64-bit mode is left on
     record = json.loads((out / "run.json").read_text())
     assert record["timings_s"]["sai"] == 12.5 and record["timings_s"]["report"] != 0.1
     assert record["stages"]["sai"] == {"done": 3}
