@@ -272,3 +272,43 @@ def test_a_later_run_of_some_stages_keeps_the_record_of_the_others(data_dir, tmp
     assert record["stages"]["sai"] == {"done": 3}
     assert record["specimens"]["G.FortisA"]["sai"] == {"steps": 7}
     assert (out / "report.html").is_file()
+
+
+@pytest.mark.slow
+def test_a_specimen_added_to_a_finished_run_is_fitted_and_matched_alone(data_dir, tmp_path):
+    """Four real finch skulls through the SAI fits and their comparison, then a fifth added
+    to the folder and the run repeated: only the new skull is fitted and only its four
+    pairs are matched (the run record), and the outputs are those of a fresh run on all
+    five."""
+    import shutil
+
+    from fowljax.run.pipeline import CohortInput, run
+
+    _, config = _mini_configs(tmp_path)
+    settings = load_settings(config)
+    folder, everything = tmp_path / "meshes", tmp_path / "all"
+    folder.mkdir()
+    everything.mkdir()
+    names = ["G.FortisA", "G.FortisB", "T.BicolorA", "T.BicolorB", "C.flaveolaA"]
+    for name in names:
+        shutil.copy(data_dir / "finch-skulls" / f"{name}.stl", everything)
+    for name in names[:-1]:
+        shutil.copy(data_dir / "finch-skulls" / f"{name}.stl", folder)
+
+    def compare(meshes, out):
+        run(settings, out, cohort=CohortInput(meshes, group_by="species"),
+            stages=("sai", "compare"), progress="quiet", log=lambda *a: None)
+        return json.loads((out / "run.json").read_text())["stages"]
+
+    first = compare(folder, tmp_path / "grown")
+    assert first["compare"]["pairs"] == {"computed": 6, "reused": 0}
+    shutil.copy(data_dir / "finch-skulls" / f"{names[-1]}.stl", folder)
+    grown = compare(folder, tmp_path / "grown")
+    assert (grown["sai"]["done"], grown["sai"]["reused"]) == (1, 4)
+    assert grown["compare"]["pairs"] == {"computed": 4, "reused": 6}
+    fresh = compare(everything, tmp_path / "fresh")
+    assert fresh["compare"]["pairs"] == {"computed": 10, "reused": 0}
+    for table in ("distances.csv", "node_distances.csv", "distances/tree.nwk",
+                  "nodes/tree.nwk", "vectors/tree.nwk"):
+        assert ((tmp_path / "grown" / "compare" / table).read_text()
+                == (tmp_path / "fresh" / "compare" / table).read_text()), table

@@ -551,10 +551,13 @@ def _stage_sai(ctx: _Context) -> None:
 # --- compare -----------------------------------------------------------------------------
 
 def _stage_compare(ctx: _Context) -> None:
-    """All-pairs matching of the fitted SAIs (one unit for the cohort): the distance matrix
-    and its UPGMA tree, the SAIs matched to the medoid as vectors through PCA and the
-    thesis's centroid clustering, and every group's typical SAI reconstructed as a mesh."""
-    from ..sai.compare import compare_sais
+    """All-pairs matching of the fitted SAIs: the distance matrix and its UPGMA tree, the
+    SAIs matched to the medoid as vectors through PCA and the thesis's centroid clustering,
+    and every group's typical SAI reconstructed as a mesh. The cohort's outputs are one
+    unit; its pair matches are kept one by one (``compare/pairs.npz``,
+    :class:`~fowljax.sai.compare.PairMatches`), so a specimen added or refitted is matched
+    with each of the others and no other pair is matched again."""
+    from ..sai.compare import PairMatches, compare_sais
     from ..sai.reconstruct import read_sai
 
     sai_store, store = ctx.store("sai"), ctx.store("compare")
@@ -566,22 +569,29 @@ def _stage_compare(ctx: _Context) -> None:
         raise StageError(f"compare needs at least 3 fitted SAIs in {sai_store.root}, found "
                          f"{len(done)}; run the sai stage first")
     names = [s.name for s in done]
-    key = content_key("compare", [sai_store.load(n, content_key(
-        "sai", ctx.analysis_keys[n], ctx.settings.sai))["key"] for n in names],
-        ctx.settings.section, ctx.settings.inverse, ctx.settings.compare)
+    sai_keys = {n: sai_store.load(n, content_key("sai", ctx.analysis_keys[n],
+                                                 ctx.settings.sai))["key"] for n in names}
+    key = content_key("compare", [sai_keys[n] for n in names], ctx.settings.section,
+                      ctx.settings.inverse, ctx.settings.compare)
     manifest = None if "compare" in ctx.redo else store.load("compare", key)
     reused = manifest is not None
+    n_pairs = len(names) * (len(names) - 1) // 2
+    pair_counts = {"computed": 0, "reused": n_pairs}
     if manifest is None:
         sais = [(n, read_sai(sai_store.root / f"{n}.sai.npz")) for n in names]
         groups = dict(zip(ctx.cohort.names, ctx.cohort.groups))
         group_of = [groups[n] for n in names]
+        pairs = PairMatches(store.path("pairs.npz"), sai_keys, fresh="compare" in ctx.redo)
         with ctx.progress_bar("compare", len(names) + len(set(group_of))) as bar:
             result = compare_sais(sais, group_of, store.root, section=ctx.settings.section,
                                   inverse=ctx.settings.inverse,
-                                  compare=ctx.settings.compare, progress=bar.update)
+                                  compare=ctx.settings.compare, progress=bar.update,
+                                  pairs=pairs)
+        pair_counts = {"computed": n_pairs - pairs.reused, "reused": pairs.reused}
         manifest = store.commit("compare", key, result.files, result.info())
     ctx.record["compare"] = manifest["info"]
-    ctx.stages["compare"] = {"done": int(not reused), "reused": int(reused), "failed": 0}
+    ctx.stages["compare"] = {"done": int(not reused), "reused": int(reused), "failed": 0,
+                             "pairs": pair_counts}
     for reason in manifest["info"].get("flagged", []):
         ctx.flag("compare", "compare", reason)
     for what, t in manifest["info"]["trees"].items():

@@ -31,6 +31,9 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
+import hashlib
+import io
+import itertools
 import json
 import os
 import warnings
@@ -52,11 +55,70 @@ from ..core.match import align_to_mean, resample_sai, smooth_sai
 from ..errors import CohortError, SkippedSpecimenWarning
 from ..io import write_bytes_atomic, write_csv
 from ..io.saifile import SaiFileError
+from ..versions import code_fingerprint
 
-__all__ = ["SAI_SUFFIX", "CompareResult", "compare_sais", "matched_vectors", "node_distances",
-           "resampled_sais", "read_sai_folder", "groups_of_sais", "compare_folder"]
+__all__ = ["SAI_SUFFIX", "PairMatches", "CompareResult", "compare_sais", "matched_vectors",
+           "node_distances", "resampled_sais", "read_sai_folder", "groups_of_sais",
+           "compare_folder"]
 
 SAI_SUFFIX = ".sai.npz"
+
+
+class PairMatches:
+    """Pair matches kept between runs in one file (``path``, an ``.npz`` of ``keys``,
+    ``distances`` and ``transforms``), each under a key of its two SAIs' content keys
+    (``sai_keys``: name -> key) and the matching's settings, so a cohort with a specimen
+    added, removed or refitted matches only the pairs that involve it. A pair is kept
+    oriented from the SAI whose name sorts first. ``computed`` and ``reused`` count the
+    pairs of the last :meth:`known` / :meth:`update`. A missing or unreadable file, or
+    ``fresh``, starts an empty table (it only saves work)."""
+
+    def __init__(self, path: str | os.PathLike, sai_keys: Mapping[str, str], *,
+                 fresh: bool = False):
+        self.path, self.sai_keys = Path(path), dict(sai_keys)
+        self.table: dict[str, tuple[float, np.ndarray]] = {}
+        self.computed = self.reused = 0
+        if fresh:
+            return
+        try:
+            with np.load(self.path) as z:
+                self.table = {str(k): (float(d), np.array(t)) for k, d, t in
+                              zip(z["keys"], z["distances"], z["transforms"])}
+        except (OSError, KeyError, ValueError):
+            self.table = {}
+
+    def _key(self, a: str, b: str, settings) -> str:
+        first, second = sorted((a, b))
+        text = json.dumps([self.sai_keys[first], self.sai_keys[second], repr(settings),
+                           code_fingerprint()])
+        return hashlib.sha256(text.encode()).hexdigest()[:24]
+
+    def known(self, names: Sequence[str], settings) -> dict:
+        """``{(i, j): (distance, T[i, j])}`` (i < j) of the pairs of ``names`` in the table
+        for these matching ``settings``."""
+        out = {}
+        for i, j in itertools.combinations(range(len(names)), 2):
+            hit = self.table.get(self._key(names[i], names[j], settings))
+            if hit is not None:
+                d, t = hit
+                out[i, j] = (d, t if names[i] <= names[j] else t.T)
+        self.reused = len(out)
+        return out
+
+    def update(self, names: Sequence[str], distances, transforms, settings) -> None:
+        """Put every pair of ``names`` (their matrices) in the table and write the file."""
+        before = len(self.table)
+        for i, j in itertools.combinations(range(len(names)), 2):
+            t = transforms[i, j] if names[i] <= names[j] else transforms[j, i]
+            self.table[self._key(names[i], names[j], settings)] = (float(distances[i, j]),
+                                                                   np.asarray(t))
+        self.computed = len(self.table) - before
+        buffer = io.BytesIO()
+        keys = list(self.table)
+        np.savez(buffer, keys=np.array(keys, dtype=str),
+                 distances=np.array([self.table[k][0] for k in keys]),
+                 transforms=np.array([self.table[k][1] for k in keys]).reshape(-1, 3, 3))
+        write_bytes_atomic(self.path, buffer.getvalue())
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -126,7 +188,8 @@ def compare_sais(sais: Sequence[tuple[str, Mapping]], groups: Sequence[str],
                  out_dir: str | os.PathLike, *, section: SectionSettings | None = None,
                  inverse: InverseSettings | None = None,
                  compare: CompareSettings | None = None, mirror: bool = False,
-                 typical: bool = True, progress: Callable | None = None) -> CompareResult:
+                 typical: bool = True, progress: Callable | None = None,
+                 pairs: PairMatches | None = None) -> CompareResult:
     """Compare the SAIs ``sais`` (``(name, sai)``, ``sai`` as from
     :func:`~fowljax.sai.reconstruct.read_sai`: ``phi``, ``level``, ``scale``, ``positions``
     and the frame) of specimens in ``groups`` (one per SAI) and write the outputs (module
@@ -137,7 +200,9 @@ def compare_sais(sais: Sequence[tuple[str, Mapping]], groups: Sequence[str],
     and which tree leads. ``mirror``: matching also tries
     the mirror image. ``typical``: rebuild each group's typical shape (the slow part).
     ``progress(label, n=1)`` (e.g. :meth:`fowljax.run.progress.Progress.update`) is called after
-    the all-pairs matching (``n`` = number of SAIs) and after each typical shape."""
+    the all-pairs matching (``n`` = number of SAIs) and after each typical shape.
+    ``pairs``: matches kept from earlier runs (:class:`PairMatches`), reused where both SAIs
+    and the settings are the same, and the new ones added."""
     from .reconstruct import match_all, match_options, reconstruct, save_reconstruction
 
     names = [str(n) for n, _ in sais]
@@ -159,7 +224,11 @@ def compare_sais(sais: Sequence[tuple[str, Mapping]], groups: Sequence[str],
     level = levels.pop()
     phis = np.stack([np.asarray(s["phi"], dtype=np.float64) for _, s in sais])
 
-    dist, trans = match_all(phis, level, mirror=mirror, options=match_options(compare))
+    how = (match_options(compare), bool(mirror))
+    known = pairs.known(names, how) if pairs is not None else None
+    dist, trans = match_all(phis, level, mirror=mirror, options=how[0], known=known)
+    if pairs is not None:
+        pairs.update(names, dist, trans, how)
     update("all pairs", n=len(names))
     files = [_write_matrix(out / "distances.csv", names, dist)]
     options = cluster_options(section, n_components=min(section.n_components, len(names) - 1))

@@ -278,19 +278,24 @@ def _unconverged(*files) -> list[str]:
 
 
 def match_all(phis, level: int, *, mirror: bool = False, batch: int = 24,
-              smoothed: bool = False,
-              options: MatchOptions | None = None) -> tuple[np.ndarray, np.ndarray]:
+              smoothed: bool = False, options: MatchOptions | None = None,
+              known: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
     """All-pairs matching: (N, N) symmetric distance matrix (0 diagonal) and (N, N, 3, 3)
     transforms (T[i, j] maps i's sphere to j's: phi_i(s) ~ phi_j(T s); T[j, i] = T[i, j]^T).
     Each unordered pair is matched once (i < j), ``batch`` pairs per call. ``smoothed``:
     the matrix holds the smoothed relative distances instead of the thesis's. ``options``:
-    the matcher's (default :func:`match_options`)."""
+    the matcher's (default :func:`match_options`). ``known``: ``{(i, j): (distance, T[i, j])}``
+    (i < j) of pairs matched before, taken as they are; the others are matched."""
     options = options or match_options()
     phis = np.asarray(phis, dtype=np.float64)
     n = len(phis)
-    pairs = list(itertools.combinations(range(n), 2))
+    known = known or {}
+    pairs = [p for p in itertools.combinations(range(n), 2) if p not in known]
     dist = np.zeros((n, n))
     trans = np.broadcast_to(np.eye(3), (n, n, 3, 3)).copy()
+    for (p, q), (d, t) in known.items():
+        dist[p, q] = dist[q, p] = d
+        trans[p, q], trans[q, p] = t, np.asarray(t).T
     for k in range(0, len(pairs), batch):
         chunk = pairs[k:k + batch]
         padded = chunk + [chunk[-1]] * (batch - len(chunk))  # one compiled size
