@@ -11,7 +11,7 @@ import scipy.cluster.hierarchy as sch
 from scipy.spatial.distance import squareform
 
 from fowljax.core.results import RESULTS
-from fowljax.core.linkage import (bootstrap_clades, clade_support, clade_words,
+from fowljax.core.linkage import (bootstrap_support, clade_words,
                                   euclidean_distances, linkage, linkage_points,
                                   neighbour_joining)
 
@@ -178,9 +178,6 @@ def test_clade_words_pack_and_canonicalise_splits():
     big = np.zeros((1, 40), bool)
     big[0, [0, 35]] = True
     assert np.asarray(clade_words(jnp.asarray(big))).tolist() == [[1, 8]]
-    reps = jnp.stack([clade_words(members[:2]), clade_words(members[1:])])
-    np.testing.assert_allclose(np.asarray(clade_support(clade_words(members), reps)),
-                               [0.5, 1.0, 0.5])
 
 
 def test_bootstrap_support_high_for_true_clades_low_for_noise():
@@ -193,22 +190,41 @@ def test_bootstrap_support_high_for_true_clades_low_for_noise():
         return linkage_points(data, "upgma").members
 
     key = jax.random.PRNGKey(0)
-    run = jax.jit(lambda d, k: bootstrap_clades(d, k, tree_fn, n_replicates=200,
-                                                batch_size=100))
-    reps = run(jnp.asarray(x), key)
-    assert reps.shape == (200, n_groups * per - 1, n_groups * per)
+    run = jax.jit(lambda d, k, ref: bootstrap_support(d, k, tree_fn, ref, n_replicates=200,
+                                                      batch_size=64))
     true = np.zeros((n_groups, n_groups * per), bool)
     for g in range(n_groups):
         true[g, g * per:(g + 1) * per] = True
-    support = np.asarray(clade_support(clade_words(jnp.asarray(true)),
-                                       jax.vmap(clade_words)(reps)))
+    support = np.asarray(run(jnp.asarray(x), key, clade_words(jnp.asarray(true))))
     assert np.all(support == 1.0)
 
     noise = rng.normal(size=(12, m))
-    ref = tree_fn(jnp.asarray(noise))
-    reps = run(jnp.asarray(noise), key)
-    support = np.asarray(clade_support(clade_words(ref), jax.vmap(clade_words)(reps)))
+    support = np.asarray(run(jnp.asarray(noise), key,
+                             clade_words(tree_fn(jnp.asarray(noise)))))
     assert support[-1] == 1.0  # the root: every leaf
     assert np.mean(support[:-1]) < 0.5
-    # Replicates differ from each other (columns really resampled).
-    assert len({np.asarray(r).tobytes() for r in reps[:20]}) > 1
+
+
+def test_bootstrap_support_counts_each_replicate_once_whatever_the_batch():
+    """Against a loop over the replicates (the same keys, columns drawn the same way, leaf
+    sets compared as Python sets), with a batch size that leaves a padded last batch."""
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(9, 12))
+    key, n = jax.random.PRNGKey(5), 30
+
+    def tree_fn(data):
+        return linkage_points(data, "centroid").members
+
+    reference = np.asarray(tree_fn(jnp.asarray(x)))
+    clades = [frozenset(np.flatnonzero(r)) for r in reference]
+    count = np.zeros(len(clades))
+    for k in jax.random.split(key, n):
+        cols = np.asarray(jax.random.randint(k, (12,), 0, 12))
+        tree = {frozenset(np.flatnonzero(r)) for r in np.asarray(tree_fn(jnp.asarray(x[:, cols])))}
+        count += [c in tree for c in clades]
+    for batch in (None, 7, 30):
+        support = bootstrap_support(jnp.asarray(x), key, tree_fn,
+                                    clade_words(jnp.asarray(reference)), n_replicates=n,
+                                    batch_size=batch)
+        np.testing.assert_allclose(np.asarray(support), count / n, err_msg=str(batch))
+    assert 0 < count[:-1].min() < n  # the check has clades of partial support

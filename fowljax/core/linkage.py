@@ -25,8 +25,8 @@ d_uk = (d_ik + d_jk - d_ij) / 2; n - 2 joins leave two nodes joined by one edge.
 
 Bootstrap: clades are packed into uint32 words (:func:`clade_words`) and the support of a
 reference clade is the fraction of replicates whose tree contains the same leaf set
-(:func:`clade_support`); for unrooted (NJ) trees a clade stands for the split and is
-canonicalised to the side without leaf 0.
+(:func:`bootstrap_support`, counted batch by batch); for unrooted (NJ) trees a clade stands
+for the split and is canonicalised to the side without leaf 0.
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ from ._safe import safe_sqrt
 
 __all__ = ["LINKAGE_METHODS", "LinkageSolution", "NJSolution", "squared_distances",
            "euclidean_distances", "linkage", "linkage_points", "neighbour_joining",
-           "clade_words", "clade_support", "bootstrap_clades"]
+           "clade_words", "bootstrap_support"]
 
 LINKAGE_METHODS = ("centroid", "upgma", "ward")
 _SQUARED = {"centroid": True, "ward": True, "upgma": False}
@@ -225,32 +225,40 @@ def clade_words(members: Bool[Array, "c n"], *, unrooted: bool = False) -> UInt3
     return jnp.sum(padded.reshape(c, w, 32) * bits, axis=-1, dtype=jnp.uint32)
 
 
-def clade_support(reference: UInt32[Array, "c w"],
-                  replicates: UInt32[Array, "r k w"]) -> Float[Array, " c"]:
-    """Fraction of replicates (each a stack of k packed clades) holding each reference clade."""
-    same = jnp.all(reference[None, :, None, :] == replicates[:, None, :, :], axis=-1)
-    return jnp.mean(jnp.any(same, axis=-1).astype(float), axis=0)
-
-
-def bootstrap_clades(data: Float[Array, "n m"], key: Array, tree_fn: Callable, *,
-                     n_replicates: int, batch_size: int | None = None) -> Bool[Array, "r c n"]:
-    """Leaf sets of the trees of ``n_replicates`` bootstrap replicates of ``data``.
+def bootstrap_support(data: Float[Array, "n m"], key: Array, tree_fn: Callable,
+                      reference: UInt32[Array, "c w"], *, n_replicates: int,
+                      batch_size: int | None = None, unrooted: bool = False) -> Array:
+    """Fraction (c,) of ``n_replicates`` bootstrap replicates of ``data`` whose tree holds
+    each ``reference`` clade (packed by :func:`clade_words`, ``unrooted`` as there).
 
     Each replicate draws the m columns (feature dimensions) with replacement (Felsenstein's
-    bootstrap over characters) and calls ``tree_fn(resampled)``,
-    which must return a (c, n) boolean ``members`` array (e.g. ``linkage_points(...).members``
-    of its weighted scores). Replicates run in ``lax.map`` batches of ``batch_size``
-    (vmapped inside a batch; None = all at once)."""
+    bootstrap over characters) and calls ``tree_fn(resampled)``, which must return a (c, n)
+    boolean ``members`` array (e.g. ``linkage_points(...).members`` of its weighted
+    scores). Replicates run ``batch_size`` at a time (vmapped; None = all at once) in a
+    ``lax.scan`` that keeps only the counts, so memory holds one batch of trees, not all
+    replicates'; the last batch is padded with a repeated key and the padding not counted.
+    """
     if n_replicates < 1:
         raise ValueError(f"n_replicates must be positive, got {n_replicates}")
     data = jnp.asarray(data)
     m = data.shape[1]
     keys = jax.random.split(key, n_replicates)
+    size = n_replicates if batch_size is None else max(1, min(batch_size, n_replicates))
+    n_batches = -(-n_replicates // size)
+    pad = n_batches * size - n_replicates
+    keys = jnp.concatenate([keys, jnp.repeat(keys[-1:], pad, axis=0)])
+    keys = keys.reshape(n_batches, size, *keys.shape[1:])
+    counted = (jnp.arange(n_batches * size) < n_replicates).reshape(n_batches, size)
 
-    def one(k):
+    def holds(k):
         cols = jax.random.randint(k, (m,), 0, m)
-        return tree_fn(data[:, cols])
+        words = clade_words(tree_fn(data[:, cols]), unrooted=unrooted)
+        return jnp.any(jnp.all(reference[:, None, :] == words[None], axis=-1), axis=-1)
 
-    if batch_size is None or batch_size >= n_replicates:
-        return jax.vmap(one)(keys)
-    return jax.lax.map(one, keys, batch_size=batch_size)
+    def batch(count, xs):
+        batch_keys, keep = xs
+        hits = jax.vmap(holds)(batch_keys) & keep[:, None]
+        return count + jnp.sum(hits, axis=0, dtype=jnp.int32), None
+
+    count, _ = jax.lax.scan(batch, jnp.zeros(reference.shape[0], jnp.int32), (keys, counted))
+    return count.astype(jnp.result_type(float)) / n_replicates

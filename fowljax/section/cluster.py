@@ -29,7 +29,7 @@ import functools
 import os
 import warnings
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -37,7 +37,7 @@ import numpy as np
 
 from ..data.cohort import read_groups_csv
 from ..core.results import RESULTS
-from ..core.linkage import (LINKAGE_METHODS, bootstrap_clades, clade_support, clade_words,
+from ..core.linkage import (LINKAGE_METHODS, bootstrap_support, clade_words,
                             euclidean_distances, neighbour_joining)
 from ..core.linkage import linkage as agglomerate
 from ..core.pca import pca, variance_decomposition
@@ -143,8 +143,9 @@ def groups_for(names: Sequence[str], table: dict[str, str], where: str = "groups
 @functools.lru_cache(maxsize=32)
 def _bootstrap_runner(kind: str, method: str, n_components: int | None, tol: float,
                       sweeps: int, replicates: int, batch_size: int, solver: str = "jacobi"):
-    """A jitted ``(data, key) -> members (R, c, n)`` of the bootstrap trees, built as the
-    main analysis builds its tree (cached, so repeated calls do not recompile)."""
+    """A jitted ``(data, key, reference) -> support (c,)`` of the reference clades in the
+    bootstrap trees, each built as the main analysis builds its tree (cached, so repeated
+    calls do not recompile)."""
 
     def points(data):
         if kind == "features":
@@ -159,8 +160,9 @@ def _bootstrap_runner(kind: str, method: str, n_components: int | None, tol: flo
             return neighbour_joining(d).members
         return agglomerate(d, method).members
 
-    return jax.jit(lambda x, key: bootstrap_clades(x, key, members, n_replicates=replicates,
-                                                   batch_size=batch_size))
+    return jax.jit(lambda x, key, reference: bootstrap_support(
+        x, key, members, reference, n_replicates=replicates, batch_size=batch_size,
+        unrooted=method == "nj"))
 
 
 def _check_matrix(x, what: str, n: int | None = None) -> np.ndarray:
@@ -275,8 +277,8 @@ def cluster_features(names: Sequence[str], features=None, *, scores=None, propor
     if bootstrap_replicates > 0 and data is not None:
         run = _bootstrap_runner(source, method, k, tol, sweeps, bootstrap_replicates,
                                 batch_size, bootstrap_solver)
-        tree = with_support(tree, _bootstrap_support(tree, run(jnp.asarray(data),
-                                                               jax.random.PRNGKey(seed)),
+        tree = with_support(tree, _bootstrap_support(tree, run, jnp.asarray(data),
+                                                     jax.random.PRNGKey(seed),
                                                      unrooted=method == "nj"))
 
     variance = cut = ari = None
@@ -304,16 +306,15 @@ def cluster_features(names: Sequence[str], features=None, *, scores=None, propor
         pca_steps=pca_steps, pca_result=pca_result)
 
 
-def _bootstrap_support(tree: Tree, members, *, unrooted: bool) -> np.ndarray:
-    """Support (n_nodes,) of every internal non-root node from the replicates' clades
-    ``members`` (R, c, n); NaN elsewhere."""
+def _bootstrap_support(tree: Tree, run: Callable, data, key, *, unrooted: bool) -> np.ndarray:
+    """Support (n_nodes,) of every internal non-root node of ``tree`` in the bootstrap
+    trees of ``run`` (:func:`_bootstrap_runner`); NaN elsewhere."""
     nodes = [v for v in tree.internal if v != tree.root]
     support = np.full(tree.n_nodes, np.nan)
     if not nodes:
         return support
     reference = clade_words(jnp.asarray(tree.clade_members()[nodes]), unrooted=unrooted)
-    words = jax.vmap(lambda m: clade_words(m, unrooted=unrooted))(members)
-    support[nodes] = np.asarray(clade_support(reference, words))
+    support[nodes] = np.asarray(run(data, key, reference))
     return support
 
 
