@@ -349,11 +349,13 @@ def _cmd_reconstruct(args) -> int:
 def _cmd_match(args) -> int:
     import json
 
-    from .sai.reconstruct import match_files
+    from .config import load_settings
+    from .sai.reconstruct import match_files, match_options
 
     _enable_x64()
+    options = match_options(load_settings(args.config).compare)
     with _progress(args, "match", 1) as bar:
-        result = match_files(args.a, args.b, mirror=args.mirror)
+        result = match_files(args.a, args.b, mirror=args.mirror, options=options)
         bar.update()
     if args.json:
         print(json.dumps(result))
@@ -607,6 +609,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mirror", action="store_true", help="also try the mirror image")
     p.add_argument("--json", action="store_true",
                    help="print a JSON object (distance, rotation, mirrored, ...)")
+    _add_config(p)
     _add_progress(p)
     p.set_defaults(func=_cmd_match)
 

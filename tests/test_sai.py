@@ -152,6 +152,13 @@ def test_sai_command(data_dir, tmp_path, capsys):
     assert "G.FortisA" in captured.out
     assert (tmp_path / "out" / "G.FortisA.sai.npz").is_file()
     assert load_sai(tmp_path / "out" / "G.FortisA.sai.npz")["params"]["method"] == "fast"
+    # The SAI matched with itself, the matcher's settings from a config file.
+    import json
+
+    sai = str(tmp_path / "out" / "G.FortisA.sai.npz")
+    config = _config(tmp_path, "[compare]\nmatch_refine_steps = 0\n")
+    assert main(["match", sai, sai, "--json", "--config", config, "--progress", "quiet"]) == 0
+    assert json.loads(capsys.readouterr().out)["distance"] < 1e-9
 
 
 def _config(tmp_path, text):

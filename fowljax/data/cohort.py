@@ -8,7 +8,6 @@ name (``"species"``: the name minus its trailing specimen letter, as in the finc
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import os
 import re
@@ -20,6 +19,7 @@ import numpy as np
 
 from ..errors import CohortError, FowljaxError, SkippedSpecimenWarning
 from ..io import MESH_SUFFIXES, load_mesh, save_mesh, write_csv
+from ..io.files import read_csv_rows
 from .mesh import Mesh
 
 __all__ = ["Specimen", "Cohort", "LoadFailure", "load_cohort", "group_from_name",
@@ -119,14 +119,9 @@ def read_groups_csv(path: str | os.PathLike) -> dict[str, str]:
     """``{name: group}`` from a CSV with a header holding ``name`` and ``group`` columns
     (UTF-8, with or without the byte-order mark spreadsheet programs write)."""
     p = Path(path)
-    try:
-        with p.open(newline="", encoding="utf-8-sig") as fh:
-            rows = list(csv.DictReader(fh))
-    except FileNotFoundError:
-        raise CohortError(f"{p}: group table not found") from None
-    except (UnicodeDecodeError, csv.Error) as exc:
-        raise CohortError(f"{p}: not a readable CSV file: {exc}") from None
-    if not rows or not {"name", "group"} <= set(rows[0]):
+    header, *body = read_csv_rows(p, "group", CohortError) or [[]]
+    rows = [dict(zip(header, r)) for r in body if r]
+    if not rows or not {"name", "group"} <= set(header):
         raise CohortError(f"{p}: needs a header row with 'name' and 'group' columns")
     table: dict[str, str] = {}
     for line, row in enumerate(rows, start=2):

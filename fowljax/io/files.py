@@ -34,6 +34,20 @@ def write_bytes_atomic(path: str | os.PathLike, payload: bytes) -> None:
         raise
 
 
+def read_csv_rows(path: str | os.PathLike, what: str, error: type[Exception]) -> list[list[str]]:
+    """Every row of a CSV table (UTF-8, with or without the byte-order mark spreadsheet
+    programs write); a missing or unreadable file is ``error`` naming it and ``what`` table
+    it was meant to be."""
+    p = pathlib.Path(path)
+    try:
+        with p.open(newline="", encoding="utf-8-sig") as fh:
+            return list(csv.reader(fh))
+    except FileNotFoundError:
+        raise error(f"{p}: {what} table not found") from None
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise error(f"{p}: not a readable CSV file: {exc}") from None
+
+
 def write_csv(path: str | os.PathLike, rows: list[dict], fieldnames: list[str]) -> None:
     """Write ``rows`` (dicts keyed by ``fieldnames``) as a CSV table with a header,
     atomically, with ``\\n`` line ends."""

@@ -23,7 +23,6 @@ built from (weighted scores, or the distances).
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import functools
 import os
@@ -43,6 +42,7 @@ from ..core.linkage import linkage as agglomerate
 from ..core.pca import pca, variance_decomposition
 from ..errors import FowljaxError, FowljaxWarning
 from ..io import write_bytes_atomic, write_csv
+from ..io.files import read_csv_rows
 from ..io.landmarks import read_markups_folder, read_tps
 from .metrics import adjusted_rand_index, nearest_neighbour_accuracy
 from .trees import (Tree, cut_tree, figure_png, newick, plot_dendrogram, tree_from_linkage,
@@ -459,14 +459,7 @@ def read_table_csv(path: str | os.PathLike, *, what: str = "table",
     """``(names, columns, values)`` from a CSV whose header has a ``name`` column and numeric
     columns (``skip`` columns, e.g. ``group``, are ignored). Rows are specimens."""
     p = Path(path)
-    try:
-        with p.open(newline="", encoding="utf-8-sig") as fh:
-            rows = list(csv.reader(fh))
-    except FileNotFoundError:
-        raise TableError(f"{p}: {what} table not found") from None
-    except (UnicodeDecodeError, csv.Error) as exc:
-        raise TableError(f"{p}: not a readable CSV file: {exc}") from None
-    rows = [r for r in rows if any(c.strip() for c in r)]
+    rows = [r for r in read_csv_rows(p, what, TableError) if any(c.strip() for c in r)]
     if not rows:
         raise TableError(f"{p}: empty {what} table")
     header = [c.strip() for c in rows[0]]
