@@ -200,7 +200,7 @@ def test_killed_run_resumes_without_redoing_finished_specimens(tmp_path, float32
     line = next(s for s in logged if s.startswith("sai:"))
     assert f"{5 - finished} fitted, {finished} reused" in line, line
     record = json.loads((out / "run.json").read_text())
-    assert record["stages"]["sai"] == {"done": 5 - finished, "reused": finished, "failed": 0}
+    assert record["stages"]["sai"] == {"computed": 5 - finished, "reused": finished, "failed": 0}
     print(f"resumed in {seconds:.1f} s: {line}")
 
     whole, again = _phi(tmp_path / "whole"), _phi(out)
@@ -261,7 +261,7 @@ def test_a_later_run_of_some_stages_keeps_the_record_of_the_others(data_dir, tmp
         shutil.copy(data_dir / "finch-skulls" / f"{name}.stl", folder)
     out = tmp_path / "out"
     out.mkdir()
-    earlier = {"timings_s": {"sai": 12.5, "report": 0.1}, "stages": {"sai": {"done": 3}},
+    earlier = {"timings_s": {"sai": 12.5, "report": 0.1}, "stages": {"sai": {"computed": 3}},
                "specimens": {"G.FortisA": {"sai": {"steps": 7}, "report": {}}}}
     (out / "run.json").write_text(json.dumps(earlier))
     run(load_settings(), out, cohort=CohortInput(folder, group_by="species"),
@@ -269,7 +269,7 @@ def test_a_later_run_of_some_stages_keeps_the_record_of_the_others(data_dir, tmp
     assert jax.config.jax_enable_x64  # the caller's 64-bit mode is left on
     record = json.loads((out / "run.json").read_text())
     assert record["timings_s"]["sai"] == 12.5 and record["timings_s"]["report"] != 0.1
-    assert record["stages"]["sai"] == {"done": 3}
+    assert record["stages"]["sai"] == {"computed": 3}
     assert record["specimens"]["G.FortisA"]["sai"] == {"steps": 7}
     assert (out / "report.html").is_file()
 
@@ -304,7 +304,7 @@ def test_a_specimen_added_to_a_finished_run_is_fitted_and_matched_alone(data_dir
     assert first["compare"]["pairs"] == {"computed": 6, "reused": 0}
     shutil.copy(data_dir / "finch-skulls" / f"{names[-1]}.stl", folder)
     grown = compare(folder, tmp_path / "grown")
-    assert (grown["sai"]["done"], grown["sai"]["reused"]) == (1, 4)
+    assert (grown["sai"]["computed"], grown["sai"]["reused"]) == (1, 4)
     assert grown["compare"]["pairs"] == {"computed": 4, "reused": 6}
     fresh = compare(everything, tmp_path / "fresh")
     assert fresh["compare"]["pairs"] == {"computed": 10, "reused": 0}

@@ -315,7 +315,7 @@ def _per_specimen(ctx: _Context, stage: str, key_fn, work, needs: str | None) ->
     ``key_fn``; a :class:`FowljaxError` fails that specimen only. ``needs``: the stage whose
     finished unit each specimen must have (else it is skipped as failed there)."""
     store = ctx.store(stage)
-    counts = {"done": 0, "reused": 0, "failed": 0}
+    counts = {"computed": 0, "reused": 0, "failed": 0}
     with ctx.progress_bar(stage, len(ctx.cohort)) as bar:
         for s in ctx.cohort:
             if needs is not None and not ctx.store(needs).done(s.name, _KEYS[needs](ctx, s.name)):
@@ -338,10 +338,10 @@ def _per_specimen(ctx: _Context, stage: str, key_fn, work, needs: str | None) ->
                 continue
             store.commit(s.name, key, files, info)
             ctx.note(s.name, stage, info)
-            counts["done"] += 1
+            counts["computed"] += 1
             bar.update(s.name)
     ctx.stages[stage] = counts
-    ctx.log(f"{stage}: {counts['done']} done, {counts['reused']} reused, {counts['failed']} "
+    ctx.log(f"{stage}: {counts['computed']} done, {counts['reused']} reused, {counts['failed']} "
             f"failed; wrote {store.root}")
 
 
@@ -480,9 +480,9 @@ def _stage_section(ctx: _Context) -> None:
                 info["trees"][feature] = {"ari": result.ari, "loo_accuracy": result.loo_accuracy,
                                           "inversions": result.inversions}
         manifest = store.commit("section", key, files, info)
-        counts = {"done": len(ok), "reused": 0, "failed": len(results) - len(ok)}
+        counts = {"computed": len(ok), "reused": 0, "failed": len(results) - len(ok)}
     else:
-        counts = {"done": 0, "reused": len(specimens) - len(manifest["info"]["failed"]),
+        counts = {"computed": 0, "reused": len(specimens) - len(manifest["info"]["failed"]),
                   "failed": len(manifest["info"]["failed"])}
     for name, reason in manifest["info"]["failed"].items():
         ctx.fail(name, "section", reason)
@@ -491,7 +491,7 @@ def _stage_section(ctx: _Context) -> None:
     for feature, t in manifest["info"]["trees"].items():
         ctx.log(f"section: {feature:<18} ARI {t['ari']:.3f}, leave-one-out accuracy "
                 f"{t['loo_accuracy']:.3f}")
-    ctx.log(f"section: {counts['done'] + counts['reused']} profiles ({counts['reused']} "
+    ctx.log(f"section: {counts['computed'] + counts['reused']} profiles ({counts['reused']} "
             f"reused), {counts['failed']} failed; wrote {store.root}")
 
 
@@ -509,7 +509,7 @@ def _stage_sai(ctx: _Context) -> None:
             for s in specimens}
     todo = [s for s in specimens
             if "sai" in ctx.redo or not store.done(s.name, keys[s.name])]
-    counts = {"done": 0, "reused": len(specimens) - len(todo), "failed": 0}
+    counts = {"computed": 0, "reused": len(specimens) - len(todo), "failed": 0}
     with (ctx.progress_bar("sai", len(specimens)) as bar,
           ThreadPoolExecutor(os.cpu_count() or 1) as pool):  # files and pictures side by side
         for s in specimens:
@@ -527,7 +527,7 @@ def _stage_sai(ctx: _Context) -> None:
                 ctx.note(fit.name, "sai", info)
                 if fit.ok:
                     store.commit(fit.name, keys[fit.name], files, info)
-                    counts["done"] += 1
+                    counts["computed"] += 1
                 else:
                     ctx.fail(fit.name, "sai", f"SAI fit: {fit.result.message}")
                     counts["failed"] += 1
@@ -544,7 +544,7 @@ def _stage_sai(ctx: _Context) -> None:
         convergence_picture(store.root, done, [groups[n] for n in done],
                             store.root / "convergence.png")
     ctx.stages["sai"] = counts
-    ctx.log(f"sai: {counts['done']} fitted, {counts['reused']} reused, {counts['failed']} "
+    ctx.log(f"sai: {counts['computed']} fitted, {counts['reused']} reused, {counts['failed']} "
             f"failed (dome level {settings.dome_level}); wrote {store.root}")
 
 
@@ -590,7 +590,7 @@ def _stage_compare(ctx: _Context) -> None:
         pair_counts = {"computed": n_pairs - pairs.reused, "reused": pairs.reused}
         manifest = store.commit("compare", key, result.files, result.info())
     ctx.record["compare"] = manifest["info"]
-    ctx.stages["compare"] = {"done": int(not reused), "reused": int(reused), "failed": 0,
+    ctx.stages["compare"] = {"computed": int(not reused), "reused": int(reused), "failed": 0,
                              "pairs": pair_counts}
     for reason in manifest["info"].get("flagged", []):
         ctx.flag("compare", "compare", reason)
