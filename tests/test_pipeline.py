@@ -308,6 +308,8 @@ def test_a_specimen_added_to_a_finished_run_is_fitted_and_matched_alone(data_dir
     assert grown["compare"]["pairs"] == {"computed": 4, "reused": 6}
     fresh = compare(everything, tmp_path / "fresh")
     assert fresh["compare"]["pairs"] == {"computed": 10, "reused": 0}
+    with np.load(tmp_path / "grown" / "compare" / "pairs.npz") as kept:
+        assert len(kept["keys"]) == 10 and kept["transforms"].shape == (10, 3, 3)
     for table in ("distances.csv", "node_distances.csv", "distances/tree.nwk",
                   "nodes/tree.nwk", "vectors/tree.nwk"):
         assert ((tmp_path / "grown" / "compare" / table).read_text()

@@ -69,9 +69,10 @@ class PairMatches:
     ``distances`` and ``transforms``), each under a key of its two SAIs' content keys
     (``sai_keys``: name -> key) and the matching's settings, so a cohort with a specimen
     added, removed or refitted matches only the pairs that involve it. A pair is kept
-    oriented from the SAI whose name sorts first. ``computed`` and ``reused`` count the
-    pairs of the last :meth:`known` / :meth:`update`. A missing or unreadable file, or
-    ``fresh``, starts an empty table (it only saves work)."""
+    oriented from the SAI whose name sorts first; the file holds the last cohort's pairs.
+    ``computed`` and ``reused`` count the pairs of the last :meth:`update` and
+    :meth:`known`. A missing or unreadable file, or ``fresh``, starts an empty table (it
+    only saves work)."""
 
     def __init__(self, path: str | os.PathLike, sai_keys: Mapping[str, str], *,
                  fresh: bool = False):
@@ -106,13 +107,15 @@ class PairMatches:
         return out
 
     def update(self, names: Sequence[str], distances, transforms, settings) -> None:
-        """Put every pair of ``names`` (their matrices) in the table and write the file."""
-        before = len(self.table)
+        """Make the table every pair of ``names`` (from their matrices) and write the file;
+        pairs of specimens no longer among them are dropped."""
+        table = {}
         for i, j in itertools.combinations(range(len(names)), 2):
             t = transforms[i, j] if names[i] <= names[j] else transforms[j, i]
-            self.table[self._key(names[i], names[j], settings)] = (float(distances[i, j]),
-                                                                   np.asarray(t))
-        self.computed = len(self.table) - before
+            table[self._key(names[i], names[j], settings)] = (float(distances[i, j]),
+                                                              np.asarray(t))
+        self.computed = sum(key not in self.table for key in table)
+        self.table = table
         buffer = io.BytesIO()
         keys = list(self.table)
         np.savez(buffer, keys=np.array(keys, dtype=str),
