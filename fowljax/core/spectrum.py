@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ._safe import safe_sqrt
 from .dome import simplex_mesh
 
 __all__ = ["real_harmonics", "harmonic_projector", "power_spectrum", "spectra",
@@ -87,12 +88,7 @@ def power_spectrum(phi: Float[Array, " n"], projector: Float[Array, "k n"]) -> A
     degree = int(round(np.sqrt(projector.shape[0]))) - 1
     l_of = np.repeat(np.arange(degree + 1), 2 * np.arange(degree + 1) + 1)
     power = jax.ops.segment_sum(a * a, jnp.asarray(l_of), num_segments=degree + 1)
-    return _sqrt(power / (4.0 * np.pi))
-
-
-def _sqrt(x):
-    positive = x > 0
-    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
+    return safe_sqrt(power / (4.0 * np.pi))
 
 
 @functools.partial(jax.jit, static_argnames=("level", "degree"))
@@ -109,5 +105,5 @@ def nearest_candidates(descriptors: Float[Array, "b d"], k: int) -> tuple[Array,
     d2 = jnp.sum((descriptors[:, None] - descriptors[None]) ** 2, axis=-1)
     d2 = jnp.where(jnp.eye(len(descriptors), dtype=bool), jnp.inf, d2)
     neg, index = jax.lax.top_k(-d2, k)
-    return index, _sqrt(-neg)
+    return index, safe_sqrt(-neg)
 

@@ -587,7 +587,7 @@ def _stage_compare(ctx: _Context) -> None:
                                   inverse=ctx.settings.inverse,
                                   compare=ctx.settings.compare, progress=bar.update,
                                   pairs=pairs)
-        pair_counts = {"computed": n_pairs - pairs.reused, "reused": pairs.reused}
+        pair_counts = {"computed": pairs.computed, "reused": pairs.reused}
         manifest = store.commit("compare", key, result.files, result.info())
     ctx.record["compare"] = manifest["info"]
     ctx.stages["compare"] = {"computed": int(not reused), "reused": int(reused), "failed": 0,

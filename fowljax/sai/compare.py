@@ -66,8 +66,8 @@ SAI_SUFFIX = ".sai.npz"
 
 class PairMatches:
     """Pair matches kept between runs in one file (``path``, an ``.npz`` of ``keys``,
-    ``distances`` and ``transforms``), each under a key of its two SAIs' content keys
-    (``sai_keys``: name -> key) and the matching's settings, so a cohort with a specimen
+    ``distances`` and ``transforms``), each under its two SAIs' content keys (``sai_keys``:
+    name -> key) and a hash of the matching's settings and the code, so a cohort with a specimen
     added, removed or refitted matches only the pairs that involve it. A pair is kept
     oriented from the SAI whose name sorts first; the file holds the last cohort's pairs.
     ``computed`` and ``reused`` count the pairs of the last :meth:`update` and
@@ -88,18 +88,22 @@ class PairMatches:
         except (OSError, KeyError, ValueError):
             self.table = {}
 
-    def _key(self, a: str, b: str, settings) -> str:
+    @staticmethod
+    def _salt(settings) -> str:
+        """What every pair's key shares: the matching settings and the code."""
+        text = json.dumps([repr(settings), code_fingerprint()])
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+    def _key(self, a: str, b: str, salt: str) -> str:
         first, second = sorted((a, b))
-        text = json.dumps([self.sai_keys[first], self.sai_keys[second], repr(settings),
-                           code_fingerprint()])
-        return hashlib.sha256(text.encode()).hexdigest()[:24]
+        return f"{self.sai_keys[first]}:{self.sai_keys[second]}:{salt}"
 
     def known(self, names: Sequence[str], settings) -> dict:
         """``{(i, j): (distance, T[i, j])}`` (i < j) of the pairs of ``names`` in the table
         for these matching ``settings``."""
-        out = {}
+        out, salt = {}, self._salt(settings)
         for i, j in itertools.combinations(range(len(names)), 2):
-            hit = self.table.get(self._key(names[i], names[j], settings))
+            hit = self.table.get(self._key(names[i], names[j], salt))
             if hit is not None:
                 d, t = hit
                 out[i, j] = (d, t if names[i] <= names[j] else t.T)
@@ -109,11 +113,11 @@ class PairMatches:
     def update(self, names: Sequence[str], distances, transforms, settings) -> None:
         """Make the table every pair of ``names`` (from their matrices) and write the file;
         pairs of specimens no longer among them are dropped."""
-        table = {}
+        table, salt = {}, self._salt(settings)
         for i, j in itertools.combinations(range(len(names)), 2):
             t = transforms[i, j] if names[i] <= names[j] else transforms[j, i]
-            table[self._key(names[i], names[j], settings)] = (float(distances[i, j]),
-                                                              np.asarray(t))
+            table[self._key(names[i], names[j], salt)] = (float(distances[i, j]),
+                                                          np.asarray(t))
         self.computed = sum(key not in self.table for key in table)
         self.table = table
         buffer = io.BytesIO()

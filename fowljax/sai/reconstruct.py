@@ -141,19 +141,22 @@ def reconstruct(phi: np.ndarray, level: int, *, settings: InverseSettings | None
     sol = inverse_map(jnp.asarray(phi), level, None if metric is None else jnp.asarray(metric),
                       method=method, max_steps=steps, tolerance=s.tolerance, **kwargs)
     if isinstance(sol.positions, jax.core.Tracer):
-        p = sol.positions - jnp.mean(sol.positions, axis=0)
-        if scale is not None:
-            extent = jnp.ptp(p, axis=0)
-            p = p * (scale / jnp.sqrt(jnp.maximum(jnp.sum(extent * extent), 1e-300)))
-        return Reconstruction(p, level, method, sol.result, sol.steps, sol.phi_rms,
-                              sol.metric_rms, 0.0)
-    p = np.asarray(sol.positions)
+        return Reconstruction(_centred(sol.positions, scale, jnp), level, method, sol.result,
+                              sol.steps, sol.phi_rms, sol.metric_rms, 0.0)
+    p = _centred(np.asarray(sol.positions), scale, np)
     seconds = time.perf_counter() - t0
-    p = p - p.mean(axis=0)
-    if scale is not None:
-        p *= scale / max(float(np.linalg.norm(np.ptp(p, axis=0))), 1e-300)
     return Reconstruction(p, level, method, RESULTS(int(sol.result)), int(sol.steps),
                           float(sol.phi_rms), float(sol.metric_rms), seconds)
+
+
+def _centred(p, scale: float | None, xp):
+    """``p`` (n, 3) moved to its centroid and, with ``scale``, scaled to that bounding-box
+    diagonal; ``xp`` is numpy or ``jax.numpy``."""
+    p = p - xp.mean(p, axis=0)
+    if scale is None:
+        return p
+    extent = xp.ptp(p, axis=0)
+    return p * (scale / xp.sqrt(xp.maximum(xp.sum(extent * extent), 1e-300)))
 
 
 def save_reconstruction(positions: np.ndarray, level: int, path: str | os.PathLike, *,
